@@ -24,6 +24,8 @@ JAM_TOLERANCE = 2.0  # px the T may reach into a wall before the agent is held b
 _LEVER = 3.0
 _CONTACT_RANGE = geom.HULL_RADIUS + 15.0 + 1.0  # agent centre to T CoG beyond which they cannot touch
 GOAL_POSE = (256.0, 256.0, math.pi / 4)
+# attributes that pickling leaves out and rebuilds (pymunk objects, caches)
+_REBUILT = ("space", "_agent", "_block", "_renderers")
 OBS_TYPES = ("state", "keypoints", "pixels", "pixels_agent_pos")
 
 
@@ -123,6 +125,7 @@ class PushTEnv(gym.Env):
         self.action_space = spaces.Box(0.0, TABLE, shape=(2,), dtype=np.float32)
         self.observation_space = self._make_observation_space()
         self.space = None
+        self._episode_actions = None
 
     # -- spaces and observations ----------------------------------------------------------------------
     def _make_observation_space(self) -> spaces.Space:
@@ -236,42 +239,44 @@ class PushTEnv(gym.Env):
         t_state = self._t_state  # (angle, x, y, vx, vy, w) of the T; unchanged while it is untouched
         cx, cy = _cog(t_state)
         was_near = True  # the T may still carry the velocity of a contact in the previous env step
-        for k in range(SUBSTEPS):
-            # the peers' PD update, term for term, so that the floats agree bit for bit
-            vx = vx + (kp * (tx - px) + kv * (0.0 - vx)) * dt
-            vy = vy + (kp * (ty - py) + kv * (0.0 - vy)) * dt
-            nx, ny = px + vx * dt, py + vy * dt  # a kinematic body moves by exactly v * dt
-            if not (0.0 <= nx <= TABLE and 0.0 <= ny <= TABLE):
-                vx, nx = _stay_on_table(px, vx)
-                vy, ny = _stay_on_table(py, vy)
-            set_velocity(agent, (vx, vy))
+        held = False
+        for _ in range(SUBSTEPS):
+            if held:  # stays where it was stopped until the next action
+                nx, ny = px, py
+            else:
+                # the peers' PD update, term for term, so that the floats agree bit for bit
+                vx = vx + (kp * (tx - px) + kv * (0.0 - vx)) * dt
+                vy = vy + (kp * (ty - py) + kv * (0.0 - vy)) * dt
+                nx, ny = px + vx * dt, py + vy * dt  # a kinematic body moves by exactly v * dt
+                if not (0.0 <= nx <= TABLE and 0.0 <= ny <= TABLE):
+                    vx, nx = _stay_on_table(px, vx)
+                    vy, ny = _stay_on_table(py, vy)
+                set_velocity(agent, (vx, vy))
             step(space, dt)
             # Can the agent touch the T in this step? (margin: how far a push this fast moves the T)
             reach = 2.0 * lever * (abs(vx) + abs(vy)) * dt
-            near = (nx - cx) ** 2 + (ny - cy) ** 2 < (contact + reach) ** 2
+            near = held or (nx - cx) ** 2 + (ny - cy) ** 2 < (contact + reach) ** 2
             if not (near or was_near):
                 px, py = nx, ny  # the T is at rest and untouched
                 continue
             was_near = near
             new_state = self._read_t()
             cx, cy = _cog(new_state)
-            if (
-                min(cx - lo, hi - cx, cy - lo, hi - cy) - geom.HULL_RADIUS > JAM_TOLERANCE
-                or geom.wall_penetration(new_state[1], new_state[2], new_state[0], lo, hi) <= JAM_TOLERANCE
+            if min(cx - lo, hi - cx, cy - lo, hi - cy) - geom.HULL_RADIUS > JAM_TOLERANCE or not _deeper(
+                new_state, t_state
             ):
                 t_state = new_state
                 px, py = nx, ny
                 continue
-            # Jammed between the agent and a wall: undo this physics step, hold the agent.
+            # Jammed between the agent and a wall: undo this physics step, hold T and agent still.
+            t_state = t_state[:3] + (0.0, 0.0, 0.0)
             self._restore_t(t_state)
+            cx, cy = _cog(t_state)
             _cp.cpBodySetPosition(agent, (px, py))
             set_velocity(agent, (0.0, 0.0))
             vx = vy = 0.0
-            self._wall_holds += 1
-            for _ in range(SUBSTEPS - k - 1):
-                step(space, dt)
-            t_state = self._read_t()
-            break
+            self._wall_holds += not held
+            held = True
         self._agent_xy = (px, py)
         self._agent_v = (vx, vy)
         self._t_state = t_state
@@ -292,7 +297,16 @@ class PushTEnv(gym.Env):
     # -- Gymnasium API --------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = options or {}
+        options = dict(options or {})
+        # What replays this episode exactly (see __getstate__): the RNG before the draws, the options and
+        # the actions applied since.
+        self._episode_rng = self.np_random.bit_generator.state
+        self._episode_options = options
+        self._episode_actions = []
+        self._start_episode(options)
+        return self._get_obs(), self._get_info()
+
+    def _start_episode(self, options: dict) -> None:
         self._build_space()
         state = options.get("reset_to_state")
         if state is not None:
@@ -317,7 +331,28 @@ class PushTEnv(gym.Env):
         self._coverage_pose = None
         self._wall_holds = 0
         self._read_block()
-        return self._get_obs(), self._get_info()
+
+    def __getstate__(self) -> dict:
+        """Pickle without the pymunk space: its contact caches do not survive pymunk's own pickling,
+        so the episode is rebuilt on load by replaying its reset and actions, which is exact."""
+        state = {k: v for k, v in self.__dict__.items() if k not in _REBUILT}
+        state["_rng_now"] = self.np_random.bit_generator.state if self._np_random is not None else None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        rng_now = state.pop("_rng_now")
+        self.__dict__.update(state)
+        self._renderers, self.space = {}, None
+        if rng_now is None:
+            return
+        if getattr(self, "_episode_actions", None) is not None:
+            self.np_random.bit_generator.state = self._episode_rng
+            self._start_episode(self._episode_options)
+            for tx, ty in self._episode_actions:
+                self._wall_holds = 0
+                self._simulate(tx, ty)
+                self._read_block()
+        self.np_random.bit_generator.state = rng_now
 
     def _reset_goal(self, options: dict) -> None:
         """The fixed goal of PushT; PushT-M draws one per episode."""
@@ -331,8 +366,10 @@ class PushTEnv(gym.Env):
         tx, ty = float(act[0]), float(act[1])
         if not (math.isfinite(tx) and math.isfinite(ty)):
             raise ValueError(f"action must be finite, got {action!r}")
+        tx, ty = min(max(tx, 0.0), TABLE), min(max(ty, 0.0), TABLE)
+        self._episode_actions.append((tx, ty))
         self._wall_holds = 0
-        self._simulate(min(max(tx, 0.0), TABLE), min(max(ty, 0.0), TABLE))
+        self._simulate(tx, ty)
         self._read_block()
         info = self._get_info()
         return self._get_obs(), info["reward_coverage"], info["is_success"], False, info
@@ -348,6 +385,14 @@ class PushTEnv(gym.Env):
         """The target alone: the T at the goal pose on the empty table (observation size by default)."""
         size = (width or self._obs_size[0], height or self._obs_size[1])
         return self._renderer(size).target_image(self.goal_pose)
+
+
+def _deeper(new_state, old_state) -> bool:
+    """Whether a physics step drove the T beyond the jam tolerance into a wall, and deeper than before."""
+    pen = geom.wall_penetration(new_state[1], new_state[2], new_state[0], WALL_INNER_LO, WALL_INNER_HI)
+    if pen <= JAM_TOLERANCE:
+        return False
+    return pen > geom.wall_penetration(old_state[1], old_state[2], old_state[0], WALL_INNER_LO, WALL_INNER_HI)
 
 
 def _cog(t_state) -> tuple[float, float]:
