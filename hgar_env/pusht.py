@@ -226,60 +226,68 @@ class PushTEnv(gym.Env):
         """10 physics steps of PD tracking towards (tx, ty); the hot path of ``step``.
 
         It calls Chipmunk through pymunk's cffi module: pymunk's Python wrappers cost more than the
-        physics itself for a scene this small (about 2 us against 0.4 us per physics step). The T is
-        read back only in physics steps where the agent can touch it. A physics step that would drive
-        the T more than ``JAM_TOLERANCE`` into a wall is undone and the agent is held where it was for
-        the rest of the env step (the T between agent and wall stops it, as it would a finger).
+        physics itself for a scene this small (about 2 us against 0.4 us per physics step). The agent
+        is kinematic, so its path over the env step is known before the physics runs; when that path
+        cannot touch the T, or the T cannot reach a wall in this step, the physics runs unwatched.
+        Otherwise every physics step is checked, and one that would drive the T more than
+        ``JAM_TOLERANCE`` into a wall is undone, with the agent held where it was for the rest of the
+        env step (the T between it and the wall stops it, as it would stop a finger).
         """
-        step, set_velocity = _cp.cpSpaceStep, _cp.cpBodySetVelocity
-        space, agent = self.space._space, self._agent._body
-        kp, kv, dt, lever, contact, lo, hi = KP, KV, DT, _LEVER, _CONTACT_RANGE, WALL_INNER_LO, WALL_INNER_HI
-        px, py = self._agent_xy
-        vx, vy = self._agent_v
+        path = _agent_path(self._agent_xy, self._agent_v, tx, ty)
         t_state = self._t_state  # (angle, x, y, vx, vy, w) of the T; unchanged while it is untouched
         cx, cy = _cog(t_state)
-        was_near = True  # the T may still carry the velocity of a contact in the previous env step
+        at_rest = t_state[3] == 0.0 and t_state[4] == 0.0 and t_state[5] == 0.0
+        untouched = at_rest and all((nx - cx) ** 2 + (ny - cy) ** 2 > _CONTACT_RANGE**2 for _, _, nx, ny in path)
+        if not untouched:
+            # How far any point of the T can move in this step: pushed by the agent, or carrying on.
+            travel = sum(abs(vx) + abs(vy) for vx, vy, _, _ in path) * DT
+            carried = (abs(t_state[3]) + abs(t_state[4]) + abs(t_state[5]) * geom.HULL_RADIUS) * DT
+            clearance = min(cx - WALL_INNER_LO, WALL_INNER_HI - cx, cy - WALL_INNER_LO, WALL_INNER_HI - cy)
+            if clearance - geom.HULL_RADIUS - _LEVER * travel - carried <= JAM_TOLERANCE:
+                self._simulate_near_wall(tx, ty)
+                return
+        step, set_velocity = _cp.cpSpaceStep, _cp.cpBodySetVelocity
+        space, agent = self.space._space, self._agent._body
+        for vx, vy, _, _ in path:
+            set_velocity(agent, (vx, vy))
+            step(space, DT)
+        vx, vy, nx, ny = path[-1]
+        self._agent_xy, self._agent_v = (nx, ny), (vx, vy)
+        if not untouched:
+            self._t_state = self._read_t()
+
+    def _simulate_near_wall(self, tx: float, ty: float) -> None:
+        """``_simulate`` when the T may be pushed into a wall: check every physics step."""
+        step, set_velocity = _cp.cpSpaceStep, _cp.cpBodySetVelocity
+        space, agent = self.space._space, self._agent._body
+        kp, kv, dt = KP, KV, DT
+        px, py = self._agent_xy
+        vx, vy = self._agent_v
+        t_state = self._t_state
         held = False
         for _ in range(SUBSTEPS):
-            if held:  # stays where it was stopped until the next action
-                nx, ny = px, py
-            else:
-                # the peers' PD update, term for term, so that the floats agree bit for bit
+            if not held:  # once held, the agent stays where it was stopped until the next action
                 vx = vx + (kp * (tx - px) + kv * (0.0 - vx)) * dt
                 vy = vy + (kp * (ty - py) + kv * (0.0 - vy)) * dt
-                nx, ny = px + vx * dt, py + vy * dt  # a kinematic body moves by exactly v * dt
-                if not (0.0 <= nx <= TABLE and 0.0 <= ny <= TABLE):
-                    vx, nx = _stay_on_table(px, vx)
-                    vy, ny = _stay_on_table(py, vy)
+                vx, nx = _stay_on_table(px, vx)
+                vy, ny = _stay_on_table(py, vy)
                 set_velocity(agent, (vx, vy))
             step(space, dt)
-            # Can the agent touch the T in this step? (margin: how far a push this fast moves the T)
-            reach = 2.0 * lever * (abs(vx) + abs(vy)) * dt
-            near = held or (nx - cx) ** 2 + (ny - cy) ** 2 < (contact + reach) ** 2
-            if not (near or was_near):
-                px, py = nx, ny  # the T is at rest and untouched
-                continue
-            was_near = near
             new_state = self._read_t()
-            cx, cy = _cog(new_state)
-            if min(cx - lo, hi - cx, cy - lo, hi - cy) - geom.HULL_RADIUS > JAM_TOLERANCE or not _deeper(
-                new_state, t_state
-            ):
+            if not _deeper(new_state, t_state):
                 t_state = new_state
-                px, py = nx, ny
+                if not held:
+                    px, py = nx, ny
                 continue
             # Jammed between the agent and a wall: undo this physics step, hold T and agent still.
             t_state = t_state[:3] + (0.0, 0.0, 0.0)
             self._restore_t(t_state)
-            cx, cy = _cog(t_state)
             _cp.cpBodySetPosition(agent, (px, py))
             set_velocity(agent, (0.0, 0.0))
             vx = vy = 0.0
             self._wall_holds += not held
             held = True
-        self._agent_xy = (px, py)
-        self._agent_v = (vx, vy)
-        self._t_state = t_state
+        self._agent_xy, self._agent_v, self._t_state = (px, py), (vx, vy), t_state
 
     def _read_t(self) -> tuple[float, float, float, float, float, float]:
         body = self._block._body
@@ -399,6 +407,26 @@ def _cog(t_state) -> tuple[float, float]:
     """World position of the T's centre of gravity, from (angle, x, y, ...) of its origin."""
     angle, x, y = t_state[:3]
     return x - math.sin(angle) * geom.COG[1], y + math.cos(angle) * geom.COG[1]
+
+
+def _agent_path(xy, v, tx: float, ty: float) -> list[tuple[float, float, float, float]]:
+    """(vx, vy, x, y) of the kinematic agent after each physics step of one env step.
+
+    The peers' PD update, term for term, so that the floats agree bit for bit; a kinematic body then
+    moves by exactly v * dt.
+    """
+    (px, py), (vx, vy) = xy, v
+    path = []
+    for _ in range(SUBSTEPS):
+        vx = vx + (KP * (tx - px) + KV * (0.0 - vx)) * DT
+        vy = vy + (KP * (ty - py) + KV * (0.0 - vy)) * DT
+        nx, ny = px + vx * DT, py + vy * DT
+        if not (0.0 <= nx <= TABLE and 0.0 <= ny <= TABLE):
+            vx, nx = _stay_on_table(px, vx)
+            vy, ny = _stay_on_table(py, vy)
+        px, py = nx, ny
+        path.append((vx, vy, px, py))
+    return path
 
 
 def _stay_on_table(p: float, v: float) -> tuple[float, float]:
