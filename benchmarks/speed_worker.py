@@ -1,0 +1,42 @@
+"""Times one PushT implementation; runs in our venv or in gym-pusht's (see pusht_speed.py).
+
+    python speed_worker.py ENV_ID OBS_TYPE NUM_ENVS STEPS
+
+Prints steps/s as JSON. Actions: uniform random over the action space, from a fixed seed, the same
+sequence for every implementation. Vector runs use AsyncVectorEnv workers (one process per env).
+"""
+
+import json
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+
+
+def main(env_id: str, obs_type: str, num_envs: int, steps: int) -> None:
+    __import__("gym_pusht" if env_id.startswith("gym_pusht") else "hgar_env")
+    actions = np.random.default_rng(0).uniform(0, 512, (steps, max(num_envs, 1), 2)).astype(np.float32)
+    if num_envs == 0:  # a single env, no vector wrapper
+        env = gym.make(env_id, obs_type=obs_type)
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for a in actions[:, 0]:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+        total = steps
+    else:
+        env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="async", obs_type=obs_type)
+        env.reset(seed=0)
+        start = time.perf_counter()
+        for a in actions:
+            env.step(a)  # autoreset
+        total = steps * num_envs
+    elapsed = time.perf_counter() - start
+    env.close()
+    print(json.dumps({"steps_per_s": total / elapsed}))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
