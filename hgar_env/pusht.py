@@ -70,7 +70,7 @@ class PushTEnv(gym.Env):
     Agent x, y ~ integers(50, 450); block x, y ~ integers(100, 400); block angle ~ uniform(-pi, pi), from
     ``self.np_random``, set in the peers' order (position before angle, so the block origin moves with the
     rotation about the centre of gravity). ``reset(options={"reset_to_state": [ax, ay, bx, by, angle]})``
-    sets exactly that state instead.
+    sets exactly that state instead (``"agent_vel": (vx, vy)`` also sets the agent's velocity, px/s).
 
     ## Episode End
     Terminated when coverage > ``success_threshold`` (``info["is_success"]``); truncated after 300 steps
@@ -325,6 +325,10 @@ class PushTEnv(gym.Env):
                     f"block_angle], got {options['reset_to_state']!r}"
                 )
             self._set_state(state, exact=True)
+            if options.get("agent_vel") is not None:
+                vx, vy = (float(v) for v in options["agent_vel"])
+                self._agent.velocity = (vx, vy)
+                self._agent_v = (vx, vy)
         else:
             rng = self.np_random
             drawn = (
