@@ -32,9 +32,9 @@ OUTLINE = (
     ((-60.0, 30.0), (-60.0, 0.0), (-1.0, 0.0)),
 )
 DETOUR_RADIUS = 118.0  # px from the T's CoG: the agent's path around the T keeps clear of it
-TRAVEL_SPEED = 28.0  # px per env step of the commanded target while travelling
-PUSH_SPEED = 12.0  # px per env step while pushing
-STEP_PRICE = 0.015  # fraction of the remaining keypoint error that a step must win to be worth taking
+TRAVEL_SPEED = 50.0  # px per env step of the commanded target while travelling
+PUSH_SPEED = 18.0  # px per env step while pushing
+STEP_PRICE = 0.04  # fraction of the remaining keypoint error that a step must win to be worth taking
 
 
 def _t_distance(u: float, v: float) -> float:
