@@ -13,6 +13,12 @@ _ENTRY_POINTS = {
     "HGAR-PushT-M-v0": "hgar_env.pusht_m:PushTMEnv",
 }
 
+# Scripted expert of each env: "module:Class", imported on use.
+_EXPERTS = {
+    "HGAR-PushT-v0": "hgar_env.pusht_expert:PushTExpert",
+    "HGAR-PushT-M-v0": "hgar_env.pusht_expert:PushTExpert",
+}
+
 for _env_id, _entry in _ENTRY_POINTS.items():
     if _env_id not in registry:
         register(id=_env_id, entry_point=_entry, max_episode_steps=300)
@@ -26,3 +32,11 @@ def env_id(task: str) -> str:
         return TASKS[task]
     valid = ", ".join([*TASKS, *_ENTRY_POINTS])
     raise ValueError(f"unknown task {task!r}; valid: {valid}")
+
+
+def make_expert(task: str, **kwargs):
+    """The scripted expert of a task: ``reset()`` per episode, then ``act(info) -> action``."""
+    import importlib
+
+    module, cls = _EXPERTS[env_id(task)].split(":")
+    return getattr(importlib.import_module(module), cls)(**kwargs)

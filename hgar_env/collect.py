@@ -1,0 +1,229 @@
+"""``hgar collect``: record scripted-expert demonstrations into a dataset (see ``hgar_env.dataset``).
+
+Episodes are first saved one file each in ``<out>.partial/`` (each written to a temporary name and
+renamed), so Ctrl-C loses at most the episode being played and rerunning the same command resumes.
+When enough episodes are in, they are written into ``<out>`` in one atomic rename.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import hgar_env
+from hgar_env import dataset
+from hgar_env import pusht_geometry as geom
+
+
+def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarray], dict]:
+    """Play one expert episode; return per-step arrays and a summary (success, score, goal image)."""
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    steps: dict[str, list] = {"img": [], "state": [], "keypoint": [], "action": [], "reward": []}
+    has_goal = "goal_state" in obs
+    if has_goal:
+        steps["goal_state"] = []
+    score, success = 0.0, False
+    while True:
+        action = expert.act(info)
+        x, y, a = info["block_pose"]
+        steps["img"].append(obs["pixels"])
+        steps["state"].append([*info["agent_pos"], x, y, a % (2 * math.pi)])
+        steps["keypoint"].append(geom.keypoints((x, y, a)))
+        steps["action"].append(action)
+        if has_goal:
+            steps["goal_state"].append(obs["goal_state"])
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps["reward"].append(reward)
+        score, success = max(score, reward), success or info["is_success"]
+        if terminated or truncated:
+            break
+    dtypes = {"img": np.uint8, "action": np.float32}
+    arrays = {k: np.asarray(v, dtype=dtypes.get(k, np.float64)) for k, v in steps.items()}
+    summary = {"seed": seed, "success": bool(success), "score": float(score), "length": len(arrays["action"])}
+    if has_goal:
+        summary["goal_img"] = obs["goal_pixels"]
+    return arrays, summary
+
+
+def _save_atomic(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    tmp.replace(path)
+
+
+class Staging:
+    """``<out>.partial/``: the episodes recorded so far, one ``.npz`` each, and the run's settings."""
+
+    def __init__(self, out: Path, settings: dict):
+        self.dir = out.with_name(out.name + ".partial")
+        self.settings = settings
+        settings_file = self.dir / "settings.json"
+        if settings_file.exists():
+            saved = json.loads(settings_file.read_text())
+            if saved != settings:
+                raise SystemExit(
+                    f"hgar collect: {self.dir} holds an interrupted run with other settings ({saved}); "
+                    "rerun with those, or pass --overwrite to start again"
+                )
+        else:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            tmp = settings_file.with_suffix(".tmp")
+            tmp.write_text(json.dumps(settings, indent=1))
+            tmp.replace(settings_file)
+
+    def done(self) -> dict[int, dict]:
+        """seed -> summary of every episode already played (kept or not)."""
+        out = {}
+        for f in sorted(self.dir.glob("seed_*.json")):
+            summary = json.loads(f.read_text())
+            out[summary["seed"]] = summary
+        return out
+
+    def add(self, arrays: dict | None, summary: dict) -> None:
+        seed = summary["seed"]
+        if arrays is not None:
+            _save_atomic(self.dir / f"seed_{seed:08d}.npz", arrays)
+        tmp = self.dir / f"seed_{seed:08d}.json.tmp"
+        tmp.write_text(json.dumps(summary))
+        tmp.replace(self.dir / f"seed_{seed:08d}.json")  # written last: marks the episode complete
+
+    def load(self, seed: int) -> dict:
+        try:
+            with np.load(self.dir / f"seed_{seed:08d}.npz") as f:
+                return dict(f)
+        except Exception as err:
+            raise dataset.DatasetError(f"{self.dir / f'seed_{seed:08d}.npz'}: unreadable ({err})") from err
+
+
+def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: int = 96,
+            keep_failures: bool = False, overwrite: bool = False, progress: bool = True) -> dict:
+    """Record ``episodes`` expert episodes of ``task`` into ``out``; returns the run's statistics."""
+    from tqdm import tqdm
+
+    env_id = hgar_env.env_id(task)
+    if episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {episodes}")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise SystemExit(f"hgar collect: {out} exists; pass --overwrite to replace it")
+    settings = {"env_id": env_id, "seed_start": seed_start, "obs_size": obs_size, "keep_failures": keep_failures}
+    staging_dir = out.with_name(out.name + ".partial")
+    if overwrite and staging_dir.exists():
+        import shutil
+
+        shutil.rmtree(staging_dir)
+    staging = Staging(out, settings)
+    env = gym.make(env_id, obs_type="pixels_agent_pos", observation_width=obs_size, observation_height=obs_size)
+    expert = hgar_env.make_expert(env_id)
+    done = staging.done()
+    kept = sorted(s for s, summary in done.items() if summary["kept"])
+    start = time.perf_counter()
+    bar = tqdm(total=episodes, initial=min(len(kept), episodes), desc=f"collect {task}", unit="ep",
+               disable=not progress, file=sys.stderr)
+    seed = seed_start
+    try:
+        while len(kept) < episodes:
+            if seed not in done:
+                arrays, summary = record_episode(env, expert, seed)
+                goal_img = summary.pop("goal_img", None)
+                summary["kept"] = summary["success"] or keep_failures
+                if summary["kept"] and goal_img is not None:
+                    arrays["_goal_img"] = goal_img
+                staging.add(arrays if summary["kept"] else None, summary)
+                done[seed] = summary
+                if summary["kept"]:
+                    kept.append(seed)
+                    bar.update(1)
+                played = list(done.values())
+                bar.set_postfix(success=f"{statistics.mean(s['success'] for s in played):.0%}",
+                                steps=f"{statistics.median(s['length'] for s in played):.0f}")
+            seed += 1
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"\ninterrupted: {len(kept)} episodes are kept in {staging.dir}; run the same command again "
+              "to resume", file=sys.stderr)
+        raise
+    bar.close()
+    kept = kept[:episodes]
+    loaded = [staging.load(s) for s in kept]
+    meta = {
+        "episode_seeds": np.array(kept, dtype=np.int64),
+        "episode_success": np.array([done[s]["success"] for s in kept]),
+    }
+    if "_goal_img" in loaded[0]:
+        meta["episode_goal_img"] = np.stack([ep.pop("_goal_img") for ep in loaded])
+    played = [done[s] for s in sorted(done)]
+    stats = {
+        "episodes_played": len(played),
+        "success_rate": statistics.mean(s["success"] for s in played),
+        "mean_score": statistics.mean(s["score"] for s in played),
+        "median_length": statistics.median(s["length"] for s in played),
+        "collect_seconds": round(time.perf_counter() - start, 1),
+    }
+    spec = env.spec
+    attrs = {
+        "env_id": env_id,
+        "env_version": spec.version,
+        "task": task,
+        "obs_size": obs_size,
+        "state_convention": "agent_x, agent_y, block_x, block_y, block_angle (px, rad), as obs_type='state'",
+        "action_convention": "absolute agent target (x, y), px",
+        "expert": type(expert).__module__ + "." + type(expert).__qualname__,
+        "expert_stats": stats,
+        "hgar_version": _version(),
+    }
+    dataset.write(out, loaded, meta, attrs)
+    import shutil
+
+    shutil.rmtree(staging.dir)
+    return stats
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hgar")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hgar collect", description="Record scripted-expert demonstrations.")
+    parser.add_argument("--task", default="pusht", help=f"task name or env id ({', '.join(hgar_env.TASKS)})")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes to keep (default 100)")
+    parser.add_argument("--out", type=Path, help="dataset path (default runs/demos/<task>.zarr)")
+    parser.add_argument("--seed-start", type=int, default=0, help="seed of the first episode; then +1 each")
+    parser.add_argument("--obs-size", type=int, default=96, help="image width and height (default 96)")
+    parser.add_argument("--keep-failures", action="store_true", help="keep episodes the expert failed")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    try:
+        env_id = hgar_env.env_id(args.task)
+    except ValueError as err:
+        parser.error(str(err))
+    out = args.out or Path("runs") / "demos" / f"{args.task}.zarr"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        stats = collect(args.task, args.episodes, out, args.seed_start, args.obs_size, args.keep_failures,
+                        args.overwrite, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        return 130
+    print(f"wrote {out}: {args.episodes} episodes of {env_id}")
+    print(
+        f"expert over {stats['episodes_played']} episodes: success {stats['success_rate']:.1%}, "
+        f"score {stats['mean_score']:.3f}, median length {stats['median_length']:.0f} steps, "
+        f"{stats['collect_seconds']:.0f} s"
+    )
+    return 0

@@ -1,0 +1,188 @@
+"""Demonstration datasets: zarr in diffusion_policy's replay-buffer layout, and training windows.
+
+Layout of ``<name>.zarr`` (zarr format 2, readable by diffusion_policy's ``ReplayBuffer`` and by any
+zarr reader; step ``t`` holds the observation before action ``t`` and the reward after it)::
+
+    data/img            (N, H, W, 3) uint8    top-view image (pixel tasks)
+    data/state          (N, S) float64        the env's ``state`` observation
+    data/keypoint       (N, 9, 2) float64     T keypoints (PushT family)
+    data/action         (N, A) float32
+    data/reward         (N,) float64
+    meta/episode_ends   (E,) int64            exclusive end index of each episode in data/*
+    meta/episode_seeds  (E,) int64            the reset seed of each episode
+    meta/episode_success (E,) bool
+    meta/*              (E, ...)              other per-episode arrays (e.g. ``episode_goal_img``)
+
+The root attributes name the format (``format = "hgar-demo"``, ``format_version``), the env id, task,
+obs and action conventions, the expert and the hgar version.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "hgar-demo"
+FORMAT_VERSION = 1
+# Write every chunk, even one equal to the fill value, so that a missing chunk file means damage.
+_ALL_CHUNKS = {"write_empty_chunks": True}
+
+
+class DatasetError(ValueError):
+    """A dataset file that is missing, truncated, foreign or inconsistent."""
+
+
+@dataclass
+class Demos:
+    """A dataset loaded into memory: per-step arrays, episode ends, per-episode arrays, attributes."""
+
+    data: dict[str, np.ndarray]
+    episode_ends: np.ndarray
+    meta: dict[str, np.ndarray] = field(default_factory=dict)
+    attrs: dict = field(default_factory=dict)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episode_ends)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.episode_ends[-1]) if len(self.episode_ends) else 0
+
+    def episode(self, i: int) -> dict[str, np.ndarray]:
+        start = int(self.episode_ends[i - 1]) if i else 0
+        return {k: v[start : int(self.episode_ends[i])] for k, v in self.data.items()}
+
+
+def write(path: str | os.PathLike, episodes: list[dict[str, np.ndarray]], meta: dict[str, np.ndarray], attrs: dict) -> Path:
+    """Write episodes (dicts of per-step arrays) as one dataset, atomically: a temporary directory
+    beside ``path`` is renamed into place once complete, so a reader never sees half a dataset."""
+    import zarr
+
+    path = Path(path)
+    if not episodes:
+        raise ValueError("no episodes to write")
+    keys = episodes[0].keys()
+    lengths = [len(ep["action"]) for ep in episodes]
+    for i, ep in enumerate(episodes):
+        if ep.keys() != keys or any(len(v) != lengths[i] for v in ep.values()):
+            raise ValueError(f"episode {i} has keys or lengths unlike the others")
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        root = zarr.open_group(tmp, mode="w", zarr_format=2)
+        for key in keys:
+            array = np.concatenate([ep[key] for ep in episodes])
+            # chunks of ~100 steps for images (a training batch reads few chunks), whole arrays otherwise
+            chunk = (min(len(array), 100 if array.ndim >= 3 else 100_000), *array.shape[1:])
+            root.create_array(f"data/{key}", data=array, chunks=chunk, config=_ALL_CHUNKS)
+        root.create_array("meta/episode_ends", data=np.cumsum(lengths).astype(np.int64), config=_ALL_CHUNKS)
+        for key, value in meta.items():
+            root.create_array(f"meta/{key}", data=np.asarray(value), config=_ALL_CHUNKS)
+        root.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, **attrs})
+        if path.exists():  # replace: move the old one aside first, so some complete dataset always exists
+            old = path.with_name(f".{path.name}.old-{uuid.uuid4().hex[:8]}")
+            path.rename(old)
+            tmp.rename(path)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return path
+
+
+def load(path: str | os.PathLike) -> Demos:
+    """Read a whole dataset into memory, checking that it is ours and complete."""
+    import zarr
+
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: no such dataset")
+    try:
+        root = zarr.open_group(path, mode="r")
+        attrs = dict(root.attrs)
+    except Exception as err:  # zarr raises several kinds for a non-zarr directory or file
+        raise DatasetError(f"{path}: not a zarr dataset ({err})") from err
+    if attrs.get("format") != FORMAT:
+        raise DatasetError(f"{path}: not an hgar demonstration dataset (format {attrs.get('format')!r})")
+    if attrs.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path}: format version {attrs.get('format_version')} is not {FORMAT_VERSION}")
+    try:
+        arrays = {f"data/{k}": a for k, a in root["data"].arrays()}
+        arrays.update({f"meta/{k}": a for k, a in root["meta"].arrays()})
+        for name, a in arrays.items():
+            # zarr reads a missing chunk file as fill values without complaint: count them instead
+            if a.nchunks_initialized != a.nchunks:
+                raise DatasetError(f"{path}: {name} lacks {a.nchunks - a.nchunks_initialized} of its "
+                                   f"{a.nchunks} chunk files (truncated copy?)")
+        data = {k[5:]: np.asarray(a[:]) for k, a in arrays.items() if k.startswith("data/")}
+        meta = {k[5:]: np.asarray(a[:]) for k, a in arrays.items() if k.startswith("meta/")}
+    except DatasetError:
+        raise
+    except Exception as err:
+        raise DatasetError(f"{path}: unreadable or truncated ({err})") from err
+    ends = meta.pop("episode_ends", None)
+    if ends is None or "action" not in data:
+        raise DatasetError(f"{path}: missing meta/episode_ends or data/action")
+    n = len(data["action"])
+    if len(ends) == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] != n:
+        raise DatasetError(f"{path}: episode_ends do not match the {n} steps stored (truncated?)")
+    for key, array in data.items():
+        if len(array) != n:
+            raise DatasetError(f"{path}: data/{key} has {len(array)} steps, data/action has {n} (truncated?)")
+    for key, array in meta.items():
+        if len(array) != len(ends):
+            raise DatasetError(f"{path}: meta/{key} has {len(array)} rows for {len(ends)} episodes")
+    return Demos(data=data, episode_ends=ends.astype(np.int64), meta=meta, attrs=attrs)
+
+
+class Windows:
+    """Fixed-offset windows around every step, padded at episode edges (diffusion_policy's sampler).
+
+    ``offsets`` maps a data key to the step offsets to gather, e.g. ``{"img": range(-1, 1)}`` for the
+    ``To = 2`` past frames and ``{"action": range(0, 16)}`` for ``H = 16`` future actions. An offset that
+    falls outside the episode repeats the episode's first or last step, and ``<key>_is_pad`` marks it.
+    Keys of ``meta`` (per-episode arrays) can be asked for with an empty offset list: one row per window.
+    Indexing is vectorised NumPy over in-memory arrays, so a batch costs a few fancy-index gathers.
+    """
+
+    def __init__(self, demos: Demos, offsets: dict[str, range | list[int]], episodes: np.ndarray | None = None):
+        self.demos = demos
+        self.offsets = {k: np.asarray(list(v), dtype=np.int64) for k, v in offsets.items()}
+        for key in self.offsets:
+            if key not in demos.data and key not in demos.meta:
+                raise KeyError(f"dataset has no {key!r}; it has {sorted(demos.data) + sorted(demos.meta)}")
+        ends = demos.episode_ends
+        starts = np.concatenate([[0], ends[:-1]])
+        chosen = np.arange(len(ends)) if episodes is None else np.asarray(episodes)
+        self._episode = np.concatenate([np.full(ends[e] - starts[e], e) for e in chosen])
+        self.index = np.concatenate([np.arange(starts[e], ends[e]) for e in chosen])  # window -> step
+        self._start = starts[self._episode]
+        self._last = ends[self._episode] - 1
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def get(self, i) -> dict[str, np.ndarray]:
+        """Windows ``i`` (an int or an index array): arrays of shape (len(offsets), ...) or (B, len, ...)."""
+        i = np.asarray(i)
+        t = self.index[i][..., None]  # (B, 1)
+        start, last = self._start[i][..., None], self._last[i][..., None]
+        out = {}
+        for key, off in self.offsets.items():
+            if key in self.demos.meta:
+                out[key] = self.demos.meta[key][self._episode[i]]
+                continue
+            want = t + off  # (B, L)
+            out[key] = self.demos.data[key][np.clip(want, start, last)]
+            out[f"{key}_is_pad"] = (want < start) | (want > last)
+        return out
+
+    def __getitem__(self, i):
+        return self.get(i)
