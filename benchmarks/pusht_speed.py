@@ -5,7 +5,8 @@
 gym-pusht runs from its own venv (benchmarks/.venv-gym-pusht, created on first use: it pins
 pymunk < 7). Each configuration alternates the two implementations ``--repeats`` times, each in a fresh
 process, and reports medians. Configurations: state and 96 x 96 pixel observations, a single env and a
-2-worker AsyncVectorEnv, uniform random actions.
+2-worker AsyncVectorEnv, uniform random actions. Last, the messaging ceiling of the vector rows: a
+do-nothing env with our spaces and info keys through the same AsyncVectorEnv.
 """
 
 import argparse
@@ -41,6 +42,10 @@ def main() -> None:
             theirs.append(run(peer, "gym_pusht/PushT-v0", obs_type, num_envs, int(steps * PEER_STEPS_SCALE)))
         a, b = statistics.median(ours), statistics.median(theirs)
         print(f"{obs_type:<8}{max(num_envs, 1):>5}{a:>15,.0f}{b:>20,.0f}{a / b:>7.1f}x", flush=True)
+    # The ceiling of the vector rows: a do-nothing env with our spaces and info keys, same messaging.
+    for obs_type in ("state", "pixels"):
+        null = statistics.median(run(sys.executable, "NullPushT-v0", obs_type, 2, 10000) for _ in range(3))
+        print(f"AsyncVectorEnv, 2 workers, do-nothing env with our {obs_type} spaces and info: {null:,.0f} steps/s")
 
 
 if __name__ == "__main__":

@@ -6,12 +6,34 @@ Prints steps/s as JSON. Actions: uniform random over the action space, from a fi
 sequence for every implementation. Vector runs use AsyncVectorEnv workers (one process per env).
 """
 
+import copy
 import json
 import sys
 import time
 
 import gymnasium as gym
 import numpy as np
+
+
+class NullPushT(gym.Env):
+    """Does nothing, with HGAR-PushT-v0's spaces and info keys: what vector-env messaging alone costs."""
+
+    def __init__(self, obs_type="state"):
+        import hgar_env  # noqa: F401
+
+        self._like = gym.make("HGAR-PushT-v0", obs_type=obs_type)
+        self.observation_space, self.action_space = self._like.observation_space, self._like.action_space
+        self._obs, self._info = self._like.reset(seed=0)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return copy.deepcopy(self._obs), copy.deepcopy(self._info)
+
+    def step(self, action):
+        return copy.deepcopy(self._obs), 0.0, False, False, copy.deepcopy(self._info)
+
+
+gym.register("NullPushT-v0", entry_point=NullPushT, max_episode_steps=300)
 
 
 def main(env_id: str, obs_type: str, num_envs: int, steps: int) -> None:
