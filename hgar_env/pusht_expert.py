@@ -17,7 +17,7 @@ from collections import deque
 import numpy as np
 
 from hgar_env import pusht_geometry as geom
-from hgar_env.pusht import PushTEnv
+from hgar_env.pusht_m import PushTMEnv
 
 AGENT_RADIUS = 15.0
 # The T's outline, counter-clockwise in the body frame: (start, end, outward normal) of each edge.
@@ -57,7 +57,8 @@ class PushTExpert:
 
     def __init__(self, success_threshold: float = 0.95):
         self.success_threshold = success_threshold
-        self._sim = PushTEnv(obs_type="state", success_threshold=success_threshold)
+        # a private env to try candidates in; PushT-M's, as it takes the goal as a reset option
+        self._sim = PushTMEnv(obs_type="state", success_threshold=success_threshold)
         self._plan: deque = deque()
 
     def reset(self) -> None:
@@ -71,27 +72,25 @@ class PushTExpert:
     # -- planning -------------------------------------------------------------------------------------
     def _best_plan(self, info: dict) -> list[tuple[float, float]]:
         agent, block, goal = tuple(info["agent_pos"]), tuple(info["block_pose"]), tuple(info["goal_pose"])
-        start = {"reset_to_state": [*agent, *block], "agent_vel": tuple(info["agent_vel"])}
+        start = {"reset_to_state": [*agent, *block], "agent_vel": tuple(info["agent_vel"]), "goal_pose": goal}
         error = _keypoint_error(block, goal)
         lengths = tuple(max(1.5, min(f * error, 80.0)) for f in (0.3, 0.7, 1.5))
         best_cost, best_plan = math.inf, None
         for plan in self._candidates(agent, block, lengths):
-            cost = self._rollout(start, goal, plan)
+            cost = self._rollout(start, plan)
             if cost < best_cost:
                 best_cost, best_plan = cost, plan
         return best_plan
 
-    def _rollout(self, start: dict, goal, plan) -> float:
-        sim = self._sim
-        sim.reset(options=start)
-        sim.goal_pose = goal
-        sim._coverage_pose = None  # the goal changed under the cached coverage
-        sim._read_block()
+    def _rollout(self, start: dict, plan) -> float:
+        """Cost of a plan from ``start``: keypoint error at its end, priced per step; a success wins."""
+        self._sim.reset(options=start)
         for k, action in enumerate(plan):
-            _, _, terminated, _, info = sim.step(action)
+            _, _, terminated, _, info = self._sim.step(action)
             if terminated:
                 return -1000.0 + k
-        return _keypoint_error(sim._block_pose, goal) * (1.0 + STEP_PRICE * len(plan))
+        error = _keypoint_error(tuple(info["block_pose"]), tuple(info["goal_pose"]))
+        return error * (1.0 + STEP_PRICE * len(plan))
 
     def _candidates(self, agent, block, lengths):
         x, y, a = block

@@ -99,13 +99,17 @@ def test_async_vector_env_and_vector_determinism():
     envs.close()
 
 
-def test_torchrl_wrapper_passes_check_env_specs():
-    from torchrl.envs import GymWrapper
+@pytest.mark.parametrize("env_id", IDS)
+def test_torchrl_wrappers_pass_check_env_specs(env_id):
+    from torchrl.envs import GymEnv, GymWrapper
     from torchrl.envs.utils import check_env_specs
 
-    for obs_type in ("state", "pixels_agent_pos"):
-        env = GymWrapper(gym.make("HGAR-PushT-v0", obs_type=obs_type))
-        check_env_specs(env, seed=0)
+    for obs_type in OBS_TYPES:
+        check_env_specs(GymWrapper(gym.make(env_id, obs_type=obs_type)), seed=0)
+    env = GymEnv(env_id, obs_type="pixels_agent_pos")
+    check_env_specs(env, seed=0)
+    rollout = env.rollout(5)
+    assert rollout["next", "pixels"].shape[-3:] == (96, 96, 3)
 
 
 def shapely_coverage(block, goal):
