@@ -13,6 +13,7 @@ import sys
 # subcommand -> (module, function, one-line help)
 COMMANDS = {
     "collect": ("hgar_env.collect", "main", "record scripted-expert demonstrations into a dataset"),
+    "pretrain": ("hgar_policy.train", "main", "imitation pretraining of H-GAR on a dataset"),
 }
 
 

@@ -6,7 +6,6 @@ Prints steps/s as JSON. Actions: uniform random over the action space, from a fi
 sequence for every implementation. Vector runs use AsyncVectorEnv workers (one process per env).
 """
 
-import copy
 import json
 import sys
 import time
@@ -27,10 +26,17 @@ class NullPushT(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        return copy.deepcopy(self._obs), copy.deepcopy(self._info)
+        return _fresh(self._obs), _fresh(self._info)
 
     def step(self, action):
-        return copy.deepcopy(self._obs), 0.0, False, False, copy.deepcopy(self._info)
+        return _fresh(self._obs), 0.0, False, False, _fresh(self._info)
+
+
+def _fresh(x):
+    """New arrays, as a real env returns each step (cheaper than deepcopy, which would dominate)."""
+    if isinstance(x, dict):
+        return {k: _fresh(v) for k, v in x.items()}
+    return x.copy() if isinstance(x, np.ndarray) else x
 
 
 gym.register("NullPushT-v0", entry_point=NullPushT, max_episode_steps=300)

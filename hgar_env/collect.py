@@ -26,6 +26,7 @@ from hgar_env import pusht_geometry as geom
 def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarray], dict]:
     """Play one expert episode; return per-step arrays and a summary (success, score, goal image)."""
     obs, info = env.reset(seed=seed)
+    instruction = info["instruction"]
     expert.reset()
     steps: dict[str, list] = {"img": [], "state": [], "keypoint": [], "action": [], "reward": []}
     has_goal = "goal_state" in obs
@@ -48,7 +49,8 @@ def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarra
             break
     dtypes = {"img": np.uint8, "action": np.float32}
     arrays = {k: np.asarray(v, dtype=dtypes.get(k, np.float64)) for k, v in steps.items()}
-    summary = {"seed": seed, "success": bool(success), "score": float(score), "length": len(arrays["action"])}
+    summary = {"seed": seed, "success": bool(success), "score": float(score), "length": len(arrays["action"]),
+               "instruction": instruction}
     if has_goal:
         summary["goal_img"] = obs["goal_pixels"]
     return arrays, summary
@@ -160,6 +162,8 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
         "episode_seeds": np.array(kept, dtype=np.int64),
         "episode_success": np.array([done[s]["success"] for s in kept]),
     }
+    instructions = sorted({done[s]["instruction"] for s in kept})
+    meta["episode_instruction"] = np.array([instructions.index(done[s]["instruction"]) for s in kept], dtype=np.int64)
     if "_goal_img" in loaded[0]:
         meta["episode_goal_img"] = np.stack([ep.pop("_goal_img") for ep in loaded])
     played = [done[s] for s in sorted(done)]
@@ -178,6 +182,7 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
         "obs_size": obs_size,
         "state_convention": "agent_x, agent_y, block_x, block_y, block_angle (px, rad), as obs_type='state'",
         "action_convention": "absolute agent target (x, y), px",
+        "instructions": instructions,  # meta/episode_instruction indexes this list
         "expert": type(expert).__module__ + "." + type(expert).__qualname__,
         "expert_stats": stats,
         "hgar_version": _version(),

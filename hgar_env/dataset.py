@@ -11,6 +11,7 @@ zarr reader; step ``t`` holds the observation before action ``t`` and the reward
     meta/episode_ends   (E,) int64            exclusive end index of each episode in data/*
     meta/episode_seeds  (E,) int64            the reset seed of each episode
     meta/episode_success (E,) bool
+    meta/episode_instruction (E,) int64   index into the ``instructions`` attribute
     meta/*              (E, ...)              other per-episode arrays (e.g. ``episode_goal_img``)
 
 The root attributes name the format (``format = "hgar-demo"``, ``format_version``), the env id, task,

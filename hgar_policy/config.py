@@ -1,0 +1,148 @@
+"""The H-GAR configuration: one frozen, validated dataclass, saved as ``config.json``; named presets.
+
+Timeline (``To`` observation steps, ``H`` horizon, ``Ta`` executed actions, ``h'`` future frames)::
+
+    obs frames     t-(To-1)s ... t-s, t                  (s = obs_stride)
+    actions        t, t+1, ..., t+H-1                    (the first Ta are executed, then replan)
+    future frames  t+H/h', t+2H/h', ..., t+H             (the last is the goal frame O_{t+h'})
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+OBS_MODES = ("pixels", "lowdim")
+BANK_STRATEGIES = ("similarity", "fifo", "random")
+GOAL_STRATEGIES = ("goal", "random", "uniform")
+
+
+@dataclass(frozen=True)
+class HGARConfig:
+    type: str = "hgar"
+    version: int = 1
+    # the task's spec, checked when a checkpoint is loaded for an env
+    env_id: str = "HGAR-PushT-v0"
+    obs_mode: str = "pixels"  # "pixels": VAE latents of the image + agent_pos; "lowdim": a state vector
+    image_size: int = 96
+    lowdim_dim: int = 20  # keypoints (9 x 2) + agent (2) for PushT
+    agent_pos_dim: int = 2
+    action_dim: int = 2
+    # timeline
+    n_obs_steps: int = 2
+    obs_stride: int = 1
+    horizon: int = 16
+    n_action_steps: int = 8
+    n_future_frames: int = 4
+    # observation tokens
+    latent_channels: int = 4
+    vae_downsample: int = 8
+    patch_size: int = 3
+    # backbone and heads
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    head_width: int = 256
+    head_depth: int = 3
+    mask_ratio_min: float = 0.7  # share of future tokens masked in training, drawn in [min, 1]
+    # diffusion
+    train_steps: int = 100
+    sample_steps: int = 10
+    # instruction
+    text_encoder: str = "learned"  # "learned" (an embedding per known instruction), "minilm", "clip:<path>"
+    instructions: tuple[str, ...] = ()
+    # the paper's modules and their ablations
+    use_gos: bool = True
+    use_iaar: bool = True
+    use_bank: bool = True
+    bank_size: int = 32
+    bank_strategy: str = "similarity"
+    bank_history: int = 40  # past chunks (of Ta actions) replayed into the bank for each training window
+    goal_strategy: str = "goal"
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        def need(ok, what):
+            if not ok:
+                raise ValueError(f"HGARConfig: {what}")
+
+        need(self.type == "hgar", f"type must be 'hgar', got {self.type!r}")
+        need(self.obs_mode in OBS_MODES, f"obs_mode {self.obs_mode!r} is not one of {OBS_MODES}")
+        need(self.bank_strategy in BANK_STRATEGIES, f"bank_strategy {self.bank_strategy!r} is not one of {BANK_STRATEGIES}")
+        need(self.goal_strategy in GOAL_STRATEGIES, f"goal_strategy {self.goal_strategy!r} is not one of {GOAL_STRATEGIES}")
+        need(1 <= self.n_action_steps <= self.horizon, "n_action_steps must lie in [1, horizon]")
+        need(self.n_future_frames >= 2, "n_future_frames must be at least 2 (intermediate frames and a goal)")
+        need(self.horizon % self.n_future_frames == 0, "horizon must be a multiple of n_future_frames")
+        need(self.width % self.heads == 0, "width must be a multiple of heads")
+        need(self.n_obs_steps >= 1 and self.obs_stride >= 1, "n_obs_steps and obs_stride must be positive")
+        need(0.0 < self.mask_ratio_min <= 1.0, "mask_ratio_min must lie in (0, 1]")
+        need(1 <= self.sample_steps <= self.train_steps, "sample_steps must lie in [1, train_steps]")
+        need(self.bank_size >= 2, "bank_size must be at least 2")
+        if self.obs_mode == "pixels":
+            need(self.image_size % self.vae_downsample == 0, "image_size must be a multiple of vae_downsample")
+            need(self.latent_size % self.patch_size == 0, "the latent size must be a multiple of patch_size")
+
+    # -- derived sizes (never stored) ---------------------------------------------------------------------
+    @property
+    def latent_size(self) -> int:
+        return self.image_size // self.vae_downsample
+
+    @property
+    def tokens_per_frame(self) -> int:  # N
+        return (self.latent_size // self.patch_size) ** 2 if self.obs_mode == "pixels" else 1
+
+    @property
+    def token_dim(self) -> int:  # what one observation token encodes
+        return self.latent_channels * self.patch_size**2 if self.obs_mode == "pixels" else self.lowdim_dim
+
+    @property
+    def obs_offsets(self) -> list[int]:
+        return [-(self.n_obs_steps - 1 - i) * self.obs_stride for i in range(self.n_obs_steps)]
+
+    @property
+    def future_offsets(self) -> list[int]:
+        step = self.horizon // self.n_future_frames
+        return [step * (i + 1) for i in range(self.n_future_frames)]
+
+    # -- files --------------------------------------------------------------------------------------------
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> "HGARConfig":
+        raw = json.loads(text)
+        if raw.get("type") != "hgar":
+            raise ValueError(f"not an H-GAR config (type {raw.get('type')!r})")
+        if raw.get("version") != 1:
+            raise ValueError(f"H-GAR config version {raw.get('version')} is not supported (expected 1)")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(raw) - known
+        if unknown:
+            raise ValueError(f"unknown H-GAR config keys: {sorted(unknown)}")
+        raw["instructions"] = tuple(raw.get("instructions", ()))
+        return cls(**raw)
+
+    def replace(self, **changes) -> "HGARConfig":
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS = {
+    # trains on a 2-core CPU in under an hour
+    "tiny": dict(width=128, depth=4, heads=4, head_width=256, head_depth=3, n_obs_steps=2, horizon=16,
+                 n_action_steps=8, n_future_frames=4, train_steps=100, sample_steps=10),
+    "small": dict(width=256, depth=6, heads=8, head_width=512, head_depth=3, n_obs_steps=4, horizon=16,
+                  n_action_steps=8, n_future_frames=4, train_steps=100, sample_steps=16),
+    # the paper's sizes: 16 observation steps (4 frames used, as in UVA), 8 executed actions, horizon 32
+    "paper": dict(width=768, depth=12, heads=12, head_width=1024, head_depth=3, n_obs_steps=4, obs_stride=4,
+                  horizon=32, n_action_steps=8, n_future_frames=4, train_steps=1000, sample_steps=100,
+                  patch_size=1),
+}
+
+
+def preset(name: str, **overrides) -> HGARConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
+    return HGARConfig(**{**PRESETS[name], **overrides})

@@ -1,0 +1,75 @@
+"""Training batches for H-GAR from a demonstration dataset (``hgar_env.dataset``).
+
+Per-step inputs are normalised once, up front; a batch is then a few vectorised gathers of windows:
+past observation frames at ``cfg.obs_offsets``, future frames at ``cfg.future_offsets`` (the last is the
+goal frame), ``H`` actions from the current step, and the ``bank_history`` chunks of actions executed
+before it (for the memory bank).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from hgar_env.dataset import Demos, Windows
+from hgar_policy.config import HGARConfig
+from hgar_policy.normalize import Normalizer
+
+
+def lowdim_obs(data: dict[str, np.ndarray]) -> np.ndarray:
+    """The low-dim observation of the PushT family: 9 T keypoints then the agent, (T, 20)."""
+    return np.concatenate([data["keypoint"].reshape(len(data["keypoint"]), -1), data["state"][:, :2]], axis=1)
+
+
+def fit_normalizer(demos: Demos, cfg: HGARConfig) -> Normalizer:
+    arrays = {"action": demos.data["action"], "agent_pos": demos.data["state"][:, :2]}
+    if cfg.obs_mode == "lowdim":
+        arrays["obs"] = lowdim_obs(demos.data)
+    return Normalizer.fit(arrays)
+
+
+class TrainingData:
+    def __init__(self, demos: Demos, cfg: HGARConfig, normalizer: Normalizer, episodes: np.ndarray,
+                 obs_tokens: np.ndarray | None = None):
+        """``obs_tokens`` (T, N, Dt): per-step observation tokens (VAE latents for pixels); for lowdim
+        they are built here from the state."""
+        self.cfg = cfg
+        norm = lambda key, a: normalizer.normalize(key, torch.as_tensor(a, dtype=torch.float32)).numpy()  # noqa: E731
+        if obs_tokens is None:
+            if cfg.obs_mode != "lowdim":
+                raise ValueError("pixel training needs the frames' latent tokens")
+            obs_tokens = norm("obs", lowdim_obs(demos.data))[:, None, :]  # (T, 1, 20)
+        action = norm("action", demos.data["action"])
+        data = {"tokens": obs_tokens.astype(np.float32), "action": action, "past_action": action,
+                "agent_pos": norm("agent_pos", demos.data["state"][:, :2])}
+        steps = Demos(data=data, episode_ends=demos.episode_ends, meta=demos.meta, attrs=demos.attrs)
+        Ta = cfg.n_action_steps
+        offsets = {
+            "tokens": cfg.obs_offsets + cfg.future_offsets,
+            "action": range(0, cfg.horizon),
+            "past_action": range(-cfg.bank_history * Ta, 0),
+            "agent_pos": cfg.obs_offsets,
+        }
+        if "episode_instruction" in demos.meta:
+            offsets["episode_instruction"] = []
+        self.windows = Windows(steps, offsets, episodes)
+        self.instructions = list(demos.attrs.get("instructions", [])) or [""]
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def batch(self, index: np.ndarray, device="cpu") -> dict:
+        w = self.windows.get(index)
+        To = self.cfg.n_obs_steps
+        t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
+        ids = w.get("episode_instruction", np.zeros(len(index), dtype=np.int64))
+        return {
+            "obs_tokens": t(w["tokens"][:, :To]),  # (B, To, N, Dt)
+            "future_tokens": t(w["tokens"][:, To:]),  # (B, F, N, Dt)
+            "agent_pos": t(w["agent_pos"]),  # (B, To, Dp)
+            "action": t(w["action"]),  # (B, H, Da)
+            "action_is_pad": t(w["action_is_pad"]),  # (B, H)
+            "past_action": t(w["past_action"]),  # (B, P * Ta, Da)
+            "past_action_is_pad": t(w["past_action_is_pad"]),
+            "instruction": [self.instructions[i] for i in ids],
+        }

@@ -1,0 +1,77 @@
+"""Noise schedule and samplers (DDPM training, DDIM / DDPM sampling), apart from any network.
+
+Shapes: ``x`` is any (B, ...) tensor; ``t`` is (B,) long diffusion steps in [0, K). The networks
+predict the noise ``eps``. ``step`` returns the Gaussian of one reverse step, so that RL fine-tuning can
+score a sampled chain exactly (``log_prob``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+class NoiseSchedule:
+    """A discrete diffusion of ``train_steps`` (K) steps with the squared-cosine beta schedule."""
+
+    def __init__(self, train_steps: int = 100, clip_sample: float | None = None):
+        if train_steps < 2:
+            raise ValueError(f"train_steps must be at least 2, got {train_steps}")
+        self.train_steps = train_steps
+        self.clip_sample = clip_sample
+        # Nichol & Dhariwal's cosine schedule, betas capped at 0.999
+        s = 0.008
+        f = lambda i: math.cos((i / train_steps + s) / (1 + s) * math.pi / 2) ** 2  # noqa: E731
+        betas = torch.tensor([min(1 - f(i + 1) / f(i), 0.999) for i in range(train_steps)], dtype=torch.float64)
+        self.alphas_cumprod = torch.cumprod(1.0 - betas, dim=0)  # (K,) float64
+
+    def _abar(self, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """alpha-bar at steps ``t`` (-1 means no noise), shaped to broadcast against ``like``."""
+        abar = torch.where(t >= 0, self.alphas_cumprod.to(t.device)[t.clamp(min=0)], torch.ones((), dtype=torch.float64, device=t.device))
+        return abar.to(like.dtype).view(-1, *([1] * (like.dim() - 1)))
+
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """q(x_t | x_0): sqrt(abar) x0 + sqrt(1 - abar) noise."""
+        abar = self._abar(t, x0)
+        return abar.sqrt() * x0 + (1 - abar).sqrt() * noise
+
+    def timesteps(self, n_steps: int) -> list[int]:
+        """``n_steps`` steps from K-1 down to 0, evenly spaced (DDIM respacing)."""
+        if not 1 <= n_steps <= self.train_steps:
+            raise ValueError(f"sampling steps must lie in [1, {self.train_steps}], got {n_steps}")
+        return [int(round(x)) for x in torch.linspace(self.train_steps - 1, 0, n_steps).tolist()]
+
+    def step(self, eps: torch.Tensor, x_t: torch.Tensor, t: int, t_prev: int, eta: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and std of x_{t_prev} given x_t and the predicted noise (DDIM; eta = 1 with t_prev = t - 1
+        is DDPM). ``t_prev = -1`` is the last step, to x_0; its std is 0."""
+        B = x_t.shape[0]
+        abar_t = self._abar(torch.full((B,), t, dtype=torch.long, device=x_t.device), x_t)
+        abar_p = self._abar(torch.full((B,), t_prev, dtype=torch.long, device=x_t.device), x_t)
+        x0 = (x_t - (1 - abar_t).sqrt() * eps) / abar_t.sqrt()
+        if self.clip_sample is not None:
+            x0 = x0.clamp(-self.clip_sample, self.clip_sample)
+            eps = (x_t - abar_t.sqrt() * x0) / (1 - abar_t).sqrt()
+        sigma = eta * ((1 - abar_p) / (1 - abar_t) * (1 - abar_t / abar_p)).clamp(min=0).sqrt()
+        mean = abar_p.sqrt() * x0 + (1 - abar_p - sigma**2).clamp(min=0).sqrt() * eps
+        return mean, sigma.expand_as(mean)
+
+    @torch.no_grad()
+    def sample(self, eps_fn, shape, n_steps: int, eta: float = 0.0, generator: torch.Generator | None = None,
+               device=None, dtype=torch.float32) -> torch.Tensor:
+        """x_0 from pure noise with ``n_steps`` respaced steps; ``eps_fn(x_t, t_tensor) -> eps``."""
+        x = torch.randn(shape, generator=generator, device=device, dtype=dtype)
+        steps = self.timesteps(n_steps)
+        for t, t_prev in zip(steps, steps[1:] + [-1]):
+            eps = eps_fn(x, torch.full((shape[0],), t, dtype=torch.long, device=x.device))
+            mean, std = self.step(eps, x, t, t_prev, eta)
+            noise = torch.randn(shape, generator=generator, device=device, dtype=dtype) if t_prev >= 0 else 0.0
+            x = mean + std * noise
+        return x
+
+
+def log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Log-density of ``x`` under N(mean, std^2), summed over all but the batch dimension: (B,)."""
+    var = std**2
+    lp = -((x - mean) ** 2) / (2 * var) - std.log() - 0.5 * math.log(2 * math.pi)
+    return lp.flatten(1).sum(1)

@@ -1,0 +1,94 @@
+"""The historical action memory bank: per sample, fixed capacity, three update strategies.
+
+State is two tensors, so any batch size works and samples never interact: ``entries`` (B, C, D) and
+``count`` (B,), the number of valid entries (the first ``count`` rows, oldest first). When a full bank
+receives an entry:
+
+- ``similarity`` (the paper): append, then average the most cosine-similar ADJACENT pair into one;
+- ``fifo``: drop the oldest;
+- ``random``: drop a uniformly drawn entry (from the given generator).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+class MemoryBank:
+    def __init__(self, batch: int, capacity: int, dim: int, strategy: str = "similarity",
+                 device=None, dtype=torch.float32, generator: torch.Generator | None = None):
+        if strategy not in ("similarity", "fifo", "random"):
+            raise ValueError(f"unknown bank strategy {strategy!r}; valid: similarity, fifo, random")
+        self.capacity, self.strategy, self.generator = capacity, strategy, generator
+        self.entries = torch.zeros(batch, capacity, dim, device=device, dtype=dtype)  # (B, C, D)
+        self.count = torch.zeros(batch, dtype=torch.long, device=device)  # (B,)
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """(B, C) True where an entry is valid."""
+        return torch.arange(self.capacity, device=self.count.device)[None] < self.count[:, None]
+
+    def reset(self, which: torch.Tensor | None = None) -> None:
+        """Empty the banks of the samples where ``which`` (B,) is True (all when None)."""
+        if which is None:
+            self.count.zero_()
+            self.entries.zero_()
+        else:
+            self.count[which] = 0
+            self.entries[which] = 0.0
+
+    def insert(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> None:
+        """Add one entry ``x`` (B, D) to each bank where ``valid`` (B,) is True."""
+        B, C, _ = self.entries.shape
+        valid = torch.ones(B, dtype=torch.bool, device=x.device) if valid is None else valid
+        full = self.count >= C
+        rows = torch.arange(B, device=x.device)
+        # not full: write at position count
+        appended = self.entries.clone()
+        appended[rows, self.count.clamp(max=C - 1)] = x
+        # full: C + 1 entries, remove one by the strategy
+        ext = torch.cat([self.entries, x[:, None]], dim=1)  # (B, C + 1, D)
+        if self.strategy == "similarity":
+            sim = F.cosine_similarity(ext[:, :-1], ext[:, 1:], dim=-1)  # (B, C): pair (j, j + 1)
+            j = sim.argmax(dim=1)  # (B,)
+            merged = 0.5 * (ext[rows, j] + ext[rows, j + 1])  # (B, D)
+            drop = j + 1
+        elif self.strategy == "fifo":
+            drop = torch.zeros(B, dtype=torch.long, device=x.device)
+        else:
+            drop = torch.randint(0, C + 1, (B,), generator=self.generator, device="cpu").to(x.device)
+        keep = torch.arange(C, device=x.device)[None] + (torch.arange(C, device=x.device)[None] >= drop[:, None]).long()
+        reduced = ext.gather(1, keep[..., None].expand(-1, -1, ext.shape[-1]))  # (B, C, D)
+        if self.strategy == "similarity":
+            reduced[rows, j] = merged
+        new = torch.where(full[:, None, None], reduced, appended)
+        self.entries = torch.where(valid[:, None, None], new, self.entries)
+        self.count = torch.where(valid & ~full, self.count + 1, self.count)
+
+    def extend(self, x: torch.Tensor, valid: torch.Tensor) -> None:
+        """Insert a sequence ``x`` (B, P, D), oldest first, where ``valid`` (B, P) is True; the valid
+        entries of each sample must be its last ones (padding before an episode's start). Into an empty
+        bank the first ``capacity`` entries go in at once; only the rest are inserted one by one."""
+        B, P, D = x.shape
+        if bool((self.count > 0).any()):
+            for k in range(P):
+                self.insert(x[:, k], valid[:, k])
+            return
+        n = valid.sum(1)  # (B,)
+        # shift each sample's valid entries to the front: position i holds x[P - n + i]
+        src = (P - n)[:, None] + torch.arange(P, device=x.device)[None]  # (B, P)
+        seq = x.gather(1, src.clamp(max=P - 1)[..., None].expand(-1, -1, D))
+        C = self.capacity
+        direct = min(C, P)
+        keep = torch.arange(direct, device=x.device)[None] < n[:, None]  # (B, direct)
+        self.entries = torch.cat([torch.where(keep[..., None], seq[:, :direct], 0.0), self.entries[:, direct:]], dim=1)
+        self.count = n.clamp(max=C)
+        for k in range(C, P):
+            self.insert(seq[:, k], k < n)
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {"entries": self.entries, "count": self.count}
+
+    def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        self.entries, self.count = state["entries"].clone(), state["count"].clone()

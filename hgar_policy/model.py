@@ -1,0 +1,365 @@
+"""The H-GAR network (paper section 3), in dependency order.
+
+Shapes: B batch, To past frames, F = h' future frames, N tokens per frame, D width, H horizon, Da action
+dim, C bank capacity, Dt token dim (what one observation token encodes). Everything here works on
+normalised tensors; the policy wrapper owns normalisation and the VAE.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from hgar_policy.config import HGARConfig
+from hgar_policy.diffusion import NoiseSchedule
+from hgar_policy.memory import MemoryBank
+
+
+def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of diffusion steps: (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class Attention(nn.Module):
+    """Pre-norm multi-head attention with a residual: x + Attn(LN(x), LN(kv))."""
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.norm_q, self.norm_kv = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+
+    def forward(self, x, kv=None, kv_pad=None):
+        q = self.norm_q(x)
+        kv = q if kv is None else self.norm_kv(kv)
+        out, _ = self.attn(q, kv, kv, key_padding_mask=kv_pad, need_weights=False)
+        return x + out
+
+
+class FeedForward(nn.Module):
+    def __init__(self, dim: int, ratio: float, dropout: float = 0.0):
+        super().__init__()
+        hidden = int(dim * ratio)
+        self.net = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim))
+
+    def forward(self, x):
+        return x + self.net(x)
+
+
+class Block(nn.Module):
+    """Transformer encoder block: self-attention then FFN."""
+
+    def __init__(self, dim, heads, ratio, dropout):
+        super().__init__()
+        self.attn, self.ff = Attention(dim, heads, dropout), FeedForward(dim, ratio, dropout)
+
+    def forward(self, x):
+        return self.ff(self.attn(x))
+
+
+class ResMLPBlock(nn.Module):
+    """MAR's diffusion-head block: LN, modulated by the condition (AdaLN), MLP, gated residual."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(width, elementwise_affine=False)
+        self.mlp = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 3 * width))
+
+    def forward(self, x, c):
+        shift, scale, gate = self.ada(c).chunk(3, dim=-1)
+        return x + gate * self.mlp(self.norm(x) * (1 + scale) + shift)
+
+
+class TokenDenoiser(nn.Module):
+    """Per-token diffusion head: predicts the noise of one observation token given its latent z_i.
+
+    (..., Dt) noisy token, (...,) step, (..., D) condition -> (..., Dt).
+    """
+
+    def __init__(self, token_dim: int, cond_dim: int, width: int, depth: int):
+        super().__init__()
+        self.inp = nn.Linear(token_dim, width)
+        self.cond = nn.Linear(cond_dim, width)
+        self.t_embed = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.blocks = nn.ModuleList(ResMLPBlock(width) for _ in range(depth))
+        self.out_norm = nn.LayerNorm(width, elementwise_affine=False)
+        self.out = nn.Linear(width, token_dim)
+        self.width = width
+
+    def forward(self, x, t, cond):
+        lead = x.shape[:-1]
+        c = self.cond(cond.reshape(-1, cond.shape[-1])) + self.t_embed(timestep_embedding(t.reshape(-1), self.width))
+        h = self.inp(x.reshape(-1, x.shape[-1]))
+        for block in self.blocks:
+            h = block(h, c)
+        return self.out(self.out_norm(h)).reshape(*lead, -1)
+
+
+class ChunkDenoiser(nn.Module):
+    """Diffusion head for a whole action chunk: per-step conditions, temporal convolutions between steps.
+
+    (B, H, Da) noisy chunk, (B,) step, (B, H, D) condition -> (B, H, Da).
+    """
+
+    def __init__(self, action_dim: int, cond_dim: int, width: int, depth: int):
+        super().__init__()
+        self.inp = nn.Linear(action_dim, width)
+        self.cond = nn.Linear(cond_dim, width)
+        self.t_embed = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.mix = nn.ModuleList(nn.Conv1d(width, width, 3, padding=1) for _ in range(depth))
+        self.blocks = nn.ModuleList(ResMLPBlock(width) for _ in range(depth))
+        self.out_norm = nn.LayerNorm(width, elementwise_affine=False)
+        self.out = nn.Linear(width, action_dim)
+        self.width = width
+
+    def forward(self, x, t, cond):
+        c = self.cond(cond) + self.t_embed(timestep_embedding(t, self.width))[:, None]  # (B, H, W)
+        h = self.inp(x)  # (B, H, W)
+        for mix, block in zip(self.mix, self.blocks):
+            h = h + mix(h.transpose(1, 2)).transpose(1, 2)
+            h = block(h, c)
+        return self.out(self.out_norm(h))
+
+
+class GOS(nn.Module):
+    """Goal-conditioned observation synthesis: learnable intermediate-frame queries, self-attention with
+    the goal latent, cross-attention to the coarse action latent, FFN. -> (B, F-1, N, D)."""
+
+    def __init__(self, cfg: HGARConfig):
+        super().__init__()
+        F_, N, D = cfg.n_future_frames, cfg.tokens_per_frame, cfg.width
+        self.queries = nn.Parameter(torch.randn(F_ - 1, N, D) * 0.02)  # Q_inter
+        self.self_attn = Attention(D, cfg.heads, cfg.dropout)
+        self.cross_attn = Attention(D, cfg.heads, cfg.dropout)
+        self.ff = FeedForward(D, cfg.mlp_ratio, cfg.dropout)
+
+    def forward(self, z_goal, a_coarse):
+        B = z_goal.shape[0]
+        q = self.queries.flatten(0, 1)[None].expand(B, -1, -1)  # (B, (F-1) N, D)
+        n_q = q.shape[1]
+        q = self.self_attn(torch.cat([q, z_goal], dim=1))[:, :n_q]  # [Q_inter; Z_goal] -> Q'_inter
+        z = self.ff(self.cross_attn(q, a_coarse))  # (B, (F-1) N, D)
+        return z.view(B, *self.queries.shape)
+
+
+class IAAR(nn.Module):
+    """Interaction-aware action refiner: history attention over the memory bank (keys/values), then
+    cross-attention to the intermediate observation latents, FFN. -> (B, H, D)."""
+
+    def __init__(self, cfg: HGARConfig):
+        super().__init__()
+        D = cfg.width
+        self.his_inter = Attention(D, cfg.heads, cfg.dropout)
+        self.cross_attn = Attention(D, cfg.heads, cfg.dropout)
+        self.ff = FeedForward(D, cfg.mlp_ratio, cfg.dropout)
+
+    def forward(self, a_coarse, z_inter, bank: MemoryBank | None):
+        a = a_coarse
+        if bank is not None:
+            has = bank.count > 0  # an empty bank contributes nothing (and would make softmax undefined)
+            if bool(has.any()):
+                pad = ~bank.mask
+                pad[~has] = False  # rows without entries attend to zeros; their result is discarded
+                attended = self.his_inter(a, bank.entries, pad)
+                a = torch.where(has[:, None, None], attended, a)
+        return self.ff(self.cross_attn(a, z_inter.flatten(1, 2)))
+
+
+class HGARModel(nn.Module):
+    """Backbone, goal head, coarse head, GOS, IAAR and fine head; ``forward(batch) -> (loss, info)``.
+
+    Batch keys (normalised): ``obs_tokens`` (B, To, N, Dt), ``future_tokens`` (B, F, N, Dt),
+    ``agent_pos`` (B, To, Dp) (pixels only), ``action`` (B, H, Da), ``action_is_pad`` (B, H),
+    ``text`` (B, Dtext), ``past_action`` (B, P, Da) with ``past_action_is_pad`` (B, P) for the bank.
+    """
+
+    def __init__(self, cfg: HGARConfig, text_dim: int):
+        super().__init__()
+        self.cfg = cfg
+        To, F_, N, D = cfg.n_obs_steps, cfg.n_future_frames, cfg.tokens_per_frame, cfg.width
+        self.obs_proj = nn.Linear(cfg.token_dim, D)
+        self.agent_proj = nn.Linear(cfg.agent_pos_dim, D) if cfg.obs_mode == "pixels" else None
+        self.text_proj = nn.Linear(text_dim, D)
+        self.mask_token = nn.Parameter(torch.zeros(D))
+        self.frame_pos = nn.Parameter(torch.randn(To + F_, 1, D) * 0.02)
+        self.token_pos = nn.Parameter(torch.randn(1, N, D) * 0.02)
+        self.type_emb = nn.Parameter(torch.randn(3, D) * 0.02)  # frame token, agent token, text token
+        self.backbone = nn.ModuleList(Block(D, cfg.heads, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth))
+        self.backbone_norm = nn.LayerNorm(D)
+        # coarse action latent: H learned action queries aggregate the future latents Z
+        self.action_queries = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)
+        self.aggregate = Attention(D, cfg.heads, cfg.dropout)
+        self.aggregate_ff = FeedForward(D, cfg.mlp_ratio, cfg.dropout)
+        self.obs_head = TokenDenoiser(cfg.token_dim, D, cfg.head_width, cfg.head_depth)  # goal and inter
+        self.coarse_head = ChunkDenoiser(cfg.action_dim, D, cfg.head_width, cfg.head_depth)
+        self.gos = GOS(cfg) if cfg.use_gos else None
+        self.iaar = IAAR(cfg) if cfg.use_iaar else None
+        self.fine_head = ChunkDenoiser(cfg.action_dim, D, cfg.head_width, cfg.head_depth) if cfg.use_iaar else None
+        # the bank holds one latent per executed chunk (H_t = [A_1, ..., A_{t-1}]): an encoding of its Ta actions
+        self.chunk_encoder = (
+            nn.Sequential(nn.Linear(cfg.n_action_steps * cfg.action_dim, D), nn.SiLU(), nn.Linear(D, D))
+            if cfg.use_iaar and cfg.use_bank else None
+        )
+        self.obs_schedule = NoiseSchedule(cfg.train_steps)
+        self.action_schedule = NoiseSchedule(cfg.train_steps, clip_sample=1.0)  # actions live in [-1, 1]
+        self.apply(self._init_weights)
+        # zero-init: each diffusion head starts by predicting zero noise, each AdaLN block as identity
+        for head in (self.obs_head, self.coarse_head, self.fine_head):
+            if head is None:
+                continue
+            nn.init.zeros_(head.out.weight)
+            nn.init.zeros_(head.out.bias)
+            for block in head.blocks:
+                nn.init.zeros_(block.ada[-1].weight)
+                nn.init.zeros_(block.ada[-1].bias)
+
+    @staticmethod
+    def _init_weights(m):
+        if isinstance(m, nn.Linear):
+            nn.init.xavier_uniform_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+    # -- the shared trunk ---------------------------------------------------------------------------------
+    def encode(self, obs_tokens, text, agent_pos=None, future_tokens=None, future_mask=None):
+        """Backbone -> Z (B, F, N, D) and the coarse action latent A_c (B, H, D).
+
+        ``future_mask`` (B, N) True where future tokens are hidden (the same positions in every future
+        frame); at inference no future tokens are given and all are hidden.
+        """
+        cfg = self.cfg
+        B, To, N, _ = obs_tokens.shape
+        F_ = cfg.n_future_frames
+        past = self.obs_proj(obs_tokens) + self.frame_pos[:To] + self.token_pos + self.type_emb[0]  # (B, To, N, D)
+        mask_tok = self.mask_token.expand(B, F_, N, -1)
+        if future_tokens is None:
+            fut = mask_tok
+        else:
+            fut = torch.where(future_mask[:, None, :, None], mask_tok, self.obs_proj(future_tokens))
+        fut = fut + self.frame_pos[To:] + self.token_pos + self.type_emb[0]  # (B, F, N, D)
+        parts = [past.flatten(1, 2), fut.flatten(1, 2)]
+        if self.agent_proj is not None:
+            parts.append(self.agent_proj(agent_pos) + self.frame_pos[:To, 0] + self.type_emb[1])  # (B, To, D)
+        parts.append((self.text_proj(text) + self.type_emb[2])[:, None])  # (B, 1, D)
+        x = torch.cat(parts, dim=1)
+        for block in self.backbone:
+            x = block(x)
+        x = self.backbone_norm(x)
+        z = x[:, To * N : (To + F_) * N].reshape(B, F_, N, -1)  # (B, F, N, D)
+        a = self.aggregate(self.action_queries[None].expand(B, -1, -1), z.flatten(1, 2))
+        return z, self.aggregate_ff(a)  # (B, F, N, D), (B, H, D)
+
+    def goal_source(self, z):
+        """The latents GOS is conditioned on, by ``goal_strategy`` (the paper's Table 5): (B, M, D)."""
+        strategy = self.cfg.goal_strategy
+        if strategy == "goal":
+            return z[:, -1]
+        if strategy == "random":  # one random future frame per sample
+            k = torch.randint(0, z.shape[1], (z.shape[0],), device=z.device)
+            return z[torch.arange(z.shape[0], device=z.device), k]
+        return z.flatten(1, 2)  # uniform: every future frame
+
+    def refine(self, z, a_coarse, bank: MemoryBank | None):
+        """GOS then IAAR: (Z_inter or None, refined action latent (B, H, D) or None)."""
+        z_inter = self.gos(self.goal_source(z), a_coarse) if self.gos is not None else None
+        if self.iaar is None:
+            return z_inter, None
+        context = z_inter if z_inter is not None else z
+        return z_inter, self.iaar(a_coarse, context, bank if self.cfg.use_bank else None)
+
+    def encode_chunks(self, actions) -> torch.Tensor:
+        """Bank entries of executed chunks: (B, P, Ta, Da) normalised actions -> (B, P, D)."""
+        return self.chunk_encoder(actions.flatten(-2))
+
+    def bank_from_history(self, past_action, past_is_pad) -> MemoryBank | None:
+        """A bank filled, oldest first, with the chunks executed BEFORE the window (never its own).
+
+        ``past_action`` (B, P * Ta, Da) are the P * Ta actions before the window, padded (repeating the
+        episode's first action) before the episode starts; a chunk counts if any of its actions is real.
+        """
+        if self.chunk_encoder is None:
+            return None
+        B, L, Da = past_action.shape
+        Ta = self.cfg.n_action_steps
+        chunks = past_action.view(B, L // Ta, Ta, Da)
+        valid = (~past_is_pad).view(B, L // Ta, Ta).any(-1)  # (B, P)
+        bank = MemoryBank(B, self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=past_action.device)
+        bank.extend(self.encode_chunks(chunks), valid)
+        return bank
+
+    # -- training -----------------------------------------------------------------------------------------
+    def forward(self, batch) -> tuple[torch.Tensor, dict]:
+        cfg = self.cfg
+        obs, fut, action = batch["obs_tokens"], batch["future_tokens"], batch["action"]
+        B, F_, N, _ = fut.shape
+        dev = obs.device
+        ratio = torch.empty(B, 1, device=dev).uniform_(cfg.mask_ratio_min, 1.0)
+        future_mask = torch.rand(B, N, device=dev) < ratio  # (B, N), shared across future frames
+        future_mask[torch.arange(B), torch.randint(0, N, (B,), device=dev)] = True  # at least one per sample
+        z, a_coarse = self.encode(obs, batch["text"], batch.get("agent_pos"), fut, future_mask)
+        act_weight = (~batch["action_is_pad"]).float()[..., None]  # (B, H, 1): no loss on padding
+
+        losses = {}
+        losses["goal"] = self._obs_loss(fut[:, -1], z[:, -1], future_mask)
+        losses["coarse"] = self._action_loss(self.coarse_head, action, a_coarse, act_weight)
+        bank = self.bank_from_history(batch["past_action"], batch["past_action_is_pad"])
+        z_inter, a_fine = self.refine(z, a_coarse, bank)
+        if z_inter is not None:
+            losses["inter"] = self._obs_loss(fut[:, :-1], z_inter, future_mask)
+        if a_fine is not None:
+            losses["fine"] = self._action_loss(self.fine_head, action, a_fine, act_weight)
+        loss = sum(losses.values())
+        return loss, {f"loss_{k}": v.detach() for k, v in losses.items()}
+
+    def _obs_loss(self, target, cond, future_mask):
+        """Denoising loss of observation tokens, on the hidden positions. target (B, ..., N, Dt)."""
+        B = target.shape[0]
+        t = torch.randint(0, self.cfg.train_steps, (B,), device=target.device)
+        t_tok = t.view(B, *([1] * (target.dim() - 2))).expand(target.shape[:-1])  # per token
+        noise = torch.randn_like(target)
+        noisy = self.obs_schedule.add_noise(target.flatten(0, -2), noise.flatten(0, -2), t_tok.flatten()).view_as(target)
+        err = ((self.obs_head(noisy, t_tok, cond) - noise) ** 2).mean(-1)  # (B, ..., N)
+        w = future_mask.view(B, *([1] * (err.dim() - 2)), -1).expand_as(err).float()
+        return (err * w).sum() / w.sum()
+
+    def _action_loss(self, head, action, cond, weight):
+        t = torch.randint(0, self.cfg.train_steps, (action.shape[0],), device=action.device)
+        noise = torch.randn_like(action)
+        noisy = self.action_schedule.add_noise(action, noise, t)
+        err = (head(noisy, t, cond) - noise) ** 2  # (B, H, Da)
+        return (err * weight).sum() / (weight.sum() * action.shape[-1]).clamp(min=1)
+
+    # -- inference ----------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict(self, obs_tokens, text, agent_pos=None, bank: MemoryBank | None = None, generator=None,
+                n_steps: int | None = None, with_frames: bool = False):
+        """Sample an action chunk (B, H, Da) in [-1, 1]; with ``with_frames`` also the goal and the
+        intermediate frames' tokens (B, F, N, Dt). Returns a dict."""
+        cfg = self.cfg
+        n_steps = n_steps or cfg.sample_steps
+        z, a_coarse = self.encode(obs_tokens, text, agent_pos)
+        z_inter, a_fine = self.refine(z, a_coarse, bank)
+        head, cond = (self.fine_head, a_fine) if a_fine is not None else (self.coarse_head, a_coarse)
+        B = obs_tokens.shape[0]
+        shape = (B, cfg.horizon, cfg.action_dim)
+        action = self.action_schedule.sample(lambda x, t: head(x, t, cond), shape, n_steps, generator=generator,
+                                             device=obs_tokens.device)
+        out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}
+        if with_frames:
+            goal = self._sample_tokens(z[:, -1:], n_steps, generator)
+            inter = self._sample_tokens(z_inter if z_inter is not None else z[:, :-1], n_steps, generator)
+            out["frames"] = torch.cat([inter, goal], dim=1)  # (B, F, N, Dt)
+        return out
+
+    def _sample_tokens(self, cond, n_steps, generator):
+        shape = (*cond.shape[:-1], self.cfg.token_dim)
+        flat_cond = cond.reshape(-1, cond.shape[-1])
+        x = self.obs_schedule.sample(lambda x, t: self.obs_head(x, t, flat_cond), (flat_cond.shape[0], shape[-1]),
+                                     n_steps, generator=generator, device=cond.device)
+        return x.view(shape)

@@ -1,0 +1,199 @@
+"""``HGARPolicy``: the H-GAR model with its instruction encoder and normaliser, checkpoints, and the
+closed-loop wrapper that executes action chunks.
+
+Timeline of one env (To = 2, Ta = 8, H = 16)::
+
+    obs history   o[t-1] o[t]           (at an episode's start the first observation is repeated)
+    predicted     a[t] ... a[t+15]      one chunk per call of the model
+    executed      a[t] ... a[t+7]       then the model is called again at t+8
+    memory bank   one entry per executed chunk, emptied when the episode ends
+
+Per-env state (observation history, action queue, memory bank) lives here. ``select_action(obs,
+episode_start=...)`` resets the envs whose episode starts; ``reset()`` clears all; SB3's ``predict``
+receives ``episode_start`` from SB3 itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from hgar_policy.config import HGARConfig
+from hgar_policy.memory import MemoryBank
+from hgar_policy.model import HGARModel
+from hgar_policy.normalize import Normalizer
+from hgar_policy.text import make_text_encoder
+
+CONFIG, WEIGHTS, NORMALIZER = "config.json", "model.safetensors", "normalizer.safetensors"
+
+
+class HGARPolicy(nn.Module):
+    def __init__(self, cfg: HGARConfig, normalizer: Normalizer):
+        super().__init__()
+        self.cfg, self.normalizer = cfg, normalizer
+        self.text = make_text_encoder(cfg.text_encoder, cfg.instructions)
+        self.net = HGARModel(cfg, text_dim=self.text.dim)
+        self._envs = 0
+        self.generator = None
+
+    # -- training contract ----------------------------------------------------------------------------
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        batch = dict(batch)
+        batch["text"] = self.text(batch.pop("instruction"))
+        return self.net(batch)
+
+    # -- closed loop ----------------------------------------------------------------------------------
+    def reset(self, num_envs: int | None = None) -> None:
+        """Forget every env's history, queued actions and memory bank."""
+        self._envs = num_envs or max(self._envs, 1)
+        To, s = self.cfg.n_obs_steps, self.cfg.obs_stride
+        self._history = [deque(maxlen=(To - 1) * s + 1) for _ in range(self._envs)]
+        self._queue = [deque() for _ in range(self._envs)]
+        self._executed = [[] for _ in range(self._envs)]
+        device = next(self.parameters()).device
+        self._bank = MemoryBank(self._envs, self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
+
+    def _reset_env(self, i: int) -> None:
+        self._history[i].clear()
+        self._queue[i].clear()
+        self._executed[i] = []
+        self._bank.reset(torch.arange(self._envs, device=self._bank.count.device) == i)
+
+    def _obs_vector(self, obs) -> np.ndarray:
+        """One env's observation -> the model's per-frame input (lowdim: the 20-number vector)."""
+        if self.cfg.obs_mode != "lowdim":
+            raise NotImplementedError("pixel observations need the VAE (not yet in this build)")
+        vec = np.asarray(obs, dtype=np.float32).reshape(-1)
+        want = self.normalizer.dim("obs")
+        if vec.shape != (want,):
+            raise ValueError(f"observation has {vec.size} numbers; this policy takes {want} "
+                             f"(obs_type 'keypoints' of {self.cfg.env_id})")
+        return vec
+
+    @torch.no_grad()
+    def select_action(self, obs, episode_start=None) -> np.ndarray:
+        """Next action for one env (obs unbatched) or for a vector env (obs batched, one row per env).
+
+        ``episode_start`` (bool or (num_envs,) bools): the envs whose episode starts with this obs.
+        """
+        batched = np.asarray(obs).ndim == 2
+        rows = list(np.asarray(obs, dtype=np.float32)) if batched else [obs]
+        if self._envs != len(rows):
+            self.reset(len(rows))
+        starts = np.broadcast_to(np.asarray(False if episode_start is None else episode_start), (len(rows),))
+        for i, (row, start) in enumerate(zip(rows, starts)):
+            if start:
+                self._reset_env(i)
+            self._history[i].append(self._obs_vector(row))
+        need = [i for i in range(len(rows)) if not self._queue[i]]
+        if need:
+            chunks = self._predict_chunks(need)
+            for i, chunk in zip(need, chunks):
+                self._queue[i].extend(chunk[: self.cfg.n_action_steps])
+        actions = np.stack([self._queue[i].popleft() for i in range(len(rows))])
+        for i, a in enumerate(actions):
+            self._executed[i].append(a)
+        return actions if batched else actions[0]
+
+    def _frames(self, i: int) -> np.ndarray:
+        """(To, obs_dim) history of env i at the configured stride, padded with its first frame."""
+        hist = list(self._history[i])
+        need = (self.cfg.n_obs_steps - 1) * self.cfg.obs_stride + 1
+        hist = [hist[0]] * (need - len(hist)) + hist
+        return np.stack(hist[:: self.cfg.obs_stride])
+
+    def _predict_chunks(self, envs: list[int]) -> np.ndarray:
+        device = next(self.parameters()).device
+        # the chunks executed since the last call enter the bank first
+        for i in envs:
+            if len(self._executed[i]) >= self.cfg.n_action_steps and self.net.chunk_encoder is not None:
+                done = torch.as_tensor(np.stack(self._executed[i][-self.cfg.n_action_steps:]), device=device)
+                enc = self.net.encode_chunks(self.normalizer.normalize("action", done.float())[None, None])[0, 0]
+                x = torch.zeros(self._envs, self.cfg.width, device=device)
+                x[i] = enc
+                valid = torch.arange(self._envs, device=device) == i
+                self._bank.insert(x, valid)
+            self._executed[i] = []
+        frames = torch.as_tensor(np.stack([self._frames(i) for i in envs]), device=device)  # (B, To, d)
+        tokens = self.normalizer.normalize("obs", frames)[:, :, None, :]  # (B, To, 1, d)
+        text = self.text([self.cfg.instructions[0] if self.cfg.instructions else ""] * len(envs))
+        sel = torch.as_tensor(envs, device=device)
+        bank = MemoryBank(len(envs), self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
+        bank.load_state({"entries": self._bank.entries[sel], "count": self._bank.count[sel]})
+        out = self.net.predict(tokens, text, bank=bank if self.cfg.use_bank else None, generator=self.generator)
+        return self.normalizer.unnormalize("action", out["action"]).cpu().numpy()  # (B, H, Da)
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs) -> np.ndarray:
+        """The whole predicted chunk (H, Da) for one env's current observation (history included)."""
+        if self._envs != 1:
+            self.reset(1)
+        self._history[0].append(self._obs_vector(obs))
+        return self._predict_chunks([0])[0]
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        """stable-baselines3's policy interface (``evaluate_policy`` calls it)."""
+        return self.select_action(observation, episode_start), None
+
+    # -- checkpoints ----------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """config.json + model.safetensors + normalizer.safetensors, written to a temporary directory
+        beside ``directory`` and renamed into place."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
+        (tmp / CONFIG).write_text(self.cfg.to_json())
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        save_file(state, str(tmp / WEIGHTS), metadata={"type": "hgar-policy", "version": "1"})
+        self.normalizer.save(tmp / NORMALIZER)
+        if directory.exists():
+            old = directory.with_name(f".{directory.name}.old")
+            if old.exists():
+                _rmtree(old)
+            directory.rename(old)
+            tmp.rename(directory)
+            _rmtree(old)
+        else:
+            tmp.rename(directory)
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, env_id: str | None = None, device="cpu") -> "HGARPolicy":
+        """Load a checkpoint; with ``env_id``, refuse one trained for another task."""
+        from safetensors.torch import load_file
+
+        directory = Path(directory)
+        for name in (CONFIG, WEIGHTS, NORMALIZER):
+            if not (directory / name).exists():
+                raise FileNotFoundError(f"{directory}: not an H-GAR checkpoint (missing {name})")
+        try:
+            cfg = HGARConfig.from_json((directory / CONFIG).read_text())
+        except (ValueError, TypeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{directory / CONFIG}: {err}") from err
+        if env_id is not None and env_id != cfg.env_id:
+            raise ValueError(f"{directory} was trained on {cfg.env_id}, not {env_id}")
+        policy = cls(cfg, Normalizer.load(directory / NORMALIZER))
+        try:
+            state = load_file(str(directory / WEIGHTS), device=str(device))
+        except Exception as err:
+            raise ValueError(f"{directory / WEIGHTS}: unreadable weights ({err})") from err
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(f"{directory / WEIGHTS}: weights do not fit the config "
+                             f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+        return policy.to(device).eval()
+
+
+def _rmtree(path: Path) -> None:
+    import shutil
+
+    shutil.rmtree(path, ignore_errors=True)

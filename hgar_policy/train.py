@@ -1,0 +1,210 @@
+"""``hgar pretrain``: imitation pretraining of H-GAR on a demonstration dataset.
+
+Top to bottom: setup (seed, data split, normaliser, model, optimiser, EMA), the loop (sample a batch,
+loss, step, EMA, log), periodic validation (action L2 on held-out episodes, with the EMA weights) and
+atomic checkpoints; ``--resume`` continues exactly from the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import math
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import hgar_env
+from hgar_env import dataset
+from hgar_policy.config import PRESETS, preset
+from hgar_policy.data import TrainingData, fit_normalizer
+from hgar_policy.policy import HGARPolicy
+
+STATE = "train_state.pt"
+
+
+@dataclass
+class TrainArgs:
+    task: str = "pusht"
+    data: str = "runs/demos/pusht.zarr"
+    out: str = "runs/pretrain/pusht"
+    preset: str = "tiny"
+    obs_mode: str = "lowdim"
+    steps: int = 7000
+    minutes: float | None = None  # stop early (with a checkpoint) after this long
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-6
+    warmup: int = 500
+    ema_decay: float = 0.999
+    grad_clip: float = 1.0
+    val_every: int = 500
+    val_episodes: float = 0.05  # share of episodes held out
+    seed: int = 0
+    resume: bool = False
+    progress: bool = True
+
+
+def _lr_lambda(args: TrainArgs):
+    def f(step):
+        if step < args.warmup:
+            return (step + 1) / args.warmup
+        progress = (step - args.warmup) / max(1, args.steps - args.warmup)
+        return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
+    return f
+
+
+def _git_revision() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent,
+                              check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+@torch.no_grad()
+def validate(policy: HGARPolicy, data: TrainingData, n: int = 256, seed: int = 0) -> float:
+    """Mean L2 (px) between the first Ta sampled actions and the demonstrated ones, held-out windows."""
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(data), size=min(n, len(data)), replace=False)
+    batch = data.batch(idx, device=next(policy.parameters()).device)
+    gen = torch.Generator().manual_seed(seed)
+    text = policy.text(batch["instruction"])
+    bank = policy.net.bank_from_history(batch["past_action"], batch["past_action_is_pad"]) if policy.cfg.use_bank else None
+    out = policy.net.predict(batch["obs_tokens"], text, batch["agent_pos"], bank=bank, generator=gen)
+    Ta = policy.cfg.n_action_steps
+    pred = policy.normalizer.unnormalize("action", out["action"][:, :Ta])
+    true = policy.normalizer.unnormalize("action", batch["action"][:, :Ta])
+    valid = ~batch["action_is_pad"][:, :Ta]
+    return float(((pred - true).norm(dim=-1) * valid).sum() / valid.sum())
+
+
+def train(args: TrainArgs) -> dict:
+    from tqdm import tqdm
+
+    out = Path(args.out)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    torch.manual_seed(args.seed)
+    env_id = hgar_env.env_id(args.task)
+    demos = dataset.load(args.data)
+    if demos.attrs.get("env_id") != env_id:
+        raise SystemExit(f"hgar pretrain: {args.data} holds {demos.attrs.get('env_id')} demonstrations, not {env_id}")
+    split = np.random.default_rng(args.seed).permutation(demos.n_episodes)
+    n_val = max(1, int(round(args.val_episodes * demos.n_episodes)))
+    val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
+    cfg = preset(args.preset, obs_mode=args.obs_mode, env_id=env_id,
+                 instructions=tuple(demos.attrs.get("instructions", ())))
+    normalizer = fit_normalizer(demos, cfg)
+    train_data = TrainingData(demos, cfg, normalizer, train_eps)
+    val_data = TrainingData(demos, cfg, normalizer, val_eps)
+
+    policy = HGARPolicy(cfg, normalizer).to(device)
+    ema = copy.deepcopy(policy).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    optim = torch.optim.AdamW(policy.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=args.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, _lr_lambda(args))
+    rng = np.random.default_rng(args.seed + 1)
+    step = 0
+    if args.resume:
+        state_file = out / "checkpoint" / STATE
+        if not state_file.exists():
+            raise SystemExit(f"hgar pretrain: nothing to resume in {out} (no {state_file})")
+        state = torch.load(state_file, weights_only=True)  # tensors and numbers only: no unpickling
+        policy.load_state_dict(state["policy"])
+        ema.load_state_dict(state["ema"])
+        optim.load_state_dict(state["optim"])
+        sched.load_state_dict(state["sched"])
+        torch.set_rng_state(state["torch_rng"])
+        rng.bit_generator.state = json.loads(state["numpy_rng"])
+        step = int(state["step"])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run.json").write_text(json.dumps({"args": vars(args), "config": json.loads(cfg.to_json()),
+                                              "git_revision": _git_revision(), "device": device}, indent=1))
+    log_file = (out / "log.csv").open("a", newline="")
+    log = csv.writer(log_file)
+    if step == 0:
+        log.writerow(["step", "time/elapsed_s", "train/loss", "train/loss_goal", "train/loss_coarse", "train/loss_inter",
+                      "train/loss_fine", "train/lr", "val/action_l2_px"])
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(out / "tb")
+    start, best = time.perf_counter(), {}
+    bar = tqdm(total=args.steps, initial=step, desc="pretrain", disable=not args.progress, file=sys.stderr)
+
+    def checkpoint():
+        ema.save_pretrained(out / "checkpoint.tmp-policy")
+        state = {"policy": policy.state_dict(), "ema": ema.state_dict(), "optim": optim.state_dict(),
+                 "sched": sched.state_dict(), "torch_rng": torch.get_rng_state(),
+                 "numpy_rng": json.dumps(rng.bit_generator.state), "step": torch.tensor(step)}
+        torch.save(state, out / "checkpoint.tmp-policy" / STATE)
+        target = out / "checkpoint"
+        if target.exists():
+            target.rename(out / ".checkpoint.old")
+        (out / "checkpoint.tmp-policy").rename(target)
+        import shutil
+
+        shutil.rmtree(out / ".checkpoint.old", ignore_errors=True)
+
+    policy.train()
+    while step < args.steps:
+        batch = train_data.batch(rng.integers(0, len(train_data), args.batch_size), device=device)
+        loss, info = policy(batch)
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), args.grad_clip)
+        optim.step()
+        sched.step()
+        with torch.no_grad():
+            for pe, p in zip(ema.parameters(), policy.parameters()):
+                pe.lerp_(p, 1 - args.ema_decay)
+        step += 1
+        bar.update(1)
+        elapsed = time.perf_counter() - start
+        val = ""
+        if step % args.val_every == 0 or step == args.steps:
+            val = validate(ema, val_data, seed=args.seed)
+            writer.add_scalar("val/action_l2_px", val, step)
+            best = {"step": step, "val/action_l2_px": val}
+            checkpoint()
+        if step % 50 == 0 or val != "":
+            row = [step, round(elapsed, 1), loss.item()] + [info.get(f"loss_{k}", torch.tensor(float("nan"))).item()
+                                                          for k in ("goal", "coarse", "inter", "fine")]
+            log.writerow(row + [sched.get_last_lr()[0], val])
+            log_file.flush()
+            writer.add_scalar("train/loss", loss.item(), step)
+            bar.set_postfix(loss=f"{loss.item():.3f}", **({"val_l2": f"{val:.1f}px"} if val != "" else {}))
+        if args.minutes is not None and elapsed > 60 * args.minutes:
+            if val == "":
+                checkpoint()
+            break
+    bar.close()
+    writer.close()
+    log_file.close()
+    return {"steps": step, "minutes": round((time.perf_counter() - start) / 60, 1), **best}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="hgar pretrain", description="Imitation pretraining of H-GAR.")
+    defaults = TrainArgs()
+    for name, value in vars(defaults).items():
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):  # --resume; --no-progress
+            flag = flag if not value else "--no-" + name.replace("_", "-")
+            parser.add_argument(flag, action="store_false" if value else "store_true", dest=name)
+        else:
+            kind = float if name == "minutes" else type(value)
+            parser.add_argument(flag, type=kind, default=value, dest=name)
+    args = TrainArgs(**vars(parser.parse_args(argv)))
+    if args.preset not in PRESETS:
+        parser.error(f"unknown preset {args.preset!r}; valid: {', '.join(PRESETS)}")
+    result = train(args)
+    print(json.dumps(result))
+    return 0
