@@ -6,7 +6,7 @@ receives an entry:
 
 - ``similarity`` (the paper): append, then average the most cosine-similar ADJACENT pair into one;
 - ``fifo``: drop the oldest;
-- ``random``: drop a uniformly drawn entry (from the given generator).
+- ``random``: drop a uniformly drawn old entry (from the given generator), keep the new one.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class MemoryBank:
         elif self.strategy == "fifo":
             drop = torch.zeros(B, dtype=torch.long, device=x.device)
         else:
-            drop = torch.randint(0, C + 1, (B,), generator=self.generator, device="cpu").to(x.device)
+            drop = torch.randint(0, C, (B,), generator=self.generator, device="cpu").to(x.device)
         keep = torch.arange(C, device=x.device)[None] + (torch.arange(C, device=x.device)[None] >= drop[:, None]).long()
         reduced = ext.gather(1, keep[..., None].expand(-1, -1, ext.shape[-1]))  # (B, C, D)
         if self.strategy == "similarity":

@@ -27,16 +27,18 @@ def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class Attention(nn.Module):
-    """Pre-norm multi-head attention with a residual: x + Attn(LN(x), LN(kv))."""
+    """Pre-norm multi-head attention with a residual: x + Attn(LN(x), LN(kv)); self-attention unless
+    ``cross``."""
 
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0, cross: bool = False):
         super().__init__()
-        self.norm_q, self.norm_kv = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim) if cross else None
         self.attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
 
     def forward(self, x, kv=None, kv_pad=None):
         q = self.norm_q(x)
-        kv = q if kv is None else self.norm_kv(kv)
+        kv = q if self.norm_kv is None else self.norm_kv(kv)
         out, _ = self.attn(q, kv, kv, key_padding_mask=kv_pad, need_weights=False)
         return x + out
 
@@ -136,7 +138,7 @@ class GOS(nn.Module):
         F_, N, D = cfg.n_future_frames, cfg.tokens_per_frame, cfg.width
         self.queries = nn.Parameter(torch.randn(F_ - 1, N, D) * 0.02)  # Q_inter
         self.self_attn = Attention(D, cfg.heads, cfg.dropout)
-        self.cross_attn = Attention(D, cfg.heads, cfg.dropout)
+        self.cross_attn = Attention(D, cfg.heads, cfg.dropout, cross=True)
         self.ff = FeedForward(D, cfg.mlp_ratio, cfg.dropout)
 
     def forward(self, z_goal, a_coarse):
@@ -155,8 +157,8 @@ class IAAR(nn.Module):
     def __init__(self, cfg: HGARConfig):
         super().__init__()
         D = cfg.width
-        self.his_inter = Attention(D, cfg.heads, cfg.dropout)
-        self.cross_attn = Attention(D, cfg.heads, cfg.dropout)
+        self.his_inter = Attention(D, cfg.heads, cfg.dropout, cross=True)
+        self.cross_attn = Attention(D, cfg.heads, cfg.dropout, cross=True)
         self.ff = FeedForward(D, cfg.mlp_ratio, cfg.dropout)
 
     def forward(self, a_coarse, z_inter, bank: MemoryBank | None):
@@ -194,7 +196,7 @@ class HGARModel(nn.Module):
         self.backbone_norm = nn.LayerNorm(D)
         # coarse action latent: H learned action queries aggregate the future latents Z
         self.action_queries = nn.Parameter(torch.randn(cfg.horizon, D) * 0.02)
-        self.aggregate = Attention(D, cfg.heads, cfg.dropout)
+        self.aggregate = Attention(D, cfg.heads, cfg.dropout, cross=True)
         self.aggregate_ff = FeedForward(D, cfg.mlp_ratio, cfg.dropout)
         self.obs_head = TokenDenoiser(cfg.token_dim, D, cfg.head_width, cfg.head_depth)  # goal and inter
         self.coarse_head = ChunkDenoiser(cfg.action_dim, D, cfg.head_width, cfg.head_depth)

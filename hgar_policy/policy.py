@@ -30,6 +30,7 @@ from hgar_policy.memory import MemoryBank
 from hgar_policy.model import HGARModel
 from hgar_policy.normalize import Normalizer
 from hgar_policy.text import make_text_encoder
+from hgar_policy.vae import SmallKLVAE, images_to_tensor, patchify
 
 CONFIG, WEIGHTS, NORMALIZER = "config.json", "model.safetensors", "normalizer.safetensors"
 
@@ -40,6 +41,8 @@ class HGARPolicy(nn.Module):
         self.cfg, self.normalizer = cfg, normalizer
         self.text = make_text_encoder(cfg.text_encoder, cfg.instructions)
         self.net = HGARModel(cfg, text_dim=self.text.dim)
+        # the image tokeniser, trained as the first stage of pretraining and saved with the policy
+        self.vae = SmallKLVAE(cfg.latent_channels) if cfg.obs_mode == "pixels" else None
         self._envs = 0
         self.generator = None
 
@@ -66,16 +69,38 @@ class HGARPolicy(nn.Module):
         self._executed[i] = []
         self._bank.reset(torch.arange(self._envs, device=self._bank.count.device) == i)
 
-    def _obs_vector(self, obs) -> np.ndarray:
-        """One env's observation -> the model's per-frame input (lowdim: the 20-number vector)."""
-        if self.cfg.obs_mode != "lowdim":
-            raise NotImplementedError("pixel observations need the VAE (not yet in this build)")
-        vec = np.asarray(obs, dtype=np.float32).reshape(-1)
-        want = self.normalizer.dim("obs")
-        if vec.shape != (want,):
-            raise ValueError(f"observation has {vec.size} numbers; this policy takes {want} "
-                             f"(obs_type 'keypoints' of {self.cfg.env_id})")
-        return vec
+    def _check_obs(self, obs):
+        """One env's observation, checked against what this policy was trained on."""
+        cfg = self.cfg
+        if cfg.obs_mode == "lowdim":
+            vec = np.asarray(obs, dtype=np.float32).reshape(-1)
+            want = self.normalizer.dim("obs")
+            if vec.shape != (want,):
+                raise ValueError(f"observation has {vec.size} numbers; this policy takes {want} "
+                                 f"(obs_type 'keypoints' of {cfg.env_id})")
+            return vec
+        if not isinstance(obs, dict) or "pixels" not in obs or "agent_pos" not in obs:
+            raise ValueError(f"this policy takes obs_type 'pixels_agent_pos' observations (a dict with "
+                             f"'pixels' and 'agent_pos'), got {type(obs).__name__}")
+        pixels, agent = np.asarray(obs["pixels"]), np.asarray(obs["agent_pos"], dtype=np.float32)
+        size = cfg.image_size
+        if pixels.shape != (size, size, 3) or agent.shape != (cfg.agent_pos_dim,):
+            raise ValueError(f"observation pixels {pixels.shape} and agent_pos {agent.shape} do not match this "
+                             f"policy's ({size}, {size}, 3) and ({cfg.agent_pos_dim},)")
+        return pixels, agent
+
+    def model_inputs(self, frames: list) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Per-env lists of To checked frames -> obs tokens (B, To, N, Dt) and agent_pos (B, To, Dp)."""
+        device = next(self.parameters()).device
+        if self.cfg.obs_mode == "lowdim":
+            x = torch.as_tensor(np.stack([np.stack(f) for f in frames]), device=device)  # (B, To, d)
+            return self.normalizer.normalize("obs", x)[:, :, None, :], None
+        images = torch.as_tensor(np.stack([np.stack([p for p, _ in f]) for f in frames]), device=device)  # (B, To, H, W, 3)
+        agent = torch.as_tensor(np.stack([np.stack([a for _, a in f]) for f in frames]), device=device)
+        B, To = images.shape[:2]
+        latents = self.vae.encode(images_to_tensor(images.flatten(0, 1)))  # (B To, C, h, w)
+        tokens = patchify(latents, self.cfg.patch_size).view(B, To, self.cfg.tokens_per_frame, -1)
+        return tokens, self.normalizer.normalize("agent_pos", agent)
 
     @torch.no_grad()
     def select_action(self, obs, episode_start=None) -> np.ndarray:
@@ -83,15 +108,19 @@ class HGARPolicy(nn.Module):
 
         ``episode_start`` (bool or (num_envs,) bools): the envs whose episode starts with this obs.
         """
-        batched = np.asarray(obs).ndim == 2
-        rows = list(np.asarray(obs, dtype=np.float32)) if batched else [obs]
+        if isinstance(obs, dict):  # pixels_agent_pos: batched when agent_pos is (num_envs, Dp)
+            batched = np.asarray(obs["agent_pos"]).ndim == 2
+            rows = [{k: v[i] for k, v in obs.items()} for i in range(len(obs["agent_pos"]))] if batched else [obs]
+        else:
+            batched = np.asarray(obs).ndim == 2
+            rows = list(np.asarray(obs, dtype=np.float32)) if batched else [obs]
         if self._envs != len(rows):
             self.reset(len(rows))
         starts = np.broadcast_to(np.asarray(False if episode_start is None else episode_start), (len(rows),))
         for i, (row, start) in enumerate(zip(rows, starts)):
             if start:
                 self._reset_env(i)
-            self._history[i].append(self._obs_vector(row))
+            self._history[i].append(self._check_obs(row))
         need = [i for i in range(len(rows)) if not self._queue[i]]
         if need:
             chunks = self._predict_chunks(need)
@@ -102,12 +131,12 @@ class HGARPolicy(nn.Module):
             self._executed[i].append(a)
         return actions if batched else actions[0]
 
-    def _frames(self, i: int) -> np.ndarray:
-        """(To, obs_dim) history of env i at the configured stride, padded with its first frame."""
+    def _frames(self, i: int) -> list:
+        """The To frames of env i's history at the configured stride, padded with its first frame."""
         hist = list(self._history[i])
         need = (self.cfg.n_obs_steps - 1) * self.cfg.obs_stride + 1
         hist = [hist[0]] * (need - len(hist)) + hist
-        return np.stack(hist[:: self.cfg.obs_stride])
+        return hist[:: self.cfg.obs_stride]
 
     def _predict_chunks(self, envs: list[int]) -> np.ndarray:
         device = next(self.parameters()).device
@@ -121,13 +150,12 @@ class HGARPolicy(nn.Module):
                 valid = torch.arange(self._envs, device=device) == i
                 self._bank.insert(x, valid)
             self._executed[i] = []
-        frames = torch.as_tensor(np.stack([self._frames(i) for i in envs]), device=device)  # (B, To, d)
-        tokens = self.normalizer.normalize("obs", frames)[:, :, None, :]  # (B, To, 1, d)
+        tokens, agent_pos = self.model_inputs([self._frames(i) for i in envs])
         text = self.text([self.cfg.instructions[0] if self.cfg.instructions else ""] * len(envs))
         sel = torch.as_tensor(envs, device=device)
         bank = MemoryBank(len(envs), self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
         bank.load_state({"entries": self._bank.entries[sel], "count": self._bank.count[sel]})
-        out = self.net.predict(tokens, text, bank=bank if self.cfg.use_bank else None, generator=self.generator)
+        out = self.net.predict(tokens, text, agent_pos, bank=bank if self.cfg.use_bank else None, generator=self.generator)
         return self.normalizer.unnormalize("action", out["action"]).cpu().numpy()  # (B, H, Da)
 
     @torch.no_grad()
@@ -135,7 +163,7 @@ class HGARPolicy(nn.Module):
         """The whole predicted chunk (H, Da) for one env's current observation (history included)."""
         if self._envs != 1:
             self.reset(1)
-        self._history[0].append(self._obs_vector(obs))
+        self._history[0].append(self._check_obs(obs))
         return self._predict_chunks([0])[0]
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):

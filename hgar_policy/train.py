@@ -12,6 +12,7 @@ import copy
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -45,6 +46,8 @@ class TrainArgs:
     warmup: int = 500
     ema_decay: float = 0.999
     grad_clip: float = 1.0
+    vae_steps: int = 800  # pixels: steps of the image tokeniser's own training (stage 1)
+    vae_batch_size: int = 32
     val_every: int = 500
     val_episodes: float = 0.05  # share of episodes held out
     seed: int = 0
@@ -86,11 +89,54 @@ def validate(policy: HGARPolicy, data: TrainingData, n: int = 256, seed: int = 0
     return float(((pred - true).norm(dim=-1) * valid).sum() / valid.sum())
 
 
+def train_vae(vae, frames: np.ndarray, args: TrainArgs, device) -> dict:
+    """Stage 1 for pixels: fit the KL-VAE to the training frames, then its latent scale; freeze it."""
+    from tqdm import tqdm
+
+    from hgar_policy.vae import images_to_tensor
+
+    rng = np.random.default_rng(args.seed + 2)
+    opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
+    vae.train()
+    for _ in tqdm(range(args.vae_steps), desc="vae", disable=not args.progress, file=sys.stderr):
+        x = images_to_tensor(frames[rng.integers(0, len(frames), args.vae_batch_size)]).to(device)
+        loss, info = vae.loss(x)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    vae.eval()
+    with torch.no_grad():
+        sample = images_to_tensor(frames[rng.choice(len(frames), min(1024, len(frames)), replace=False)]).to(device)
+        std = vae.encode_dist(sample)[0].std()
+        vae.latent_scale.fill_(1.0 / float(std))
+    for p in vae.parameters():
+        p.requires_grad_(False)
+    return {"vae/rec_mse": float(info["rec"])}
+
+
+@torch.no_grad()
+def encode_frames(vae, frames: np.ndarray, patch: int, device, batch: int = 256) -> np.ndarray:
+    """All frames -> observation tokens (T, N, Dt), once, so that H-GAR training never runs the VAE."""
+    from hgar_policy.vae import images_to_tensor, patchify
+
+    out = [patchify(vae.encode(images_to_tensor(frames[i : i + batch]).to(device)), patch).cpu().numpy()
+           for i in range(0, len(frames), batch)]
+    return np.concatenate(out).astype(np.float32)
+
+
 def train(args: TrainArgs) -> dict:
     from tqdm import tqdm
 
+    start = time.perf_counter()  # the --minutes budget counts every stage
     out = Path(args.out)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
+    # torchrun sets these: one process per device (gloo on CPU), gradients averaged by DDP
+    world, rank = int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("RANK", 0))
+    device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+    if world > 1:
+        if args.minutes is not None:
+            raise SystemExit("hgar pretrain: --minutes cannot stop several torchrun processes together; use --steps")
+        torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    main_rank = rank == 0
     torch.manual_seed(args.seed)
     env_id = hgar_env.env_id(args.task)
     demos = dataset.load(args.data)
@@ -102,29 +148,47 @@ def train(args: TrainArgs) -> dict:
     cfg = preset(args.preset, obs_mode=args.obs_mode, env_id=env_id,
                  instructions=tuple(demos.attrs.get("instructions", ())))
     normalizer = fit_normalizer(demos, cfg)
-    train_data = TrainingData(demos, cfg, normalizer, train_eps)
-    val_data = TrainingData(demos, cfg, normalizer, val_eps)
-
     policy = HGARPolicy(cfg, normalizer).to(device)
-    ema = copy.deepcopy(policy).eval()
-    for p in ema.parameters():
-        p.requires_grad_(False)
-    optim = torch.optim.AdamW(policy.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=args.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(optim, _lr_lambda(args))
-    rng = np.random.default_rng(args.seed + 1)
-    step = 0
+    state, stage1 = None, {}
     if args.resume:
         state_file = out / "checkpoint" / STATE
         if not state_file.exists():
             raise SystemExit(f"hgar pretrain: nothing to resume in {out} (no {state_file})")
         state = torch.load(state_file, weights_only=True)  # tensors and numbers only: no unpickling
         policy.load_state_dict(state["policy"])
+    tokens = None
+    if cfg.obs_mode == "pixels":
+        ends = demos.episode_ends
+        train_steps_idx = np.concatenate([np.arange(ends[e - 1] if e else 0, ends[e]) for e in train_eps])
+        if state is None:
+            stage1 = train_vae(policy.vae, demos.data["img"][train_steps_idx], args, device)
+        for p in policy.vae.parameters():
+            p.requires_grad_(False)
+        policy.vae.eval()
+        tokens = encode_frames(policy.vae, demos.data["img"], cfg.patch_size, device)
+    train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
+    val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
+
+    ema = copy.deepcopy(policy).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    model = policy
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(policy, device_ids=[device] if device != "cpu" else None)
+    optim = torch.optim.AdamW(trainable, lr=args.lr, betas=(0.9, 0.95), weight_decay=args.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, _lr_lambda(args))
+    rng = np.random.default_rng([args.seed + 1, rank])  # each rank draws its own batches
+    step = 0
+    if state is not None:
         ema.load_state_dict(state["ema"])
         optim.load_state_dict(state["optim"])
         sched.load_state_dict(state["sched"])
         torch.set_rng_state(state["torch_rng"])
         rng.bit_generator.state = json.loads(state["numpy_rng"])
         step = int(state["step"])
+    if not main_rank:  # the other ranks only train
+        return _train_loop_worker(args, model, policy, ema, optim, sched, trainable, train_data, rng, step, device)
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args), "config": json.loads(cfg.to_json()),
                                               "git_revision": _git_revision(), "device": device}, indent=1))
@@ -136,7 +200,7 @@ def train(args: TrainArgs) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(out / "tb")
-    start, best = time.perf_counter(), {}
+    best = {}
     bar = tqdm(total=args.steps, initial=step, desc="pretrain", disable=not args.progress, file=sys.stderr)
 
     def checkpoint():
@@ -156,15 +220,16 @@ def train(args: TrainArgs) -> dict:
     policy.train()
     while step < args.steps:
         batch = train_data.batch(rng.integers(0, len(train_data), args.batch_size), device=device)
-        loss, info = policy(batch)
+        loss, info = model(batch)
         optim.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), args.grad_clip)
+        torch.nn.utils.clip_grad_norm_(trainable, args.grad_clip)
         optim.step()
         sched.step()
         with torch.no_grad():
             for pe, p in zip(ema.parameters(), policy.parameters()):
-                pe.lerp_(p, 1 - args.ema_decay)
+                if p.requires_grad:
+                    pe.lerp_(p, 1 - args.ema_decay)
         step += 1
         bar.update(1)
         elapsed = time.perf_counter() - start
@@ -188,7 +253,23 @@ def train(args: TrainArgs) -> dict:
     bar.close()
     writer.close()
     log_file.close()
-    return {"steps": step, "minutes": round((time.perf_counter() - start) / 60, 1), **best}
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return {"steps": step, "minutes": round((time.perf_counter() - start) / 60, 1), **stage1, **best}
+
+
+def _train_loop_worker(args, model, policy, ema, optim, sched, trainable, data, rng, step, device) -> dict:
+    """A non-zero rank under torchrun: the same updates as rank 0, without logging or checkpoints."""
+    while step < args.steps:
+        loss, _ = model(data.batch(rng.integers(0, len(data), args.batch_size), device=device))
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(trainable, args.grad_clip)
+        optim.step()
+        sched.step()
+        step += 1
+    torch.distributed.destroy_process_group()
+    return {"steps": step}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -208,3 +289,7 @@ def main(argv: list[str] | None = None) -> int:
     result = train(args)
     print(json.dumps(result))
     return 0
+
+
+if __name__ == "__main__":  # torchrun --nproc_per_node N -m hgar_policy.train ...
+    sys.exit(main())

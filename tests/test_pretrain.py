@@ -1,0 +1,94 @@
+"""``hgar pretrain``: a short run writes a loadable checkpoint, resume is exact, DDP runs on 2 CPUs."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from hgar_env import dataset
+from hgar_policy.policy import HGARPolicy
+from hgar_policy.train import TrainArgs, train
+
+SMALL = dict(batch_size=8, warmup=2, val_every=4, progress=False)
+
+
+@pytest.fixture(scope="module")
+def demo_path(tmp_path_factory):
+    """Three short PushT-shaped episodes with images."""
+    rng = np.random.default_rng(0)
+    episodes = []
+    for n in (30, 24, 36):
+        t = np.arange(n, dtype=np.float64)
+        state = np.stack([100 + 3 * t, 200 + t, 250 + 0 * t, 260 + 0 * t, 0.5 + 0 * t], axis=1)
+        episodes.append({
+            "img": rng.integers(0, 255, (n, 96, 96, 3), dtype=np.uint8),
+            "state": state,
+            "keypoint": rng.uniform(50, 450, (n, 9, 2)),
+            "action": (state[:, :2] + 5).astype(np.float32),
+            "reward": np.zeros(n),
+        })
+    meta = {"episode_seeds": np.arange(3), "episode_instruction": np.zeros(3, np.int64)}
+    path = tmp_path_factory.mktemp("demos") / "d.zarr"
+    return dataset.write(path, episodes, meta, {"env_id": "HGAR-PushT-v0", "instructions": ["push"]})
+
+
+def test_short_run_writes_a_loadable_checkpoint(demo_path, tmp_path):
+    result = train(TrainArgs(data=str(demo_path), out=str(tmp_path / "run"), steps=4, **SMALL))
+    assert result["steps"] == 4 and np.isfinite(result["val/action_l2_px"])
+    policy = HGARPolicy.from_pretrained(tmp_path / "run" / "checkpoint", env_id="HGAR-PushT-v0")
+    assert policy.predict_action_chunk(np.full(20, 200.0)).shape == (16, 2)
+    assert (tmp_path / "run" / "log.csv").read_text().startswith("step,time/elapsed_s,train/loss")
+
+
+def test_pixels_run_trains_its_vae_first(demo_path, tmp_path):
+    result = train(TrainArgs(data=str(demo_path), out=str(tmp_path / "pix"), obs_mode="pixels", steps=2, vae_steps=3,
+                             vae_batch_size=4, **SMALL))
+    assert np.isfinite(result["vae/rec_mse"])
+    policy = HGARPolicy.from_pretrained(tmp_path / "pix" / "checkpoint")
+    assert float(policy.vae.latent_scale) != 1.0
+    obs = {"pixels": np.zeros((96, 96, 3), np.uint8), "agent_pos": np.array([100.0, 100.0])}
+    assert policy.select_action(obs, episode_start=True).shape == (2,)
+    with pytest.raises(ValueError, match="pixels_agent_pos"):
+        policy.select_action(np.zeros(20))
+
+
+def test_resume_equals_an_uninterrupted_run(demo_path, tmp_path, monkeypatch):
+    import hgar_policy.train as train_module
+
+    args = dict(data=str(demo_path), steps=8, **SMALL)  # checkpoints at steps 4 and 8
+    train(TrainArgs(out=str(tmp_path / "straight"), **args))
+    real = train_module.validate
+    calls = []
+
+    def interrupted(*a, **kw):  # Ctrl-C at step 8, after the step-4 checkpoint
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(train_module, "validate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainArgs(out=str(tmp_path / "resumed"), **args))
+    monkeypatch.setattr(train_module, "validate", real)
+    state = torch.load(tmp_path / "resumed" / "checkpoint" / "train_state.pt", weights_only=True)
+    assert int(state["step"]) == 4
+    train(TrainArgs(out=str(tmp_path / "resumed"), resume=True, **args))
+    a = torch.load(tmp_path / "straight" / "checkpoint" / "train_state.pt", weights_only=True)
+    b = torch.load(tmp_path / "resumed" / "checkpoint" / "train_state.pt", weights_only=True)
+    assert int(b["step"]) == 8
+    for part in ("policy", "ema"):
+        for k in a[part]:
+            torch.testing.assert_close(a[part][k], b[part][k], rtol=0, atol=0, msg=f"{part}.{k}")
+
+
+def test_ddp_two_processes_on_cpu(demo_path, tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "hgar_policy.train", "--data", str(demo_path), "--out", str(tmp_path / "ddp"), "--steps", "2",
+           "--batch-size", "4", "--warmup", "1", "--val-every", "2", "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert HGARPolicy.from_pretrained(tmp_path / "ddp" / "checkpoint") is not None
