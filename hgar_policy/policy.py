@@ -214,7 +214,10 @@ class HGARPolicy(nn.Module):
             state = load_file(str(directory / WEIGHTS), device=str(device))
         except Exception as err:
             raise ValueError(f"{directory / WEIGHTS}: unreadable weights ({err})") from err
-        missing, unexpected = policy.load_state_dict(state, strict=False)
+        try:
+            missing, unexpected = policy.load_state_dict(state, strict=False)
+        except RuntimeError as err:  # a tensor of another shape
+            raise ValueError(f"{directory / WEIGHTS}: weights do not fit {directory / CONFIG} ({err})") from err
         if missing or unexpected:
             raise ValueError(f"{directory / WEIGHTS}: weights do not fit the config "
                              f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
