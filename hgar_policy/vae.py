@@ -1,5 +1,4 @@
-"""Image tokeniser: a small KL-VAE trained on the demonstration frames, or a diffusers ``AutoencoderKL``
-loaded from a local directory (no download: pass the path of a saved model).
+"""Image tokeniser: a small KL-VAE trained on the demonstration frames (the first stage of pretraining).
 
 Frames are (B, 3, H, W) floats in [-1, 1]; latents are (B, C, H/8, W/8). ``latent_scale`` rescales the
 latents to unit variance (fitted on the training frames, as Stable Diffusion's scaling factor).
@@ -62,26 +61,6 @@ class SmallKLVAE(nn.Module):
         rec = F.mse_loss(recon, x)
         kl = 0.5 * (mean**2 + logvar.exp() - 1 - logvar).mean()
         return rec + kl_weight * kl, {"rec": rec.detach(), "kl": kl.detach()}
-
-
-class DiffusersVAE(nn.Module):
-    """A diffusers ``AutoencoderKL`` from a local directory, behind the same encode/decode interface."""
-
-    def __init__(self, path: str):
-        super().__init__()
-        try:
-            from diffusers import AutoencoderKL
-        except ImportError as err:
-            raise ImportError("loading a diffusers VAE needs diffusers: pip install 'hgar[diffusers]'") from err
-        self.model = AutoencoderKL.from_pretrained(path, local_files_only=True)
-        self.latent_channels = self.model.config.latent_channels
-        self.register_buffer("latent_scale", torch.tensor(float(self.model.config.scaling_factor)))
-
-    def encode(self, x):
-        return self.model.encode(x).latent_dist.mean * self.latent_scale
-
-    def decode(self, z):
-        return self.model.decode(z / self.latent_scale).sample
 
 
 def images_to_tensor(images) -> torch.Tensor:
