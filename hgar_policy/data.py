@@ -11,14 +11,22 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hgar_env import pusht_geometry as geom
 from hgar_env.dataset import Demos, Windows
 from hgar_policy.config import HGARConfig
 from hgar_policy.normalize import Normalizer
 
 
 def lowdim_obs(data: dict[str, np.ndarray]) -> np.ndarray:
-    """The low-dim observation of the PushT family: 9 T keypoints then the agent, (T, 20)."""
-    return np.concatenate([data["keypoint"].reshape(len(data["keypoint"]), -1), data["state"][:, :2]], axis=1)
+    """The low-dim observation of the PushT family, as the env's ``keypoints`` obs_type: 9 T keypoints,
+    the agent, and for PushT-M the goal T's 9 keypoints: (T, 20) or (T, 38)."""
+    parts = [data["keypoint"].reshape(len(data["keypoint"]), -1), data["state"][:, :2]]
+    if "goal_state" in data:
+        x, y, a = (data["goal_state"][:, i : i + 1] for i in range(3))
+        u, v = (np.array(geom.KEYPOINTS)[:, i][None] for i in range(2))  # (1, 9)
+        gx, gy = x + np.cos(a) * u - np.sin(a) * v, y + np.sin(a) * u + np.cos(a) * v  # (T, 9)
+        parts.append(np.stack([gx, gy], axis=-1).reshape(len(x), -1))
+    return np.concatenate(parts, axis=1)
 
 
 def fit_normalizer(demos: Demos, cfg: HGARConfig) -> Normalizer:

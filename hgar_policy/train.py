@@ -25,7 +25,7 @@ import torch
 import hgar_env
 from hgar_env import dataset
 from hgar_policy.config import PRESETS, preset
-from hgar_policy.data import TrainingData, fit_normalizer
+from hgar_policy.data import TrainingData, fit_normalizer, lowdim_obs
 from hgar_policy.policy import HGARPolicy
 
 STATE = "train_state.pt"
@@ -145,7 +145,8 @@ def train(args: TrainArgs) -> dict:
     split = np.random.default_rng(args.seed).permutation(demos.n_episodes)
     n_val = max(1, int(round(args.val_episodes * demos.n_episodes)))
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
-    cfg = preset(args.preset, obs_mode=args.obs_mode, env_id=env_id,
+    first_step = {k: v[:1] for k, v in demos.data.items()}
+    cfg = preset(args.preset, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
                  instructions=tuple(demos.attrs.get("instructions", ())))
     normalizer = fit_normalizer(demos, cfg)
     policy = HGARPolicy(cfg, normalizer).to(device)

@@ -215,3 +215,20 @@ def test_policy_chunks_replans_and_resets_per_env():
     assert policy._bank.count.tolist() == [1, 1, 1]  # the first executed chunk entered each bank
     policy.select_action(obs, episode_start=np.array([False, True, False]))
     assert policy._bank.count.tolist() == [2, 0, 2] and calls[-1] == [0, 1, 2]
+
+
+def test_lowdim_obs_matches_the_envs_keypoints_observation():
+    """Training's low-dim vector is exactly what the env's ``keypoints`` obs_type gives, PushT-M included."""
+    import gymnasium as gym
+    from hgar_env import collect, make_expert
+    from hgar_policy.data import lowdim_obs
+
+    for env_id, size in (("HGAR-PushT-v0", 20), ("HGAR-PushT-M-v0", 38)):
+        arrays, _ = collect.record_episode(gym.make(env_id, obs_type="pixels_agent_pos"), make_expert(env_id), seed=4)
+        env = gym.make(env_id, obs_type="keypoints")
+        obs, _ = env.reset(seed=4)
+        vec = lowdim_obs(arrays)
+        assert vec.shape[1] == size
+        np.testing.assert_allclose(vec[0], obs, atol=1e-9)
+        obs, *_ = env.step(arrays["action"][0])
+        np.testing.assert_allclose(vec[1], obs, atol=1e-9)
