@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import statistics
 import sys
 import time
@@ -121,8 +122,6 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
     settings = {"env_id": env_id, "seed_start": seed_start, "obs_size": obs_size, "keep_failures": keep_failures}
     staging_dir = out.with_name(out.name + ".partial")
     if overwrite and staging_dir.exists():
-        import shutil
-
         shutil.rmtree(staging_dir)
     staging = Staging(out, settings)
     env = gym.make(env_id, obs_type="pixels_agent_pos", observation_width=obs_size, observation_height=obs_size)
@@ -188,8 +187,6 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
         "hgar_version": _version(),
     }
     dataset.write(out, loaded, meta, attrs)
-    import shutil
-
     shutil.rmtree(staging.dir)
     return stats
 

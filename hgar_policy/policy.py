@@ -183,15 +183,7 @@ class HGARPolicy(nn.Module):
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         save_file(state, str(tmp / WEIGHTS), metadata={"type": "hgar-policy", "version": "1"})
         self.normalizer.save(tmp / NORMALIZER)
-        if directory.exists():
-            old = directory.with_name(f".{directory.name}.old")
-            if old.exists():
-                _rmtree(old)
-            directory.rename(old)
-            tmp.rename(directory)
-            _rmtree(old)
-        else:
-            tmp.rename(directory)
+        replace_dir(tmp, directory)
         return directory
 
     @classmethod
@@ -224,7 +216,16 @@ class HGARPolicy(nn.Module):
         return policy.to(device).eval()
 
 
-def _rmtree(path: Path) -> None:
+def replace_dir(new: Path, target: Path) -> None:
+    """Put the complete directory ``new`` at ``target``; an old ``target`` is moved aside first and
+    removed last, so a complete one always exists."""
     import shutil
 
-    shutil.rmtree(path, ignore_errors=True)
+    if target.exists():
+        old = target.with_name(f".{target.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        target.rename(old)
+        new.rename(target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        new.rename(target)

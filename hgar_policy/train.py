@@ -26,7 +26,7 @@ import hgar_env
 from hgar_env import dataset
 from hgar_policy.config import PRESETS, preset
 from hgar_policy.data import TrainingData, fit_normalizer, lowdim_obs
-from hgar_policy.policy import HGARPolicy
+from hgar_policy.policy import HGARPolicy, replace_dir
 
 STATE = "train_state.pt"
 
@@ -210,13 +210,7 @@ def train(args: TrainArgs) -> dict:
                  "sched": sched.state_dict(), "torch_rng": torch.get_rng_state(),
                  "numpy_rng": json.dumps(rng.bit_generator.state), "step": torch.tensor(step)}
         torch.save(state, out / "checkpoint.tmp-policy" / STATE)
-        target = out / "checkpoint"
-        if target.exists():
-            target.rename(out / ".checkpoint.old")
-        (out / "checkpoint.tmp-policy").rename(target)
-        import shutil
-
-        shutil.rmtree(out / ".checkpoint.old", ignore_errors=True)
+        replace_dir(out / "checkpoint.tmp-policy", out / "checkpoint")
 
     policy.train()
     while step < args.steps:
