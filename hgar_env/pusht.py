@@ -56,7 +56,7 @@ class PushTEnv(gym.Env):
     | obs_type | content |
     |---|---|
     | ``state`` | ``Box(5,) float64``: agent x, agent y, block x, block y (px, 0..512), block angle (rad, 0..2 pi) |
-    | ``keypoints`` | ``Box(20,) float64``: 9 T keypoints (8 rectangle corners, bar then stem, and the centre of gravity) then the agent, (x, y) each, px |
+    | ``keypoints`` | ``Box(20,) float64``: 9 T keypoints (8 rectangle corners, bar then stem, and the centre of gravity) then the agent, (x, y) each, px; T points within 121 px of the table (a reset may leave the T over a wall) |
     | ``pixels`` | ``Box(H, W, 3) uint8``: top view, the goal T in green, default 96 x 96 |
     | ``pixels_agent_pos`` | ``Dict(pixels, agent_pos=Box(2,) float64)`` |
 
@@ -137,7 +137,10 @@ class PushTEnv(gym.Env):
                 np.zeros(5), np.array([TABLE] * 4 + [2 * math.pi]), dtype=np.float64
             )
         if self.obs_type == "keypoints":
-            return spaces.Box(0.0, TABLE, shape=(20,), dtype=np.float64)
+            reach = geom.KEYPOINT_REACH
+            low = np.array([-reach] * 18 + [0.0] * 2)
+            high = np.array([TABLE + reach] * 18 + [TABLE] * 2)
+            return spaces.Box(low, high, dtype=np.float64)
         if self.obs_type == "pixels":
             return pixels
         return spaces.Dict({"pixels": pixels, "agent_pos": agent_pos})

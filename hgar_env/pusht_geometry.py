@@ -22,6 +22,9 @@ COG = (0.0, 45.0)  # centre of gravity in the body frame: the mean of the two re
 HULL_RADIUS = max(math.hypot(u - COG[0], v - COG[1]) for u, v in HULL)  # 76.5: reach from the CoG
 # Keypoints: the 8 rectangle corners (bar, then stem) and the CoG, in the body frame.
 KEYPOINTS = BAR + STEM + (COG,)
+# How far a keypoint can lie from the body origin (the stem's far corners, 121 px). The peers' reset may
+# leave the T overlapping a wall, so keypoints are bounded through the origin, which stays on the table.
+KEYPOINT_REACH = max(math.hypot(u, v) for u, v in KEYPOINTS)
 
 
 def to_world(pose: tuple[float, float, float], points) -> list[tuple[float, float]]:

@@ -67,8 +67,12 @@ class PushTMEnv(PushTEnv):
                 np.concatenate([base.high, goal_state.high]),
                 dtype=np.float64,
             )
-        if self.obs_type == "keypoints":
-            return spaces.Box(0.0, TABLE, shape=(38,), dtype=np.float64)
+        if self.obs_type == "keypoints":  # the goal T lies inside the walls
+            return spaces.Box(
+                np.concatenate([base.low, np.zeros(18)]),
+                np.concatenate([base.high, np.full(18, TABLE)]),
+                dtype=np.float64,
+            )
         if self.obs_type == "pixels":
             return base
         return spaces.Dict({**base.spaces, "goal_state": goal_state, "goal_pixels": base["pixels"]})

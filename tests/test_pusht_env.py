@@ -51,6 +51,21 @@ def test_gymnasium_and_sb3_check_env(env_id, obs_type):
 
 
 @pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("obs_type", ("state", "keypoints"))
+def test_reset_obs_in_space_when_the_t_starts_over_a_wall(env_id, obs_type):
+    # The peers' reset can leave the T overlapping the bottom wall (seed 63 reaches y = 513.5 px); the
+    # space must hold those observations too, for every seed, not only the ones check_env happens to draw.
+    env = gym.make(env_id, obs_type=obs_type).unwrapped
+    over_wall = 0
+    for seed in range(400):
+        obs, info = env.reset(seed=seed)
+        assert obs in env.observation_space, seed
+        x, y, a = info["block_pose"]
+        over_wall += geom.wall_penetration(x, y, a, 7.0, 504.0) > 0
+    assert over_wall > 0  # the case did occur
+
+
+@pytest.mark.parametrize("env_id", IDS)
 @pytest.mark.parametrize("obs_type", OBS_TYPES)
 def test_same_seed_same_rollout_and_obs_in_space(env_id, obs_type):
     env_a, env_b = gym.make(env_id, obs_type=obs_type), gym.make(env_id, obs_type=obs_type)
