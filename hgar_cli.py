@@ -14,6 +14,8 @@ import sys
 COMMANDS = {
     "collect": ("hgar_env.collect", "main", "record scripted-expert demonstrations into a dataset"),
     "pretrain": ("hgar_policy.train", "main", "imitation pretraining of H-GAR on a dataset"),
+    "eval": ("hgar_policy.evaluate", "main", "closed-loop evaluation of a policy over fixed seeds, with a report"),
+    "compare": ("hgar_policy.report", "compare_main", "one table and bar plot of several evaluation runs"),
 }
 
 

@@ -57,17 +57,30 @@ class NoiseSchedule:
         return mean, sigma.expand_as(mean)
 
     @torch.no_grad()
-    def sample(self, eps_fn, shape, n_steps: int, eta: float = 0.0, generator: torch.Generator | None = None,
-               device=None, dtype=torch.float32) -> torch.Tensor:
-        """x_0 from pure noise with ``n_steps`` respaced steps; ``eps_fn(x_t, t_tensor) -> eps``."""
-        x = torch.randn(shape, generator=generator, device=device, dtype=dtype)
+    def sample(self, eps_fn, shape, n_steps: int, eta: float = 0.0, generator=None, device=None,
+               dtype=torch.float32) -> torch.Tensor:
+        """x_0 from pure noise with ``n_steps`` respaced steps; ``eps_fn(x_t, t_tensor) -> eps``.
+
+        ``generator``: None (torch's global RNG), one ``torch.Generator``, or one per batch row, so that a
+        row's sample does not depend on the rows beside it (evaluation with any number of envs)."""
+        x = randn(shape, generator, device, dtype)
         steps = self.timesteps(n_steps)
         for t, t_prev in zip(steps, steps[1:] + [-1]):
             eps = eps_fn(x, torch.full((shape[0],), t, dtype=torch.long, device=x.device))
             mean, std = self.step(eps, x, t, t_prev, eta)
-            noise = torch.randn(shape, generator=generator, device=device, dtype=dtype) if t_prev >= 0 else 0.0
+            noise = randn(shape, generator, device, dtype) if t_prev >= 0 and eta > 0 else 0.0
             x = mean + std * noise
         return x
+
+
+def randn(shape, generator=None, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Standard normal noise; ``generator`` is None, a ``torch.Generator`` or a sequence of them, one per
+    row of ``shape[0]`` (each row then drawn from its own)."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+    if len(generator) != shape[0]:
+        raise ValueError(f"{len(generator)} generators for {shape[0]} rows")
+    return torch.stack([torch.randn(tuple(shape[1:]), generator=g, device=device, dtype=dtype) for g in generator])
 
 
 def log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,9 @@ import torch.nn.functional as F
 
 class MemoryBank:
     def __init__(self, batch: int, capacity: int, dim: int, strategy: str = "similarity",
-                 device=None, dtype=torch.float32, generator: torch.Generator | None = None):
+                 device=None, dtype=torch.float32, generator=None):
+        """``generator`` (the ``random`` strategy's draws): None, one ``torch.Generator``, or a list with one
+        per sample, so that a sample's bank does not depend on the samples beside it."""
         if strategy not in ("similarity", "fifo", "random"):
             raise ValueError(f"unknown bank strategy {strategy!r}; valid: similarity, fifo, random")
         self.capacity, self.strategy, self.generator = capacity, strategy, generator
@@ -57,7 +59,7 @@ class MemoryBank:
         elif self.strategy == "fifo":
             drop = torch.zeros(B, dtype=torch.long, device=x.device)
         else:
-            drop = torch.randint(0, C, (B,), generator=self.generator, device="cpu").to(x.device)
+            drop = self._random_drop(valid).to(x.device)
         keep = torch.arange(C, device=x.device)[None] + (torch.arange(C, device=x.device)[None] >= drop[:, None]).long()
         reduced = ext.gather(1, keep[..., None].expand(-1, -1, ext.shape[-1]))  # (B, C, D)
         if self.strategy == "similarity":
@@ -65,6 +67,15 @@ class MemoryBank:
         new = torch.where(full[:, None, None], reduced, appended)
         self.entries = torch.where(valid[:, None, None], new, self.entries)
         self.count = torch.where(valid & ~full, self.count + 1, self.count)
+
+    def _random_drop(self, valid: torch.Tensor) -> torch.Tensor:
+        """Which of the C + 1 entries each full bank drops under the ``random`` strategy: (B,)."""
+        B, C = self.entries.shape[:2]
+        g = self.generator
+        if g is None or isinstance(g, torch.Generator):
+            return torch.randint(0, C, (B,), generator=g)
+        # one generator per sample, drawn from only where an entry goes in
+        return torch.tensor([int(torch.randint(0, C, (1,), generator=gi)) if v else 0 for gi, v in zip(g, valid.tolist())])
 
     def extend(self, x: torch.Tensor, valid: torch.Tensor) -> None:
         """Insert a sequence ``x`` (B, P, D), oldest first, where ``valid`` (B, P) is True; the valid

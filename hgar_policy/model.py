@@ -208,7 +208,10 @@ class HGARModel(nn.Module):
             nn.Sequential(nn.Linear(cfg.n_action_steps * cfg.action_dim, D), nn.SiLU(), nn.Linear(D, D))
             if cfg.use_iaar and cfg.use_bank else None
         )
-        self.obs_schedule = NoiseSchedule(cfg.train_steps)
+        # The cosine schedule's last alpha-bar is ~2e-7, so the first x0 estimate divides the noise error
+        # by ~5e-4: clip it to the tokens' range, or the sample blows up. Low-dim tokens are min-max
+        # normalised to [-1, 1]; VAE latents have unit variance (|z| < 4 on PushT frames).
+        self.obs_schedule = NoiseSchedule(cfg.train_steps, clip_sample=1.0 if cfg.obs_mode == "lowdim" else 5.0)
         self.action_schedule = NoiseSchedule(cfg.train_steps, clip_sample=1.0)  # actions live in [-1, 1]
         self.apply(self._init_weights)
         # zero-init: each diffusion head starts by predicting zero noise, each AdaLN block as identity
@@ -360,8 +363,13 @@ class HGARModel(nn.Module):
         return out
 
     def _sample_tokens(self, cond, n_steps, generator):
+        """Tokens (B, F, N, Dt) denoised per token from their conditions (B, F, N, D)."""
         shape = (*cond.shape[:-1], self.cfg.token_dim)
+        per_row = shape[1] * shape[2]
         flat_cond = cond.reshape(-1, cond.shape[-1])
-        x = self.obs_schedule.sample(lambda x, t: self.obs_head(x, t, flat_cond), (flat_cond.shape[0], shape[-1]),
-                                     n_steps, generator=generator, device=cond.device)
-        return x.view(shape)
+
+        def eps_fn(x, t):  # the head works on single tokens; t is per batch row
+            eps = self.obs_head(x.reshape(-1, shape[-1]), t.repeat_interleave(per_row), flat_cond)
+            return eps.view(shape)
+
+        return self.obs_schedule.sample(eps_fn, shape, n_steps, generator=generator, device=cond.device)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import time
 from collections import deque
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from hgar_policy.memory import MemoryBank
 from hgar_policy.model import HGARModel
 from hgar_policy.normalize import Normalizer
 from hgar_policy.text import make_text_encoder
-from hgar_policy.vae import SmallKLVAE, images_to_tensor, patchify
+from hgar_policy.vae import SmallKLVAE, images_to_tensor, patchify, tensor_to_images, unpatchify
 
 CONFIG, WEIGHTS, NORMALIZER = "config.json", "model.safetensors", "normalizer.safetensors"
 
@@ -44,7 +45,14 @@ class HGARPolicy(nn.Module):
         # the image tokeniser, trained as the first stage of pretraining and saved with the policy
         self.vae = SmallKLVAE(cfg.latent_channels) if cfg.obs_mode == "pixels" else None
         self._envs = 0
-        self.generator = None
+        self._generators: list[torch.Generator | None] = []
+        # Closed-loop options. ``batch_invariant``: predict each env's chunk on its own, so its actions are
+        # bit-identical however many envs run beside it (batched matmuls round differently per batch size).
+        # ``keep_frames``: also sample the goal and intermediate frames, decoded, into ``predicted_frames``.
+        self.batch_invariant = False
+        self.keep_frames = False
+        self.predicted_frames: dict[int, np.ndarray] = {}  # env -> (F, H, W, 3) uint8 or (F, obs_dim) floats
+        self.chunk_seconds: list[float] = []  # wall time of each chunk prediction, per env
 
     # -- training contract ----------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
@@ -61,12 +69,40 @@ class HGARPolicy(nn.Module):
         self._queue = [deque() for _ in range(self._envs)]
         self._executed = [[] for _ in range(self._envs)]
         device = next(self.parameters()).device
+        self._generators = [None] * self._envs
+        self.predicted_frames = {}
         self._bank = MemoryBank(self._envs, self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
+
+    def seed(self, seeds) -> None:
+        """Give each env its own random stream (sampling noise, the ``random`` bank's draws), seeded from
+        ``seeds`` (one int per env; None to use torch's global RNG). An env's actions then depend only on
+        its seed and its observations, not on how many envs run beside it. Call it when episodes start."""
+        seeds = [seeds] if isinstance(seeds, int) or seeds is None else list(seeds)
+        if self._envs != len(seeds):
+            self.reset(len(seeds))
+        device = next(self.parameters()).device
+        for i, s in enumerate(seeds):
+            self.seed_env(i, s, device)
+
+    def seed_env(self, i: int, seed: int | None, device=None) -> None:
+        """Reseed env ``i``'s random stream (see ``seed``)."""
+        device = device or next(self.parameters()).device
+        self._generators[i] = None if seed is None else torch.Generator(device).manual_seed(int(seed))
+        self._bank.generator = self._generators if all(g is not None for g in self._generators) else None
+
+    def _generator(self, envs: list[int]):
+        gens = [self._generators[i] for i in envs]
+        if all(g is None for g in gens):
+            return None
+        if any(g is None for g in gens):
+            raise RuntimeError("some envs are seeded and some are not: seed all of them (HGARPolicy.seed)")
+        return gens
 
     def _reset_env(self, i: int) -> None:
         self._history[i].clear()
         self._queue[i].clear()
         self._executed[i] = []
+        self.predicted_frames.pop(i, None)
         self._bank.reset(torch.arange(self._envs, device=self._bank.count.device) == i)
 
     def _check_obs(self, obs):
@@ -139,6 +175,9 @@ class HGARPolicy(nn.Module):
         return hist[:: self.cfg.obs_stride]
 
     def _predict_chunks(self, envs: list[int]) -> np.ndarray:
+        if self.batch_invariant and len(envs) > 1:
+            return np.concatenate([self._predict_chunks([i]) for i in envs])
+        start = time.perf_counter()
         device = next(self.parameters()).device
         # the chunks executed since the last call enter the bank first
         for i in envs:
@@ -155,8 +194,30 @@ class HGARPolicy(nn.Module):
         sel = torch.as_tensor(envs, device=device)
         bank = MemoryBank(len(envs), self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
         bank.load_state({"entries": self._bank.entries[sel], "count": self._bank.count[sel]})
-        out = self.net.predict(tokens, text, agent_pos, bank=bank if self.cfg.use_bank else None, generator=self.generator)
-        return self.normalizer.unnormalize("action", out["action"]).cpu().numpy()  # (B, H, Da)
+        out = self.net.predict(tokens, text, agent_pos, bank=bank if self.cfg.use_bank else None,
+                               generator=self._generator(envs), with_frames=self.keep_frames)
+        actions = self.normalizer.unnormalize("action", out["action"]).cpu().numpy()  # (B, H, Da)
+        if self.keep_frames:
+            for i, frames in zip(envs, self.decode_frames(out["frames"])):
+                self.predicted_frames[i] = frames
+        elapsed = time.perf_counter() - start
+        self.chunk_seconds.extend([elapsed / len(envs)] * len(envs))
+        return actions
+
+    def decode_frames(self, tokens: torch.Tensor) -> np.ndarray:
+        """Predicted frame tokens (B, F, N, Dt) -> images (B, F, H, W, 3) uint8 through the VAE decoder, or
+        for a low-dim policy the observation vectors (B, F, obs_dim) in env units."""
+        B, F_ = tokens.shape[:2]
+        if self.cfg.obs_mode == "lowdim":
+            return self.normalizer.unnormalize("obs", tokens[:, :, 0]).cpu().numpy()
+        latents = unpatchify(tokens.flatten(0, 1), self.cfg.patch_size, self.cfg.latent_channels)
+        images = tensor_to_images(self.vae.decode(latents))
+        return images.view(B, F_, *images.shape[1:]).cpu().numpy()
+
+    @property
+    def obs_type(self) -> str:
+        """The env ``obs_type`` this policy reads."""
+        return "keypoints" if self.cfg.obs_mode == "lowdim" else "pixels_agent_pos"
 
     @torch.no_grad()
     def predict_action_chunk(self, obs) -> np.ndarray:
@@ -221,6 +282,9 @@ def replace_dir(new: Path, target: Path) -> None:
     removed last, so a complete one always exists."""
     import shutil
 
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(new, 0o777 & ~umask)  # mkdtemp made it private
     if target.exists():
         old = target.with_name(f".{target.name}.old")
         shutil.rmtree(old, ignore_errors=True)

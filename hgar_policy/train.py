@@ -13,7 +13,6 @@ import csv
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from hgar_env import dataset
 from hgar_policy.config import PRESETS, preset
 from hgar_policy.data import TrainingData, fit_normalizer, lowdim_obs
 from hgar_policy.policy import HGARPolicy, replace_dir
+from hgar_policy.provenance import git_revision
 
 STATE = "train_state.pt"
 
@@ -62,14 +62,6 @@ def _lr_lambda(args: TrainArgs):
         progress = (step - args.warmup) / max(1, args.steps - args.warmup)
         return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
     return f
-
-
-def _git_revision() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent,
-                              check=True).stdout.strip()
-    except Exception:
-        return "unknown"
 
 
 @torch.no_grad()
@@ -147,7 +139,8 @@ def train(args: TrainArgs) -> dict:
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
     first_step = {k: v[:1] for k, v in demos.data.items()}
     cfg = preset(args.preset, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
-                 instructions=tuple(demos.attrs.get("instructions", ())))
+                 instructions=tuple(demos.attrs.get("instructions", ())),
+                 extra={"demo_seeds": [int(demos.meta["episode_seeds"].min()), int(demos.meta["episode_seeds"].max())]})
     normalizer = fit_normalizer(demos, cfg)
     policy = HGARPolicy(cfg, normalizer).to(device)
     state, stage1 = None, {}
@@ -192,7 +185,7 @@ def train(args: TrainArgs) -> dict:
         return _train_loop_worker(args, model, policy, ema, optim, sched, trainable, train_data, rng, step, device)
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": vars(args), "config": json.loads(cfg.to_json()),
-                                              "git_revision": _git_revision(), "device": device}, indent=1))
+                                              "git_revision": git_revision(), "device": device}, indent=1))
     log_file = (out / "log.csv").open("a", newline="")
     log = csv.writer(log_file)
     if step == 0:

@@ -187,7 +187,7 @@ def test_save_load_round_trip_and_refusals(tmp_path):
     for (k, a), (_, b) in zip(policy.state_dict().items(), loaded.state_dict().items()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=k)
     obs = np.random.default_rng(0).uniform(50, 450, 20)
-    policy.generator, loaded.generator = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    policy.seed(0), loaded.seed(0)
     np.testing.assert_array_equal(policy.eval().predict_action_chunk(obs), loaded.predict_action_chunk(obs))
     with pytest.raises(ValueError, match="trained on HGAR-PushT-v0, not HGAR-PushT-M-v0"):
         HGARPolicy.from_pretrained(tmp_path / "ckpt", env_id="HGAR-PushT-M-v0")

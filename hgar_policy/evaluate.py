@@ -1,0 +1,443 @@
+"""Scripted closed-loop evaluation: ``hgar eval`` and ``evaluate()``.
+
+    hgar eval --policy runs/pretrain/pusht_lowdim_tiny/checkpoint --num-envs 2
+    hgar eval --policy expert --task pusht-m --seed-start 0 --episodes 100
+
+Episodes run in a Gymnasium vector env (sync or async) with autoreset off. The harness starts each
+episode itself with the next seed of a fixed range (default 50 seeds from 100000, disjoint from the
+demonstrations' 0, 1, ...), and every agent draws its randomness from a stream seeded by the episode's
+seed, so an episode depends on its seed alone: the metrics are identical with 1 or N envs, sync or
+async. An env whose seeds are used up is reset with its last seed and idles; its steps are not counted.
+
+Policies: an H-GAR checkpoint directory, ``expert`` (the task's scripted expert), ``random`` (uniform
+actions), or any object with ``select_action(obs, episode_start)`` or SB3's ``predict(obs, state,
+episode_start, deterministic)`` (through the Python function).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import hgar_env
+from hgar_policy.policy import HGARPolicy
+
+SEED_START, EPISODES = 100000, 50
+
+
+# -- agents: one adapter per kind of policy, all driven the same way -----------------------------------
+class Agent:
+    """``start(i, seed)`` when env i begins an episode; ``act(obs, infos, active) -> (num_envs, Da)``."""
+
+    obs_type = "state"
+    frames = False  # whether ``predicted(i)`` can return predicted future observations
+
+    def start(self, i: int, seed: int) -> None: ...
+
+    def act(self, obs, infos: list[dict], active: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def predicted(self, i: int):
+        return None
+
+    def chunk_seconds(self) -> list[float]:
+        return []
+
+
+class HGARAgent(Agent):
+    def __init__(self, policy: HGARPolicy, batch_invariant: bool = True, keep_frames: bool = False):
+        self.policy, self.obs_type, self.frames = policy, policy.obs_type, keep_frames
+        policy.batch_invariant, policy.keep_frames = batch_invariant, keep_frames
+        policy.chunk_seconds = []
+        self._starting: dict[int, int] = {}  # env -> seed of the episode it starts
+
+    def start(self, i, seed):
+        self._starting[i] = seed
+
+    def act(self, obs, infos, active):
+        n = len(infos)
+        if self.policy._envs != n:
+            self.policy.reset(n)
+        for i, seed in self._starting.items():
+            self.policy.seed_env(i, seed)
+        starts = np.array([i in self._starting for i in range(n)])
+        self._starting = {}
+        return np.asarray(self.policy.select_action(obs, episode_start=starts))
+
+    def predicted(self, i):
+        return self.policy.predicted_frames.get(i)
+
+    def chunk_seconds(self):
+        return list(self.policy.chunk_seconds)
+
+
+class ExpertAgent(Agent):
+    """The task's scripted expert; it reads the simulator state from ``info``."""
+
+    def __init__(self, task: str):
+        self.task, self.experts = task, {}
+
+    def start(self, i, seed):
+        self.experts.setdefault(i, hgar_env.make_expert(self.task)).reset()
+
+    def act(self, obs, infos, active):
+        return np.stack([self.experts[i].act(info) for i, info in enumerate(infos)])
+
+
+class RandomAgent(Agent):
+    """Uniform actions in the action space, from a generator seeded per episode."""
+
+    def __init__(self, action_space: gym.spaces.Box):
+        self.space, self.rngs = action_space, {}
+
+    def start(self, i, seed):
+        self.rngs[i] = np.random.default_rng(seed)
+
+    def act(self, obs, infos, active):
+        lo, hi = self.space.low, self.space.high
+        return np.stack([self.rngs[i].uniform(lo, hi).astype(self.space.dtype) for i in range(len(infos))])
+
+
+class ObjectAgent(Agent):
+    """Any object with ``select_action(obs, episode_start)`` or SB3's ``predict``, on batched obs."""
+
+    def __init__(self, policy, obs_type: str):
+        if not (hasattr(policy, "select_action") or hasattr(policy, "predict")):
+            raise TypeError(f"{type(policy).__name__} has neither select_action() nor predict()")
+        self.policy, self.obs_type, self._starts = policy, obs_type, {}
+
+    def start(self, i, seed):
+        self._starts[i] = True
+
+    def act(self, obs, infos, active):
+        starts = np.array([self._starts.pop(i, False) for i in range(len(infos))])
+        if hasattr(self.policy, "select_action"):
+            return np.asarray(self.policy.select_action(obs, episode_start=starts))
+        return np.asarray(self.policy.predict(obs, state=None, episode_start=starts, deterministic=True)[0])
+
+
+def make_agent(policy, env_id: str, obs_type: str | None = None, batch_invariant: bool = True,
+               keep_frames: bool = False) -> tuple[Agent, dict]:
+    """A policy ("expert", "random", an ``HGARPolicy`` or any object with ``select_action``/``predict``)
+    -> (agent, description)."""
+    if isinstance(policy, HGARPolicy):
+        return HGARAgent(policy, batch_invariant, keep_frames), {"kind": "hgar", **_describe(policy)}
+    if isinstance(policy, (str, Path)) and str(policy) == "expert":
+        return ExpertAgent(env_id), {"kind": "expert"}
+    if isinstance(policy, (str, Path)) and str(policy) == "random":
+        return RandomAgent(_action_space(env_id)), {"kind": "random"}
+    if isinstance(policy, (str, Path)):
+        raise ValueError(f"unknown policy {str(policy)!r}: load checkpoints with HGARPolicy.from_pretrained")
+    return ObjectAgent(policy, obs_type or "state"), {"kind": type(policy).__name__}
+
+
+def _describe(policy: HGARPolicy) -> dict:
+    import hashlib
+
+    text = policy.cfg.to_json()
+    return {"config_sha256": hashlib.sha256(text.encode()).hexdigest()[:16], "preset_width": policy.cfg.width,
+            "obs_mode": policy.cfg.obs_mode, "demo_seeds": policy.cfg.extra.get("demo_seeds")}
+
+
+# -- episodes ------------------------------------------------------------------------------------------
+@dataclass
+class Episode:
+    seed: int
+    length: int = 0
+    ret: float = 0.0
+    success: bool = False  # info["is_success"] at any step
+    score: float | None = None  # max of info["reward_coverage"] (the PushT score), where the env gives it
+    terminated: bool = False
+    truncated: bool = False
+    stages: dict = field(default_factory=dict)  # stage -> completed at any step
+    first_success: int | None = None
+
+    def add(self, reward: float, info: dict, terminated: bool, truncated: bool) -> None:
+        self.length += 1
+        self.ret += float(reward)
+        if info.get("is_success") and not self.success:
+            self.success, self.first_success = True, self.length
+        if "reward_coverage" in info:
+            self.score = max(self.score or 0.0, float(info["reward_coverage"]))
+        for name, done in (info.get("stages") or {}).items():
+            self.stages[name] = bool(self.stages.get(name, False) or done)
+        self.terminated, self.truncated = bool(terminated), bool(truncated)
+
+
+def _rows(info: dict, n: int) -> list[dict]:
+    """A vector env's info (arrays with ``_key`` masks, nested for dicts) -> one dict per env."""
+    rows = [{} for _ in range(n)]
+    for key, value in info.items():
+        if key.startswith("_"):
+            continue
+        mask = info.get(f"_{key}", np.ones(n, dtype=bool))
+        parts = _rows(value, n) if isinstance(value, dict) else None
+        for i in range(n):
+            if mask[i]:
+                rows[i][key] = parts[i] if parts is not None else value[i]
+    return rows
+
+
+def run_episodes(agent: Agent, env_id: str, seeds: list[int], num_envs: int = 1, vectorization: str = "sync",
+                 video_episodes: int = 0, env_kwargs: dict | None = None, max_episode_steps: int | None = None,
+                 progress: bool = True):
+    """Play one episode per seed. Returns (episodes sorted by seed, {seed: recorded frames} for the first
+    ``video_episodes`` seeds). A recorded episode keeps its rendered frames, its observations and, when
+    the agent predicts them, (step, predicted future observations) pairs."""
+    from tqdm import tqdm
+
+    if vectorization not in ("sync", "async"):
+        raise ValueError(f"vectorization must be 'sync' or 'async', got {vectorization!r}")
+    num_envs = max(1, min(num_envs, len(seeds)))
+    record = set(seeds[:video_episodes])
+    kwargs = {"obs_type": agent.obs_type, **(env_kwargs or {})}
+    if record:
+        kwargs["render_mode"] = "rgb_array"
+    spec = gym.spec(env_id)
+    if max_episode_steps is not None:
+        spec = dataclasses.replace(spec, max_episode_steps=max_episode_steps)
+    envs = gym.make_vec(spec, num_envs=num_envs, vectorization_mode=vectorization,
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED}, **kwargs)
+    todo = list(seeds)
+    slot = [todo.pop(0) for _ in range(num_envs)]
+    active = np.ones(num_envs, dtype=bool)
+    episodes, recordings = {}, {}
+    bar = tqdm(total=len(seeds), desc=f"eval {env_id}", unit="ep", disable=not progress, leave=False)
+    try:
+        obs, info = envs.reset(seed=slot)
+        infos = _rows(info, num_envs)
+        for i, s in enumerate(slot):
+            episodes[s] = Episode(s)
+            agent.start(i, s)
+        _record(recordings, record, slot, active, envs, obs, infos, agent, first=True)
+        while active.any():
+            actions = agent.act(obs, infos, active.copy())
+            obs, rewards, terms, truncs, info = envs.step(actions)
+            infos = _rows(info, num_envs)
+            done = terms | truncs  # an idle env (seeds used up) may end again: it is reset, not counted
+            ended = done & active
+            for i in np.flatnonzero(active):
+                episodes[slot[i]].add(rewards[i], infos[i], terms[i], truncs[i])
+            _record(recordings, record, slot, active & ~ended, envs, obs, infos, agent)
+            if done.any():
+                for i in np.flatnonzero(ended):
+                    bar.update(1)
+                    if todo:
+                        slot[i] = todo.pop(0)
+                        episodes[slot[i]] = Episode(slot[i])
+                        agent.start(i, slot[i])
+                    else:
+                        active[i] = False  # reset with its last seed, then idle
+                obs, info = envs.reset(seed=list(slot), options={"reset_mask": done})
+                for i, row in enumerate(_rows(info, num_envs)):
+                    if done[i]:
+                        infos[i] = row
+                _record(recordings, record, slot, ended & active, envs, obs, infos, agent, first=True)
+    finally:
+        bar.close()
+        envs.close()
+    return [episodes[s] for s in sorted(episodes)], recordings
+
+
+def _record(recordings, record, slot, rows, envs, obs, infos, agent, first=False) -> None:
+    """Store what the report shows for the recorded episodes (rendered frame, observation, prediction)."""
+    want = [i for i in np.flatnonzero(rows) if slot[i] in record]
+    if not want:
+        return
+    renders = envs.call("render")
+    for i in want:
+        rec = recordings.setdefault(slot[i], {"frames": [], "obs": [], "infos": [], "predictions": []})
+        if first:
+            rec.update(frames=[], obs=[], infos=[], predictions=[])
+        rec["frames"].append(renders[i])
+        rec["obs"].append(_obs_row(obs, i))
+        rec["infos"].append({k: infos[i].get(k) for k in ("coverage", "is_success", "stage", "stages")})
+        pred = None if first else agent.predicted(i)  # at a reset it would be the last episode's
+        if pred is not None and (not rec["predictions"] or rec["predictions"][-1][1] is not pred):
+            rec["predictions"].append((len(rec["obs"]) - 2, pred))  # made at the previous observation
+
+
+def _obs_row(obs, i):
+    if isinstance(obs, dict):
+        return {k: np.array(v[i]) for k, v in obs.items()}
+    return np.array(obs[i])
+
+
+# -- metrics -------------------------------------------------------------------------------------------
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion k / n (95 % for z = 1.96)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def metrics(episodes: list[Episode], chunk_seconds: list[float] = ()) -> dict:
+    n = len(episodes)
+    k = sum(e.success for e in episodes)
+    out = {
+        "episodes": n,
+        "success_rate": k / n,
+        "success_ci95": list(wilson(k, n)),
+        "mean_return": float(np.mean([e.ret for e in episodes])),
+        "mean_length": float(np.mean([e.length for e in episodes])),
+        "median_length": float(np.median([e.length for e in episodes])),
+        "terminated": sum(e.terminated for e in episodes),
+        "truncated": sum(e.truncated for e in episodes),
+    }
+    if all(e.score is not None for e in episodes):
+        out["score"] = float(np.mean([e.score for e in episodes]))
+    names = list(dict.fromkeys(name for e in episodes for name in e.stages))
+    if names:
+        out["stage_rates"] = {name: float(np.mean([e.stages.get(name, False) for e in episodes])) for name in names}
+    if chunk_seconds:
+        out["latency_ms_per_chunk_median"] = 1000 * float(np.median(chunk_seconds))
+        out["chunks"] = len(chunk_seconds)
+    return out
+
+
+# -- the whole evaluation ------------------------------------------------------------------------------
+def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_start: int = SEED_START,
+             num_envs: int = 1, vectorization: str = "sync", obs_type: str | None = None, out: str | Path | None = None,
+             videos: int = 3, batched: bool = False, progress: bool = True, device: str = "cpu",
+             max_episode_steps: int | None = None, command: str | None = None) -> dict:
+    """Evaluate ``policy`` on seeds ``seed_start, ..., seed_start + episodes - 1``; with ``out``, write the
+    run directory (results.json, episodes.csv, summary.md, videos, the prediction picture). Returns the
+    results dict. ``batched`` predicts all envs' chunks in one batch: faster, but the actions then depend
+    on the batch size in the last bits, so results are no longer identical across ``num_envs``."""
+    from hgar_policy import report
+    from hgar_policy.provenance import git_revision, package_versions
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+    path = None
+    if isinstance(policy, (str, Path)) and str(policy) not in ("expert", "random"):
+        path = Path(policy)
+        if not path.exists():
+            raise FileNotFoundError(f"no policy at {path}: give an H-GAR checkpoint directory, 'expert' or 'random'")
+        policy = HGARPolicy.from_pretrained(path, env_id=hgar_env.env_id(task) if task else None, device=device)
+    if task is None and not isinstance(policy, HGARPolicy):
+        raise ValueError("give the task (--task) for a policy that is not an H-GAR checkpoint")
+    env_id = hgar_env.env_id(task) if task else policy.cfg.env_id
+    agent, desc = make_agent(policy, env_id, obs_type, batch_invariant=not batched, keep_frames=videos > 0)
+    if path is not None:
+        desc["path"] = str(path)
+    _check_action_space(policy, env_id)
+    seeds = list(range(seed_start, seed_start + episodes))
+    _warn_demo_overlap(desc.get("demo_seeds"), seeds)
+    start = time.perf_counter()
+    eps, recordings = run_episodes(agent, env_id, seeds, num_envs, vectorization, video_episodes=videos,
+                                   max_episode_steps=max_episode_steps, progress=progress)
+    wall = time.perf_counter() - start
+    spec = gym.spec(env_id)
+    results = {
+        "command": command,
+        "env_id": env_id,
+        "env_version": spec.version,
+        "max_episode_steps": max_episode_steps or spec.max_episode_steps,
+        "policy": desc,
+        "seeds": {"start": seed_start, "count": episodes},
+        "num_envs": num_envs,
+        "vectorization": vectorization,
+        "batched": batched,
+        "metrics": metrics(eps),
+        "episodes": [vars(e) for e in eps],
+        "timing": _timing(agent.chunk_seconds(), wall, eps),
+        "git_revision": git_revision(),
+        "package_versions": package_versions(),
+    }
+    if out is not None:
+        report.write_run(results, recordings, Path(out), getattr(policy, "cfg", None))
+    return results
+
+
+def _check_action_space(policy, env_id: str) -> None:
+    """Refuse a policy whose actions do not fit the env's action space, naming both."""
+    space = _action_space(env_id)
+    if isinstance(policy, HGARPolicy):
+        theirs = (policy.cfg.action_dim,)
+    elif hasattr(policy, "action_space"):
+        theirs = tuple(policy.action_space.shape)
+    else:
+        return
+    if theirs != tuple(space.shape):
+        raise ValueError(f"the policy's actions have shape {theirs}; {env_id} takes {tuple(space.shape)} ({space})")
+
+
+def _action_space(env_id: str) -> gym.spaces.Space:
+    env = gym.make(env_id)
+    try:
+        return env.action_space
+    finally:
+        env.close()
+
+
+def _warn_demo_overlap(demo_seeds, seeds: list[int]) -> None:
+    if not demo_seeds:
+        return
+    lo, hi = demo_seeds
+    overlap = [s for s in seeds if lo <= s <= hi]
+    if overlap:
+        warnings.warn(f"{len(overlap)} evaluation seeds ({overlap[0]}..{overlap[-1]}) lie in the range of the "
+                      f"policy's demonstration seeds {lo}..{hi}: those episodes measure recall, not generalisation",
+                      stacklevel=3)
+
+
+def _timing(chunk_seconds: list[float], wall: float, eps: list[Episode]) -> dict:
+    out = {"wall_s": wall, "env_steps": sum(e.length for e in eps)}
+    out["env_steps_per_s"] = out["env_steps"] / wall
+    if chunk_seconds:
+        out["latency_ms_per_chunk_median"] = 1000 * float(np.median(chunk_seconds))
+        out["chunks"] = len(chunk_seconds)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hgar eval", description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True, help="an H-GAR checkpoint directory, 'expert' or 'random'")
+    p.add_argument("--task", help="task name or env id (default: the checkpoint's)")
+    p.add_argument("--episodes", type=int, default=EPISODES)
+    p.add_argument("--seed-start", type=int, default=SEED_START)
+    p.add_argument("--num-envs", type=int, default=2)
+    p.add_argument("--vectorization", choices=("sync", "async"), default="sync")
+    p.add_argument("--out", help="run directory (default runs/eval/<policy>-<task>)")
+    p.add_argument("--max-steps", type=int, help="episode step limit (default: the env's)")
+    p.add_argument("--videos", type=int, default=3, help="episodes to record as GIFs (the first seeds)")
+    p.add_argument("--batched", action="store_true",
+                   help="one batched prediction for all envs: faster, not bit-identical across --num-envs")
+    p.add_argument("--device", default="cuda" if _cuda() else "cpu")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    try:
+        task = args.task
+        name = Path(args.policy).parent.name if Path(args.policy).name == "checkpoint" else Path(args.policy).name
+        out = Path(args.out) if args.out else Path("runs/eval") / f"{name}-{task or 'own'}"
+        results = evaluate(args.policy, task, args.episodes, args.seed_start, args.num_envs, args.vectorization,
+                           out=out, videos=args.videos, batched=args.batched, progress=not args.no_progress,
+                           device=args.device, max_episode_steps=args.max_steps, command=" ".join(["hgar eval", *(argv if argv is not None else sys.argv[2:])]))
+    except (FileNotFoundError, ValueError) as err:
+        print(f"hgar eval: {err}", file=sys.stderr)
+        return 2
+    from hgar_policy.report import summary_line
+
+    print(summary_line(results))
+    print(f"wrote {out}/results.json, summary.md, episodes.csv")
+    return 0
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()

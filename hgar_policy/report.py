@@ -1,0 +1,274 @@
+"""What an evaluation writes, and ``hgar compare``.
+
+A run directory holds ``results.json`` (metrics, per-episode rows, seeds, env and policy, versions),
+``episodes.csv``, ``summary.md``, ``videos/seed_<seed>.gif`` for the first episodes (with the coverage /
+stage and success overlay), and for an H-GAR policy ``prediction.png``: its predicted intermediate and
+goal observations beside the real future ones, with the prediction quality in ``results.json``
+(PSNR / SSIM for images, keypoint RMSE in px for low-dim policies). The directory is assembled beside
+its destination and renamed into place, so an interrupted run never leaves half a report.
+
+    hgar compare runs/eval/expert-pusht runs/eval/pusht_lowdim_tiny-own --out runs/compare
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from hgar_policy.policy import replace_dir
+
+VIDEO_SIZE = 256
+
+
+def write_run(results: dict, recordings: dict, out: Path, cfg=None) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    if recordings:
+        (tmp / "videos").mkdir()
+        results["videos"] = [write_video(tmp / "videos" / f"seed_{seed}.gif", seed, rec) for seed, rec in sorted(recordings.items())]
+        results["videos"] = [str(Path(p).relative_to(tmp)) for p in results["videos"]]
+    if cfg is not None:
+        pairs = prediction_pairs(recordings, cfg.future_offsets)
+        if pairs:
+            results["prediction"] = prediction_quality(pairs, cfg.obs_mode)
+            prediction_figure(tmp / "prediction.png", pairs, cfg)
+    (tmp / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
+    with (tmp / "episodes.csv").open("w", newline="") as f:
+        rows = results["episodes"]
+        stage_names = list(dict.fromkeys(k for r in rows for k in r["stages"]))
+        writer = csv.writer(f)
+        writer.writerow(["seed", "success", "score", "return", "length", "terminated", "truncated", "first_success",
+                         *[f"stage_{k}" for k in stage_names]])
+        for r in rows:
+            writer.writerow([r["seed"], int(r["success"]), r["score"], r["ret"], r["length"], int(r["terminated"]),
+                             int(r["truncated"]), r["first_success"], *[int(r["stages"].get(k, False)) for k in stage_names]])
+    (tmp / "summary.md").write_text(summary_markdown(results))
+    replace_dir(tmp, out)
+    return out
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"cannot write {type(x).__name__} to JSON")
+
+
+# -- text ----------------------------------------------------------------------------------------------
+def summary_line(results: dict) -> str:
+    m, s = results["metrics"], results["seeds"]
+    lo, hi = m["success_ci95"]
+    parts = [f"{results['env_id']}, {s['count']} seeds from {s['start']}: success {m['success_rate']:.0%} "
+             f"(95% CI {lo:.0%}-{hi:.0%})"]
+    if "score" in m:
+        parts.append(f"score {m['score']:.3f}")
+    parts.append(f"mean length {m['mean_length']:.0f}")
+    for name, rate in m.get("stage_rates", {}).items():
+        parts.append(f"{name} {rate:.0%}")
+    t = results.get("timing", {})
+    if "latency_ms_per_chunk_median" in t:
+        parts.append(f"{t['latency_ms_per_chunk_median']:.1f} ms/chunk")
+    return ", ".join(parts)
+
+
+def summary_markdown(results: dict) -> str:
+    m, t, pol = results["metrics"], results["timing"], results["policy"]
+    lines = [f"# Evaluation of {pol.get('path', pol['kind'])} on {results['env_id']}", ""]
+    if results.get("command"):
+        lines += ["```", results["command"], "```", ""]
+    lines += [f"{results['seeds']['count']} episodes, seeds {results['seeds']['start']} onwards, "
+              f"{results['num_envs']} {results['vectorization']} envs, at most {results['max_episode_steps']} steps.", "",
+              "| metric | value |", "|---|---|"]
+    lo, hi = m["success_ci95"]
+    lines.append(f"| success rate (is_success at any step) | {m['success_rate']:.1%} (95% Wilson CI {lo:.1%} to {hi:.1%}) |")
+    if "score" in m:
+        lines.append(f"| score (mean per-episode max clip(coverage / threshold)) | {m['score']:.3f} |")
+    for name, rate in m.get("stage_rates", {}).items():
+        lines.append(f"| stage {name} reached | {rate:.1%} |")
+    lines += [f"| mean return | {m['mean_return']:.2f} |",
+              f"| episode length, mean / median | {m['mean_length']:.1f} / {m['median_length']:.0f} |",
+              f"| ended by termination / by time limit | {m['terminated']} / {m['truncated']} |"]
+    if "latency_ms_per_chunk_median" in t:
+        lines.append(f"| policy latency per chunk, median | {t['latency_ms_per_chunk_median']:.1f} ms |")
+    lines.append(f"| wall time | {t['wall_s']:.0f} s ({t['env_steps_per_s']:.0f} env steps/s) |")
+    pred = results.get("prediction")
+    if pred:
+        lines += ["", "Prediction of future observations (predicted vs real, per future frame):", "",
+                  "| offset | " + " | ".join(k for k in pred["per_offset"][0] if k != "offset") + " |",
+                  "|---|" + "---|" * (len(pred["per_offset"][0]) - 1)]
+        for row in pred["per_offset"]:
+            lines.append(f"| t+{row['offset']} | " + " | ".join(f"{v:.3f}" for k, v in row.items() if k != "offset") + " |")
+        lines += ["", "![goal and intermediate prediction](prediction.png)"]
+    for video in results.get("videos", []):
+        lines += ["", f"![{video}]({video})"]
+    return "\n".join(lines) + "\n"
+
+
+# -- videos --------------------------------------------------------------------------------------------
+def write_video(path: Path, seed: int, rec: dict) -> Path:
+    import imageio.v3 as iio
+    from PIL import Image, ImageDraw
+
+    frames = []
+    success = False
+    for k, (frame, info) in enumerate(zip(rec["frames"], rec["infos"])):
+        img = Image.fromarray(np.asarray(frame)).resize((VIDEO_SIZE, VIDEO_SIZE))
+        draw = ImageDraw.Draw(img)
+        success = success or bool(info.get("is_success"))
+        text = f"seed {seed}  t {k}"
+        if info.get("coverage") is not None:
+            text += f"  coverage {float(info['coverage']):.2f}"
+        if info.get("stages"):
+            text += f"  stage {int(info.get('stage', 0))}/{len(info['stages'])}"
+        draw.rectangle((0, 0, VIDEO_SIZE, 14), fill=(0, 0, 0))
+        draw.text((3, 2), text, fill=(255, 255, 255))
+        if success:
+            draw.text((VIDEO_SIZE - 58, 2), "SUCCESS", fill=(80, 255, 80))
+        frames.append(np.asarray(img))
+    iio.imwrite(path, np.stack(frames), duration=100, loop=0)  # 10 Hz, as the env's control
+    return path
+
+
+# -- predicted future observations ---------------------------------------------------------------------
+def prediction_pairs(recordings: dict, offsets: list[int]) -> list[dict]:
+    """Each prediction whose future frames all lie inside its episode, with the real ones."""
+    pairs = []
+    for seed, rec in sorted(recordings.items()):
+        obs, frames = rec["obs"], rec["frames"]
+        for t, pred in rec["predictions"]:
+            if t < 0 or t + offsets[-1] >= len(obs):
+                continue
+            real = [obs[t + o] for o in offsets]
+            pairs.append({"seed": seed, "t": t, "offsets": offsets, "pred": pred,
+                          "real": np.stack([r["pixels"] if isinstance(r, dict) else r for r in real]),
+                          "render": [frames[t + o] for o in offsets]})
+    return pairs
+
+
+def prediction_quality(pairs: list[dict], obs_mode: str) -> dict:
+    offsets = pairs[0]["offsets"]
+    rows = []
+    if obs_mode == "pixels":
+        import torch
+        from torchmetrics.functional.image import structural_similarity_index_measure as ssim
+
+        pred = torch.as_tensor(np.stack([p["pred"] for p in pairs])).float() / 255  # (P, F, H, W, 3)
+        real = torch.as_tensor(np.stack([p["real"] for p in pairs])).float() / 255
+        for j, off in enumerate(offsets):
+            a, b = pred[:, j].permute(0, 3, 1, 2), real[:, j].permute(0, 3, 1, 2)
+            mse = ((a - b) ** 2).flatten(1).mean(1).clamp(min=1e-10)
+            rows.append({"offset": off, "psnr_db": float((10 * torch.log10(1 / mse)).mean()),
+                         "ssim": float(ssim(a, b, data_range=1.0))})
+    else:  # predicted observation vectors (keypoints, px)
+        pred, real = np.stack([p["pred"] for p in pairs]), np.stack([p["real"] for p in pairs])
+        for j, off in enumerate(offsets):
+            rows.append({"offset": off, "rmse_px": float(np.sqrt(((pred[:, j] - real[:, j]) ** 2).mean()))})
+    return {"predictions": len(pairs), "per_offset": rows,
+            "note": "FVD needs an I3D checkpoint, which cannot be downloaded here; not computed"}
+
+
+def prediction_figure(path: Path, pairs: list[dict], cfg) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pair = pairs[1] if len(pairs) > 1 else pairs[0]  # one made mid-episode, once the T is moving
+    F_ = len(pair["offsets"])
+    titles = [f"t+{o}" for o in pair["offsets"][:-1]] + [f"goal t+{pair['offsets'][-1]}"]
+    if cfg.obs_mode == "pixels":
+        fig, axes = plt.subplots(2, F_, figsize=(2.2 * F_, 4.6))
+        for j in range(F_):
+            axes[0, j].imshow(pair["pred"][j])
+            axes[1, j].imshow(pair["real"][j])
+            axes[0, j].set_title(titles[j], fontsize=9)
+        axes[0, 0].set_ylabel("predicted")
+        axes[1, 0].set_ylabel("real")
+    else:  # keypoints: predicted (red) and real (green) T keypoints over the real future frame
+        fig, axes = plt.subplots(1, F_, figsize=(2.6 * F_, 2.9))
+        axes = axes[None]
+        for j in range(F_):
+            frame = np.asarray(pair["render"][j])
+            scale = frame.shape[0] / 512.0
+            pred, real = pair["pred"][j].reshape(-1, 2) * scale, pair["real"][j].reshape(-1, 2) * scale
+            axes[0, j].imshow(frame)
+            axes[0, j].scatter(real[:, 0], real[:, 1], s=10, c="lime", label="real")
+            axes[0, j].scatter(pred[:, 0], pred[:, 1], s=14, c="red", marker="x", label="predicted")
+            axes[0, j].set_title(titles[j], fontsize=9)
+        axes[0, 0].legend(fontsize=7, loc="lower left")
+    for ax in axes.ravel():
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(f"seed {pair['seed']}, predicted at step {pair['t']}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# -- several runs --------------------------------------------------------------------------------------
+def compare(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
+    """One table (compare.md) and one bar plot (compare.png) of several evaluation runs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = []
+    for run in runs:
+        f = Path(run) / "results.json"
+        if not f.exists():
+            raise FileNotFoundError(f"{run}: no results.json (not an evaluation run directory)")
+        results.append(json.loads(f.read_text()))
+    labels = labels or [Path(r).name for r in runs]
+    if len(labels) != len(runs):
+        raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    lines = ["| run | env | seeds | success rate (95% CI) | score | mean length |", "|---|---|---|---|---|---|"]
+    for label, r in zip(labels, results):
+        m = r["metrics"]
+        lo, hi = m["success_ci95"]
+        score = f"{m['score']:.3f}" if "score" in m else "-"
+        lines.append(f"| {label} | {r['env_id']} | {r['seeds']['count']} from {r['seeds']['start']} | "
+                     f"{m['success_rate']:.1%} ({lo:.1%}-{hi:.1%}) | {score} | {m['mean_length']:.1f} |")
+    (tmp / "compare.md").write_text("\n".join(lines) + "\n\n![compare](compare.png)\n")
+    x = np.arange(len(results))
+    rates = np.array([r["metrics"]["success_rate"] for r in results])
+    ci = np.array([r["metrics"]["success_ci95"] for r in results])
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(results), 3.4))
+    ax.bar(x - 0.2, rates, 0.4, yerr=[rates - ci[:, 0], ci[:, 1] - rates], capsize=3, label="success rate (95% CI)")
+    if all("score" in r["metrics"] for r in results):
+        ax.bar(x + 0.2, [r["metrics"]["score"] for r in results], 0.4, label="score")
+    ax.set_xticks(x, labels, rotation=20, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(tmp / "compare.png", dpi=110)
+    plt.close(fig)
+    replace_dir(tmp, out)
+    return out
+
+
+def compare_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hgar compare", description="one table and bar plot of several evaluation runs")
+    p.add_argument("runs", nargs="+", help="run directories written by hgar eval")
+    p.add_argument("--labels", nargs="+")
+    p.add_argument("--out", default="runs/compare")
+    args = p.parse_args(argv)
+    try:
+        out = compare([Path(r) for r in args.runs], Path(args.out), args.labels)
+    except (FileNotFoundError, ValueError, KeyError, json.JSONDecodeError) as err:
+        print(f"hgar compare: {err}", file=sys.stderr)
+        return 2
+    print((out / "compare.md").read_text())
+    return 0

@@ -1,0 +1,131 @@
+"""hgar eval: determinism across vector envs, exact counts, the expert's own figures, reports, bad input."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import hgar_env
+from hgar_env.collect import record_episode
+from hgar_policy.config import preset
+from hgar_policy.evaluate import evaluate, main, wilson
+from hgar_policy.normalize import Normalizer
+from hgar_policy.policy import HGARPolicy
+from hgar_policy.report import compare
+
+
+def untrained_policy(obs_mode="lowdim", **kw):
+    cfg = preset("tiny", obs_mode=obs_mode, width=32, depth=1, heads=2, head_width=32, head_depth=1,
+                 sample_steps=2, bank_size=4, instructions=("push",), **kw)
+    stats = {"action": np.array([[0.0, 0.0], [512.0, 512.0]]), "agent_pos": np.array([[0.0, 0.0], [512.0, 512.0]]),
+             "obs": np.stack([np.zeros(20), np.full(20, 512.0)])}
+    torch.manual_seed(0)
+    return HGARPolicy(cfg, Normalizer.fit(stats)).eval()
+
+
+def test_wilson_interval_matches_the_textbook_values():
+    np.testing.assert_allclose(wilson(5, 10), (0.2366, 0.7634), atol=1e-4)
+    np.testing.assert_allclose(wilson(0, 10), (0.0, 0.2775), atol=1e-4)
+    np.testing.assert_allclose(wilson(10, 10), (0.7225, 1.0), atol=1e-4)
+
+
+def test_same_metrics_with_1_or_4_envs_sync_or_async():
+    policy = untrained_policy()
+    kw = dict(task="pusht", episodes=5, seed_start=100000, videos=0, progress=False, max_episode_steps=40)
+    runs = [evaluate(policy, num_envs=1, **kw), evaluate(policy, num_envs=1, **kw),
+            evaluate(policy, num_envs=4, vectorization="async", **kw), evaluate(policy, num_envs=2, **kw)]
+    for r in runs[1:]:
+        assert r["metrics"] == runs[0]["metrics"]
+        assert r["episodes"] == runs[0]["episodes"]
+    assert [e["seed"] for e in runs[0]["episodes"]] == list(range(100000, 100005))
+    # the untrained policy does move the T on some seeds, so the comparison is not of constants
+    assert len({e["ret"] for e in runs[0]["episodes"]}) > 1
+
+
+def test_the_expert_through_eval_reproduces_its_own_episodes():
+    seeds = list(range(4))
+    r = evaluate("expert", task="pusht", episodes=4, seed_start=0, num_envs=3, videos=0, progress=False)
+    env = gym.make("HGAR-PushT-v0", obs_type="pixels_agent_pos")
+    for row, seed in zip(r["episodes"], seeds):
+        _, own = record_episode(env, hgar_env.make_expert("pusht"), seed)
+        assert (row["seed"], row["success"], row["length"]) == (seed, own["success"], own["length"])
+        assert row["score"] == pytest.approx(own["score"], abs=1e-12)
+    assert r["metrics"]["success_rate"] == 1.0 and r["metrics"]["terminated"] == 4
+
+
+def test_random_policy_scores_near_zero_and_every_end_counts_once():
+    r = evaluate("random", task="pusht", episodes=7, seed_start=100000, num_envs=3, videos=0, progress=False)
+    m = r["metrics"]
+    assert m["episodes"] == 7 and m["success_rate"] == 0.0 and m["score"] < 0.2
+    assert m["truncated"] == 7 and m["terminated"] == 0  # every episode hit the 300-step limit, once
+    assert [e["length"] for e in r["episodes"]] == [300] * 7
+    assert [e["seed"] for e in r["episodes"]] == list(range(100000, 100007))
+    # terminated episodes count once too: the expert's end by termination, the step limit cuts others
+    r = evaluate("expert", task="pusht", episodes=5, seed_start=0, num_envs=2, videos=0, progress=False,
+                 max_episode_steps=110)
+    ended = [(e["terminated"], e["truncated"]) for e in r["episodes"]]
+    assert all(t != u for t, u in ended) and any(t for t, _ in ended) and any(u for _, u in ended)
+    assert r["metrics"]["terminated"] + r["metrics"]["truncated"] == 5
+
+
+def test_run_directory_and_compare(tmp_path):
+    policy = untrained_policy()
+    evaluate(policy, task="pusht", episodes=2, num_envs=2, out=tmp_path / "hgar", videos=1, progress=False,
+             max_episode_steps=40)
+    results = json.loads((tmp_path / "hgar" / "results.json").read_text())
+    assert results["policy"]["kind"] == "hgar" and len(results["policy"]["config_sha256"]) == 16
+    assert results["package_versions"]["gymnasium"] == gym.__version__
+    assert results["videos"] == ["videos/seed_100000.gif"] and (tmp_path / "hgar" / "videos" / "seed_100000.gif").stat().st_size > 0
+    assert (tmp_path / "hgar" / "prediction.png").exists()
+    offsets = [row["offset"] for row in results["prediction"]["per_offset"]]
+    assert offsets == policy.cfg.future_offsets and all(row["rmse_px"] > 0 for row in results["prediction"]["per_offset"])
+    lines = (tmp_path / "hgar" / "episodes.csv").read_text().splitlines()
+    assert lines[0].startswith("seed,success,score") and len(lines) == 3
+    assert "| success rate" in (tmp_path / "hgar" / "summary.md").read_text()
+    evaluate("random", task="pusht", episodes=2, out=tmp_path / "random", videos=0, progress=False, max_episode_steps=40)
+    compare([tmp_path / "hgar", tmp_path / "random"], tmp_path / "cmp", labels=["H-GAR", "random"])
+    table = (tmp_path / "cmp" / "compare.md").read_text()
+    assert "| H-GAR | HGAR-PushT-v0 | 2 from 100000 |" in table and (tmp_path / "cmp" / "compare.png").exists()
+
+
+def test_pixel_policy_prediction_quality(tmp_path):
+    policy = untrained_policy("pixels")
+    r = evaluate(policy, task="pusht", episodes=1, out=tmp_path / "pix", videos=1, progress=False, max_episode_steps=24)
+    rows = r["prediction"]["per_offset"]
+    assert len(rows) == len(policy.cfg.future_offsets)
+    assert all(0 < row["psnr_db"] < 60 and -1 <= row["ssim"] <= 1 for row in rows)
+
+
+def test_bad_input(tmp_path, capsys):
+    with pytest.raises(FileNotFoundError, match="no policy at"):
+        evaluate(str(tmp_path / "missing"), task="pusht")
+    assert main(["--policy", str(tmp_path / "missing"), "--task", "pusht", "--no-progress"]) == 2
+    assert "hgar eval: no policy at" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown task 'pushy'"):
+        evaluate("random", task="pushy")
+
+    class ThreeDim:
+        action_space = gym.spaces.Box(-1, 1, (3,))
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.zeros((len(obs), 3)), None
+
+    with pytest.raises(ValueError, match=r"actions have shape \(3,\); HGAR-PushT-v0 takes \(2,\)"):
+        evaluate(ThreeDim(), task="pusht", episodes=1)
+    policy = untrained_policy(extra={"demo_seeds": [0, 199]})
+    with pytest.warns(UserWarning, match="lie in the range of the policy's demonstration seeds 0..199"):
+        evaluate(policy, task="pusht", episodes=1, seed_start=150, videos=0, progress=False, max_episode_steps=8)
+    with pytest.raises(ValueError, match="was trained on HGAR-PushT-v0, not HGAR-PushT-M-v0"):
+        policy.save_pretrained(tmp_path / "ckpt")
+        evaluate(tmp_path / "ckpt", task="pusht-m")
+
+
+def test_any_object_with_predict_is_evaluated():
+    class Centre:  # SB3's interface, on batched observations
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return np.full((len(obs), 2), 256.0, dtype=np.float32), None
+
+    r = evaluate(Centre(), task="pusht", episodes=2, num_envs=2, videos=0, progress=False, max_episode_steps=20)
+    assert r["metrics"]["episodes"] == 2 and r["policy"]["kind"] == "Centre"
