@@ -142,7 +142,30 @@ PRESETS = {
 }
 
 
-def preset(name: str, **overrides) -> HGARConfig:
+# The paper's ablations (Tables 4 to 6) as changes to a preset; "full" is H-GAR as published (GOS, IAAR
+# with a 32-entry similarity bank, goal-frame conditioning), the row each table compares against.
+ABLATIONS = {
+    "full": {},
+    # Table 4, model components
+    "no-gos-no-iaar": dict(use_gos=False, use_iaar=False),
+    "gos-only": dict(use_iaar=False),
+    "iaar-no-bank": dict(use_bank=False),
+    # Table 5, what GOS is conditioned on
+    "goal-random-frame": dict(goal_strategy="random"),
+    "goal-uniform-frames": dict(goal_strategy="uniform"),
+    # Table 6, the memory bank
+    "bank-8": dict(bank_size=8),
+    "bank-16": dict(bank_size=16),
+    "bank-64": dict(bank_size=64),
+    "bank-fifo": dict(bank_strategy="fifo"),
+    "bank-random": dict(bank_strategy="random"),
+}
+
+
+def preset(name: str, ablation: str = "full", **overrides) -> HGARConfig:
+    """The named preset, changed by one of the paper's ablations, then by ``overrides``."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
-    return HGARConfig(**{**PRESETS[name], **overrides})
+    if ablation not in ABLATIONS:
+        raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
+    return HGARConfig(**{**PRESETS[name], **ABLATIONS[ablation], **overrides})

@@ -88,3 +88,14 @@ def log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Te
     var = std**2
     lp = -((x - mean) ** 2) / (2 * var) - std.log() - 0.5 * math.log(2 * math.pi)
     return lp.flatten(1).sum(1)
+
+
+def randint(high: int, rows: int, generator=None) -> torch.Tensor:
+    """(rows,) integers in [0, high), on the CPU; ``generator`` as in ``randn``."""
+    if generator is None:
+        return torch.randint(0, high, (rows,))
+    if isinstance(generator, torch.Generator):
+        return torch.randint(0, high, (rows,), generator=generator, device=generator.device).cpu()
+    if len(generator) != rows:
+        raise ValueError(f"{len(generator)} generators for {rows} rows")
+    return torch.cat([torch.randint(0, high, (1,), generator=g, device=g.device).cpu() for g in generator])

@@ -14,6 +14,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from hgar_policy.diffusion import randint
+
 
 class MemoryBank:
     def __init__(self, batch: int, capacity: int, dim: int, strategy: str = "similarity",
@@ -73,9 +75,9 @@ class MemoryBank:
         B, C = self.entries.shape[:2]
         g = self.generator
         if g is None or isinstance(g, torch.Generator):
-            return torch.randint(0, C, (B,), generator=g)
+            return randint(C, B, g)
         # one generator per sample, drawn from only where an entry goes in
-        return torch.tensor([int(torch.randint(0, C, (1,), generator=gi)) if v else 0 for gi, v in zip(g, valid.tolist())])
+        return torch.tensor([int(randint(C, 1, gi)) if v else 0 for gi, v in zip(g, valid.tolist())])
 
     def extend(self, x: torch.Tensor, valid: torch.Tensor) -> None:
         """Insert a sequence ``x`` (B, P, D), oldest first, where ``valid`` (B, P) is True; the valid

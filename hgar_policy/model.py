@@ -14,7 +14,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from hgar_policy.config import HGARConfig
-from hgar_policy.diffusion import NoiseSchedule
+from hgar_policy.diffusion import NoiseSchedule, randint
 from hgar_policy.memory import MemoryBank
 
 
@@ -260,19 +260,19 @@ class HGARModel(nn.Module):
         a = self.aggregate(self.action_queries[None].expand(B, -1, -1), z.flatten(1, 2))
         return z, self.aggregate_ff(a)  # (B, F, N, D), (B, H, D)
 
-    def goal_source(self, z):
+    def goal_source(self, z, generator=None):
         """The latents GOS is conditioned on, by ``goal_strategy`` (the paper's Table 5): (B, M, D)."""
         strategy = self.cfg.goal_strategy
         if strategy == "goal":
             return z[:, -1]
         if strategy == "random":  # one random future frame per sample
-            k = torch.randint(0, z.shape[1], (z.shape[0],), device=z.device)
+            k = randint(z.shape[1], z.shape[0], generator).to(z.device)
             return z[torch.arange(z.shape[0], device=z.device), k]
         return z.flatten(1, 2)  # uniform: every future frame
 
-    def refine(self, z, a_coarse, bank: MemoryBank | None):
+    def refine(self, z, a_coarse, bank: MemoryBank | None, generator=None):
         """GOS then IAAR: (Z_inter or None, refined action latent (B, H, D) or None)."""
-        z_inter = self.gos(self.goal_source(z), a_coarse) if self.gos is not None else None
+        z_inter = self.gos(self.goal_source(z, generator), a_coarse) if self.gos is not None else None
         if self.iaar is None:
             return z_inter, None
         context = z_inter if z_inter is not None else z
@@ -349,7 +349,7 @@ class HGARModel(nn.Module):
         cfg = self.cfg
         n_steps = n_steps or cfg.sample_steps
         z, a_coarse = self.encode(obs_tokens, text, agent_pos)
-        z_inter, a_fine = self.refine(z, a_coarse, bank)
+        z_inter, a_fine = self.refine(z, a_coarse, bank, generator)
         head, cond = (self.fine_head, a_fine) if a_fine is not None else (self.coarse_head, a_coarse)
         B = obs_tokens.shape[0]
         shape = (B, cfg.horizon, cfg.action_dim)

@@ -23,7 +23,7 @@ import torch
 
 import hgar_env
 from hgar_env import dataset
-from hgar_policy.config import PRESETS, preset
+from hgar_policy.config import ABLATIONS, PRESETS, preset
 from hgar_policy.data import TrainingData, fit_normalizer, lowdim_obs
 from hgar_policy.policy import HGARPolicy, replace_dir
 from hgar_policy.provenance import git_revision
@@ -37,6 +37,7 @@ class TrainArgs:
     data: str = "runs/demos/pusht.zarr"
     out: str = "runs/pretrain/pusht"
     preset: str = "tiny"
+    ablation: str = "full"  # one of the paper's ablations (hgar_policy.config.ABLATIONS)
     obs_mode: str = "lowdim"
     steps: int = 7000
     minutes: float | None = None  # stop early (with a checkpoint) after this long
@@ -138,9 +139,10 @@ def train(args: TrainArgs) -> dict:
     n_val = max(1, int(round(args.val_episodes * demos.n_episodes)))
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
     first_step = {k: v[:1] for k, v in demos.data.items()}
-    cfg = preset(args.preset, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
+    seeds = demos.meta["episode_seeds"]
+    cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
                  instructions=tuple(demos.attrs.get("instructions", ())),
-                 extra={"demo_seeds": [int(demos.meta["episode_seeds"].min()), int(demos.meta["episode_seeds"].max())]})
+                 extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
     normalizer = fit_normalizer(demos, cfg)
     policy = HGARPolicy(cfg, normalizer).to(device)
     state, stage1 = None, {}
@@ -274,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     args = TrainArgs(**vars(parser.parse_args(argv)))
     if args.preset not in PRESETS:
         parser.error(f"unknown preset {args.preset!r}; valid: {', '.join(PRESETS)}")
+    if args.ablation not in ABLATIONS:
+        parser.error(f"unknown ablation {args.ablation!r}; valid: {', '.join(ABLATIONS)}")
     result = train(args)
     print(json.dumps(result))
     return 0
