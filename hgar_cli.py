@@ -16,6 +16,7 @@ COMMANDS = {
     "pretrain": ("hgar_policy.train", "main", "imitation pretraining of H-GAR on a dataset"),
     "eval": ("hgar_policy.evaluate", "main", "closed-loop evaluation of a policy over fixed seeds, with a report"),
     "compare": ("hgar_policy.report", "compare_main", "one table and bar plot of several evaluation runs"),
+    "finetune": ("finetune.train", "main", "RL fine-tuning (DPPO) of a checkpoint's refiner from rewards"),
 }
 
 

@@ -51,6 +51,12 @@ class HGARConfig:
     # diffusion
     train_steps: int = 100
     sample_steps: int = 10
+    # the action sampler: DDIM (eta 0, deterministic given the noise) after imitation; RL fine-tuning
+    # trains a stochastic chain (eta > 0, a std floor, clipped noise) and saves it here, so that
+    # evaluating a fine-tuned checkpoint runs the chain it was trained with
+    sample_eta: float = 0.0
+    sample_min_std: float = 0.0
+    sample_noise_clip: float | None = None
     # instruction
     text_encoder: str = "learned"  # "learned" (an embedding per known instruction), "minilm", "clip:<path>"
     instructions: tuple[str, ...] = ()
@@ -81,6 +87,7 @@ class HGARConfig:
         need(0.0 < self.mask_ratio_min <= 1.0, "mask_ratio_min must lie in (0, 1]")
         need(1 <= self.sample_steps <= self.train_steps, "sample_steps must lie in [1, train_steps]")
         need(self.bank_size >= 2, "bank_size must be at least 2")
+        need(0.0 <= self.sample_eta <= 1.0 and self.sample_min_std >= 0.0, "sample_eta must lie in [0, 1], sample_min_std >= 0")
         if self.obs_mode == "pixels":
             need(self.image_size % self.vae_downsample == 0, "image_size must be a multiple of vae_downsample")
             need(self.latent_size % self.patch_size == 0, "the latent size must be a multiple of patch_size")

@@ -58,19 +58,30 @@ class NoiseSchedule:
 
     @torch.no_grad()
     def sample(self, eps_fn, shape, n_steps: int, eta: float = 0.0, generator=None, device=None,
-               dtype=torch.float32) -> torch.Tensor:
+               dtype=torch.float32, min_std: float = 0.0, noise_clip: float | None = None,
+               return_chain: bool = False):
         """x_0 from pure noise with ``n_steps`` respaced steps; ``eps_fn(x_t, t_tensor) -> eps``.
 
         ``generator``: None (torch's global RNG), one ``torch.Generator``, or one per batch row, so that a
-        row's sample does not depend on the rows beside it (evaluation with any number of envs)."""
+        row's sample does not depend on the rows beside it (evaluation with any number of envs).
+        ``min_std`` floors each step's std (DPPO's exploration floor; it makes the last step stochastic
+        too) and ``noise_clip`` clips the standard-normal noise. With ``return_chain``, also the chain
+        (B, n_steps + 1, ...) from x_T to x_0, each step's Gaussian being exactly ``step``'s (mean, std
+        floored) evaluated at the previous chain entry."""
         x = randn(shape, generator, device, dtype)
+        chain = [x]
         steps = self.timesteps(n_steps)
         for t, t_prev in zip(steps, steps[1:] + [-1]):
             eps = eps_fn(x, torch.full((shape[0],), t, dtype=torch.long, device=x.device))
             mean, std = self.step(eps, x, t, t_prev, eta)
-            noise = randn(shape, generator, device, dtype) if t_prev >= 0 and eta > 0 else 0.0
-            x = mean + std * noise
-        return x
+            std = std.clamp(min=min_std)
+            if float(std.max()) > 0:
+                noise = randn(shape, generator, device, dtype)
+                x = mean + std * (noise.clamp(-noise_clip, noise_clip) if noise_clip is not None else noise)
+            else:
+                x = mean
+            chain.append(x)
+        return (x, torch.stack(chain, dim=1)) if return_chain else x
 
 
 def randn(shape, generator=None, device=None, dtype=torch.float32) -> torch.Tensor:

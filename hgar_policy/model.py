@@ -353,8 +353,9 @@ class HGARModel(nn.Module):
         head, cond = (self.fine_head, a_fine) if a_fine is not None else (self.coarse_head, a_coarse)
         B = obs_tokens.shape[0]
         shape = (B, cfg.horizon, cfg.action_dim)
-        action = self.action_schedule.sample(lambda x, t: head(x, t, cond), shape, n_steps, generator=generator,
-                                             device=obs_tokens.device)
+        action = self.action_schedule.sample(lambda x, t: head(x, t, cond), shape, n_steps, cfg.sample_eta, generator,
+                                             obs_tokens.device, min_std=cfg.sample_min_std,
+                                             noise_clip=cfg.sample_noise_clip).clamp(-1, 1)
         out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}
         if with_frames:
             goal = self._sample_tokens(z[:, -1:], n_steps, generator)

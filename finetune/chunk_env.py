@@ -1,0 +1,139 @@
+"""The chunk-level MDP of RL fine-tuning: one step = one policy call = one executed chunk.
+
+``ChunkEnv`` wraps a task env for one H-GAR checkpoint. Its action is a chunk of ``Ta`` absolute actions;
+``step`` executes them, sums the rewards and stops early when the episode ends (``terminated`` and
+``truncated`` kept apart, so time-limit ends are bootstrapped). Its observation holds everything the
+policy conditions on, so a policy call is a pure function of it:
+
+    observation   (To, d) float32          low-dim: the last To observations at the policy's stride
+    pixels        (To, H, W, 3) uint8      pixel policies, with agent_pos (To, Dp) float32
+    bank_entries  (C, D) float32           the memory bank of this episode's executed chunks, encoded by
+    bank_count    (1,) int64               the checkpoint's frozen chunk encoder; emptied at reset
+    state         (k,) float32             privileged state for the critic, where the task exposes it
+
+Rewards: ``"success"`` (default) gives 1 for the chunk in which the task succeeds (the episode then
+terminates), else 0. PushT's dense reward pays clip(coverage / 0.95) per step, so an episode that ends
+in success earns less than one hovering just under the threshold: fine-tuning on it teaches hovering.
+``"dense"`` sums the env's rewards anyway.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+import hgar_env
+from hgar_policy.memory import MemoryBank
+from hgar_policy.policy import HGARPolicy
+
+REWARDS = ("success", "dense")
+
+
+def privileged_state(info: dict) -> np.ndarray | None:
+    """The critic's view of the simulator, from ``info``: PushT's agent, block and goal, scaled to ~[-1, 1]."""
+    if "block_pose" not in info:
+        return None
+    ax, ay = info["agent_pos"]
+    bx, by, ba = info["block_pose"]
+    gx, gy, ga = info["goal_pose"]
+    s = 1 / 256.0
+    return np.array([ax * s - 1, ay * s - 1, bx * s - 1, by * s - 1, math.cos(ba), math.sin(ba),
+                     gx * s - 1, gy * s - 1, math.cos(ga), math.sin(ga)], dtype=np.float32)
+
+
+class ChunkEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, policy: HGARPolicy, task: str | None = None, reward: str = "success",
+                 max_episode_steps: int | None = None):
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
+        cfg = policy.cfg
+        self.cfg, self.reward_mode = cfg, reward
+        self.policy = policy  # only its normaliser and frozen chunk encoder are used here
+        env_id = hgar_env.env_id(task) if task else cfg.env_id
+        kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+        self.env = gym.make(env_id, obs_type=policy.obs_type, **kwargs)
+        inner = self.env.action_space
+        Ta = cfg.n_action_steps
+        self.action_space = spaces.Box(np.tile(inner.low, (Ta, 1)), np.tile(inner.high, (Ta, 1)), dtype=np.float32)
+        To = cfg.n_obs_steps
+        obs_spaces = {}
+        if cfg.obs_mode == "lowdim":
+            obs_spaces["observation"] = spaces.Box(-np.inf, np.inf, (To, cfg.lowdim_dim), np.float32)
+        else:
+            size = cfg.image_size
+            obs_spaces["pixels"] = spaces.Box(0, 255, (To, size, size, 3), np.uint8)
+            obs_spaces["agent_pos"] = spaces.Box(-np.inf, np.inf, (To, cfg.agent_pos_dim), np.float32)
+        obs_spaces["bank_entries"] = spaces.Box(-np.inf, np.inf, (cfg.bank_size, cfg.width), np.float32)
+        obs_spaces["bank_count"] = spaces.Box(0, cfg.bank_size, (1,), np.int64)
+        _, info = self.env.reset(seed=0)
+        state = privileged_state(info)
+        if state is not None:
+            obs_spaces["state"] = spaces.Box(-np.inf, np.inf, state.shape, np.float32)
+        self.observation_space = spaces.Dict(obs_spaces)
+        self._history: deque = deque(maxlen=(To - 1) * cfg.obs_stride + 1)
+        self._bank = MemoryBank(1, cfg.bank_size, cfg.width, cfg.bank_strategy)
+
+    def _frame(self, obs):
+        if self.cfg.obs_mode == "lowdim":
+            return np.asarray(obs, dtype=np.float32).reshape(-1)
+        return np.asarray(obs["pixels"]), np.asarray(obs["agent_pos"], dtype=np.float32)
+
+    def _obs(self, info: dict) -> dict:
+        hist = list(self._history)
+        hist = [hist[0]] * (self._history.maxlen - len(hist)) + hist  # an episode's start repeats its first
+        frames = hist[:: self.cfg.obs_stride]
+        out = {}
+        if self.cfg.obs_mode == "lowdim":
+            out["observation"] = np.stack(frames)
+        else:
+            out["pixels"] = np.stack([p for p, _ in frames])
+            out["agent_pos"] = np.stack([a for _, a in frames])
+        out["bank_entries"] = self._bank.entries[0].numpy().copy()
+        out["bank_count"] = self._bank.count.numpy().copy()
+        state = privileged_state(info)
+        if state is not None:
+            out["state"] = state
+        return out
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._history.clear()
+        self._history.append(self._frame(obs))
+        self._bank.reset()
+        return self._obs(info), self._info(info, bool(info.get("is_success")), 0, 0.0)
+
+    def step(self, chunk):
+        chunk = np.asarray(chunk, dtype=np.float32)
+        if chunk.shape != self.action_space.shape:
+            raise ValueError(f"a chunk has shape {self.action_space.shape}, got {chunk.shape}")
+        total, success, executed = 0.0, False, 0
+        for action in chunk:
+            obs, reward, terminated, truncated, info = self.env.step(action)  # a NaN is passed on: the learner stops
+            self._history.append(self._frame(obs))
+            total, executed = total + float(reward), executed + 1
+            success = success or bool(info.get("is_success"))
+            if terminated or truncated:
+                break
+        if executed == len(chunk) and self.policy.net.chunk_encoder is not None:
+            with torch.no_grad():  # the executed chunk enters the bank, as in HGARPolicy
+                norm = self.policy.normalizer.normalize("action", torch.as_tensor(chunk))
+                self._bank.insert(self.policy.net.encode_chunks(norm[None, None])[0])
+        reward = float(success) if self.reward_mode == "success" else total
+        return self._obs(info), reward, terminated, truncated, self._info(info, success, executed, total)
+
+    @staticmethod
+    def _info(info: dict, success: bool, executed: int, total: float) -> dict:
+        """The inner env's info, with the chunk's own entries as NumPy scalars (torchrl reads them)."""
+        return {**info, "is_success": np.bool_(success), "executed_steps": np.int64(executed),
+                "env_reward": np.float64(total)}
+
+    def close(self):
+        self.env.close()

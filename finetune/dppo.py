@@ -1,0 +1,214 @@
+"""DPPO for H-GAR's refiner: the fine-action denoising chain as a sequence of Gaussian policy steps.
+
+Inside one MDP step (one executed chunk) the fine head denoises x_T -> ... -> x_0 in ``S`` respaced
+steps with a stochastic sampler (DDIM with eta > 0, each step's std floored at ``min_std``, noise clipped
+at ``noise_clip`` sigma). The last ``K`` steps are the "actions" PPO optimises: each has an exact Gaussian
+log-likelihood ``log N(x_{k-1}; mean_theta(x_k), std_k)``, averaged over the executed actions' elements
+and clamped. The S - K earlier steps come from a frozen copy of the pretrained refiner.
+
+Frozen: backbone, goal head, coarse head, GOS, chunk encoder (so the bank is part of the env's state).
+Trainable: IAAR and the fine head (``trainable`` chooses). In rollouts the actor stores the conditioning
+computed by the frozen parts (``cond_coarse`` (B, H, D), ``cond_context`` (B, M, N, D)) and the chain, so
+PPO epochs rerun only the trainable parts.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn as nn
+from tensordict import TensorDict, TensorDictBase
+from torchrl.objectives import LossModule
+
+from hgar_policy.memory import MemoryBank
+from hgar_policy.policy import HGARPolicy
+from hgar_policy.vae import images_to_tensor, patchify
+
+TRAINABLE = ("iaar", "fine_head")
+LOGP_MIN, LOGP_MAX = -5.0, 2.0  # per element, as DPPO clamps denoising log-probs
+
+
+class ChainActor(nn.Module):
+    def __init__(self, policy: HGARPolicy, ft_steps: int | None = None, eta: float = 1.0, min_std: float = 0.1,
+                 noise_clip: float = 3.0, trainable: tuple[str, ...] = TRAINABLE):
+        super().__init__()
+        cfg = policy.cfg
+        if not cfg.use_iaar:
+            raise ValueError("this checkpoint has no refiner (use_iaar is off): there is nothing to fine-tune")
+        unknown = set(trainable) - set(TRAINABLE)
+        if unknown or not trainable:
+            raise ValueError(f"trainable must be a non-empty subset of {TRAINABLE}, got {trainable}")
+        self.policy, self.cfg = policy, cfg
+        self.S = cfg.sample_steps
+        self.K = self.S if ft_steps is None else ft_steps
+        if not 1 <= self.K <= self.S:
+            raise ValueError(f"ft_steps must lie in [1, {self.S}] (the sampling steps), got {self.K}")
+        self.eta, self.min_std, self.noise_clip = eta, min_std, noise_clip
+        for p in policy.parameters():
+            p.requires_grad_(False)
+        for name in trainable:
+            for p in getattr(policy.net, name).parameters():
+                p.requires_grad_(True)
+        # the pretrained refiner, for the S - K early denoising steps
+        self.base_iaar = copy.deepcopy(policy.net.iaar).requires_grad_(False)
+        self.base_head = copy.deepcopy(policy.net.fine_head).requires_grad_(False)
+        self.steps = policy.net.action_schedule.timesteps(self.S)
+        self.pairs = list(zip(self.steps, self.steps[1:] + [-1]))
+
+    # -- the frozen conditioning ------------------------------------------------------------------------
+    @torch.no_grad()
+    def condition(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observation history -> (A_c (B, H, D), IAAR's context Z_inter (B, F-1, N, D) or Z)."""
+        pol, cfg = self.policy, self.cfg
+        if cfg.obs_mode == "lowdim":
+            tokens = pol.normalizer.normalize("obs", td["observation"].float())[:, :, None, :]  # (B, To, 1, d)
+            agent = None
+        else:
+            images = td["pixels"]  # (B, To, H, W, 3)
+            B, To = images.shape[:2]
+            latents = pol.vae.encode(images_to_tensor(images.flatten(0, 1)))
+            tokens = patchify(latents, cfg.patch_size).view(B, To, cfg.tokens_per_frame, -1)
+            agent = pol.normalizer.normalize("agent_pos", td["agent_pos"].float())
+        B = tokens.shape[0]
+        text = pol.text([cfg.instructions[0] if cfg.instructions else ""] * B).to(tokens.device)
+        z, a_coarse = pol.net.encode(tokens, text, agent)
+        z_inter = pol.net.gos(pol.net.goal_source(z), a_coarse) if pol.net.gos is not None else None
+        return a_coarse, (z_inter if z_inter is not None else z)
+
+    def _bank(self, td) -> MemoryBank | None:
+        if not self.cfg.use_bank:
+            return None
+        entries, count = td["bank_entries"], td["bank_count"].reshape(-1)
+        bank = MemoryBank(entries.shape[0], self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=entries.device)
+        bank.load_state({"entries": entries.float(), "count": count.long()})
+        return bank
+
+    def _gaussian(self, head, a_fine, x, t, t_prev):
+        """(mean, std) of one reverse step from x_t, std floored."""
+        tt = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
+        mean, std = self.policy.net.action_schedule.step(head(x, tt, a_fine), x, t, t_prev, self.eta)
+        return mean, std.clamp(min=self.min_std)
+
+    # -- rollouts ---------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Sample one chunk per row of ``tensordict`` (a single env's unbatched one too); writes
+        ``action`` (Ta, Da), ``chain``, ``sample_log_prob`` and the cached conditioning."""
+        if tensordict.batch_dims == 0:
+            return self.forward(tensordict.unsqueeze(0)).squeeze(0)
+        td = tensordict
+        cfg, net = self.cfg, self.policy.net
+        a_coarse, context = self.condition(td)
+        bank = self._bank(td)
+        fine = net.iaar(a_coarse, context, bank)
+        base = self.base_iaar(a_coarse, context, bank) if self.K < self.S else None
+        B = a_coarse.shape[0]
+        x = torch.randn(B, cfg.horizon, cfg.action_dim, device=a_coarse.device)
+        chain, logps = [x], []
+        for k, (t, t_prev) in enumerate(self.pairs):
+            tuned = k >= self.S - self.K
+            head, cond = (net.fine_head, fine) if tuned else (self.base_head, base)
+            mean, std = self._gaussian(head, cond, x, t, t_prev)
+            x = mean + std * torch.randn_like(mean).clamp(-self.noise_clip, self.noise_clip)
+            chain.append(x)
+            if tuned:
+                logps.append(self._logp(x, mean, std))
+        td["cond_coarse"], td["cond_context"] = a_coarse, context
+        td["chain"] = torch.stack(chain, dim=1)  # (B, S + 1, H, Da)
+        td["sample_log_prob"] = torch.stack(logps, dim=1)  # (B, K)
+        action = self.policy.normalizer.unnormalize("action", x.clamp(-1, 1))[:, : cfg.n_action_steps]
+        td["action"] = action  # (B, Ta, Da), absolute
+        return td
+
+    def _logp(self, x, mean, std) -> torch.Tensor:
+        """Per-element log-density over the executed actions, clamped, averaged: (B,)."""
+        Ta = self.cfg.n_action_steps
+        lp = log_prob_elements(x[:, :Ta], mean[:, :Ta], std[:, :Ta]).clamp(LOGP_MIN, LOGP_MAX)
+        return lp.flatten(1).mean(1)
+
+    # -- PPO updates ------------------------------------------------------------------------------------
+    def chain_log_prob(self, td: TensorDictBase) -> torch.Tensor:
+        """Log-probabilities (B, K) of the stored chain's fine-tuned steps under the current weights,
+        from the cached conditioning (no backbone)."""
+        net = self.policy.net
+        fine = net.iaar(td["cond_coarse"], td["cond_context"], self._bank(td))
+        chain = td["chain"]
+        out = []
+        for k in range(self.S - self.K, self.S):
+            t, t_prev = self.pairs[k]
+            mean, std = self._gaussian(net.fine_head, fine, chain[:, k], t, t_prev)
+            out.append(self._logp(chain[:, k + 1], mean, std))
+        return torch.stack(out, dim=1)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.policy.parameters() if p.requires_grad]
+
+    def sampler_config(self) -> dict:
+        """The config fields that make ``HGARPolicy`` sample the chain this actor trains."""
+        return {"sample_eta": self.eta, "sample_min_std": self.min_std, "sample_noise_clip": self.noise_clip}
+
+
+def log_prob_elements(x, mean, std) -> torch.Tensor:
+    """Elementwise log N(x; mean, std^2) (``hgar_policy.diffusion.log_prob`` sums these per sample)."""
+    return -((x - mean) ** 2) / (2 * std**2) - std.log() - 0.5 * math.log(2 * math.pi)
+
+
+class Critic(nn.Module):
+    """V(s) on the privileged state (``state``) when the env gives it; else on the frozen backbone's
+    pooled latents of the observation (detached). ``in_keys`` are what it reads."""
+
+    def __init__(self, actor: ChainActor, state_dim: int | None, width: int = 256):
+        super().__init__()
+        self._actor = [actor]  # a list, not a submodule: the actor's weights are not the critic's
+        self.use_state = state_dim is not None
+        if self.use_state:
+            self.in_keys = ["state"]
+        else:
+            self.in_keys = ["observation"] if actor.cfg.obs_mode == "lowdim" else ["pixels", "agent_pos"]
+        dim = state_dim if self.use_state else actor.cfg.width
+        self.net = nn.Sequential(nn.Linear(dim, width), nn.Tanh(), nn.Linear(width, width), nn.Tanh(), nn.Linear(width, 1))
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        if self.use_state:
+            x = inputs[0]
+        else:
+            lead = inputs[0].shape[: -3 if self.in_keys[0] == "pixels" else -2]  # GAE may pass (B, T, ...)
+            flat = TensorDict({k: v.reshape(-1, *v.shape[len(lead):]) for k, v in zip(self.in_keys, inputs)}, [])
+            _, context = self._actor[0].condition(flat)
+            x = context.flatten(1, 2).mean(1).reshape(*lead, -1)
+        return self.net(x.float())  # (..., 1)
+
+    def module(self):
+        """As a torchrl ``TensorDictModule`` writing ``state_value``, for GAE."""
+        from tensordict.nn import TensorDictModule
+
+        return TensorDictModule(self, in_keys=list(self.in_keys), out_keys=["state_value"])
+
+
+class DPPOLoss(LossModule):
+    """PPO's clipped surrogate applied to each fine-tuned denoising step with the chunk's advantage, and
+    the critic's squared error. Reads ``advantage`` and ``value_target`` (from torchrl's GAE)."""
+
+    def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, critic_coef: float = 0.5,
+                 normalize_advantage: bool = True):
+        super().__init__()
+        self.actor, self.critic = actor, critic
+        self.clip_epsilon, self.critic_coef, self.normalize_advantage = clip_epsilon, critic_coef, normalize_advantage
+
+    def forward(self, td: TensorDictBase) -> TensorDict:
+        adv = td["advantage"].reshape(-1, 1)  # (B, 1): one per chunk, shared by its denoising steps
+        if self.normalize_advantage and adv.numel() > 1:
+            adv = (adv - adv.mean()) / adv.std().clamp(min=1e-8)
+        new = self.actor.chain_log_prob(td)  # (B, K)
+        log_ratio = new - td["sample_log_prob"]
+        ratio = log_ratio.exp()
+        surrogate = torch.min(ratio * adv, ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon) * adv)
+        value = self.critic(*(td[k] for k in self.critic.in_keys))
+        loss_critic = ((value - td["value_target"]) ** 2).mean()
+        with torch.no_grad():
+            kl = ((ratio - 1) - log_ratio).mean()
+            clip_fraction = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
+        return TensorDict({"loss_objective": -surrogate.mean(), "loss_critic": self.critic_coef * loss_critic,
+                           "kl_approx": kl, "clip_fraction": clip_fraction, "value_mse": loss_critic.detach()}, [])

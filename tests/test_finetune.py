@@ -1,0 +1,141 @@
+"""RL fine-tuning: the chunk env, exact chain log-probabilities, frozen parts, the loop end to end."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from finetune.chunk_env import ChunkEnv
+from finetune.dppo import ChainActor, Critic, DPPOLoss
+from finetune.train import FinetuneArgs, make_env, train
+from hgar_policy.config import preset
+from hgar_policy.normalize import Normalizer
+from hgar_policy.policy import HGARPolicy
+
+
+def tiny_policy(**kw):
+    cfg = preset("tiny", obs_mode="lowdim", width=32, depth=1, heads=2, head_width=32, head_depth=1,
+                 sample_steps=4, bank_size=4, instructions=("push",), **kw)
+    stats = {"action": np.array([[0.0, 0.0], [512.0, 512.0]]), "agent_pos": np.array([[0.0, 0.0], [512.0, 512.0]]),
+             "obs": np.stack([np.zeros(20), np.full(20, 512.0)])}
+    torch.manual_seed(0)
+    return HGARPolicy(cfg, Normalizer.fit(stats)).eval()
+
+
+def obs_batch(env, seeds):
+    rows = [env.reset(seed=s)[0] for s in seeds]
+    return TensorDict({k: torch.as_tensor(np.stack([r[k] for r in rows])) for k in rows[0]}, [len(seeds)])
+
+
+def test_chunk_env_sums_rewards_and_keeps_truncation_apart():
+    import gymnasium as gym
+
+    policy = tiny_policy()
+    env = ChunkEnv(policy, reward="dense", max_episode_steps=12)
+    raw = gym.make("HGAR-PushT-v0", obs_type="keypoints", max_episode_steps=12)
+    obs, _ = env.reset(seed=3)
+    raw.reset(seed=3)
+    assert obs in env.observation_space and obs["observation"].shape == (2, 20)
+    np.testing.assert_array_equal(obs["observation"][0], obs["observation"][1])  # the start repeats its first
+    chunk = np.tile(np.array([300.0, 200.0], np.float32), (8, 1))
+    obs, reward, terminated, truncated, info = env.step(chunk)
+    want = sum(raw.step(a)[1] for a in chunk)
+    assert reward == pytest.approx(want, abs=1e-12) and not (terminated or truncated)
+    assert obs["bank_count"][0] == 1  # the executed chunk entered the bank
+    obs, reward, terminated, truncated, info = env.step(chunk)
+    assert info["executed_steps"] == 4 and truncated and not terminated  # 12-step limit inside the chunk
+    obs, _ = env.reset(seed=4)
+    assert obs["bank_count"][0] == 0  # emptied at the episode's start
+    with pytest.raises(ValueError, match=r"a chunk has shape \(8, 2\)"):
+        env.step(np.zeros((2, 8)))
+
+
+def test_chunk_env_passes_torchrl_check_env_specs():
+    from torchrl.envs.utils import check_env_specs
+
+    check_env_specs(make_env_for(tiny_policy()), seed=0)
+
+
+def make_env_for(policy, tmp=None):
+    from torchrl.envs import GymWrapper
+
+    return GymWrapper(ChunkEnv(policy, max_episode_steps=40))
+
+
+def test_chain_log_probs_are_exact_gaussians_and_recomputed_from_the_cache():
+    policy = tiny_policy()
+    actor = ChainActor(policy, ft_steps=2, min_std=0.1)
+    env = ChunkEnv(policy)
+    td = actor(obs_batch(env, [0, 1, 2]))
+    assert td["action"].shape == (3, 8, 2) and td["chain"].shape == (3, 5, 16, 2)
+    assert td["sample_log_prob"].shape == (3, 2)
+    # recomputed from the cached conditioning with the same weights: identical
+    torch.testing.assert_close(actor.chain_log_prob(td), td["sample_log_prob"], rtol=0, atol=1e-6)
+    # the last step against torch.distributions, computed here from scratch
+    net = policy.net
+    fine = net.iaar(td["cond_coarse"], td["cond_context"], actor._bank(td))
+    t, t_prev = actor.pairs[-1]
+    x_t, x_prev = td["chain"][:, -2], td["chain"][:, -1]
+    eps = net.fine_head(x_t, torch.full((3,), t), fine)
+    abar = net.action_schedule.alphas_cumprod[t].float()
+    x0 = ((x_t - (1 - abar).sqrt() * eps) / abar.sqrt()).clamp(-1, 1)  # t_prev = -1: the mean is x0
+    normal = torch.distributions.Normal(x0[:, :8], torch.full_like(x0[:, :8], 0.1))  # std floored at 0.1
+    want = normal.log_prob(x_prev[:, :8]).clamp(-5, 2).flatten(1).mean(1)
+    torch.testing.assert_close(td["sample_log_prob"][:, -1], want, rtol=0, atol=1e-5)
+
+
+def test_only_the_chosen_parameters_change():
+    policy = tiny_policy()
+    actor = ChainActor(policy, trainable=("fine_head",))
+    env = ChunkEnv(policy)
+    critic = Critic(actor, env.observation_space["state"].shape[0])
+    td = actor(obs_batch(env, [0, 1, 2, 3]))
+    td["state"] = torch.as_tensor(np.stack([env.reset(seed=s)[0]["state"] for s in range(4)]))
+    td["advantage"] = torch.tensor([[1.0], [-1.0], [0.5], [2.0]])
+    td["value_target"] = torch.zeros(4, 1)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    losses = DPPOLoss(actor, critic, clip_epsilon=0.2)(td)
+    opt = torch.optim.SGD(actor.trainable_parameters(), lr=0.1)
+    (losses["loss_objective"] + losses["loss_critic"]).backward()
+    opt.step()
+    after = policy.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("net.fine_head.") for k in changed)
+
+
+def test_a_checkpoint_without_a_refiner_is_refused():
+    with pytest.raises(ValueError, match="no refiner"):
+        ChainActor(tiny_policy(use_iaar=False))
+
+
+@pytest.mark.parametrize("collectors", [1, 2])
+def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
+    from hgar_policy.evaluate import evaluate
+
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
+                        num_envs=2, num_collectors=collectors, epochs=1, minibatch=4, critic_warmup=1, eval_every=2,
+                        eval_episodes=2, max_episode_steps=24, progress=False, reward="dense")
+    result = train(args)
+    assert result["stopped"] == "done" and result["iterations"] == 2 and result["env_steps"] > 0
+    loaded = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")
+    assert (loaded.cfg.sample_eta, loaded.cfg.sample_min_std) == (1.0, 0.1)
+    assert evaluate(loaded, "pusht", 1, videos=0, progress=False, max_episode_steps=8)["metrics"]["episodes"] == 1
+    rows = (tmp_path / "ft" / "log.csv").read_text().splitlines()
+    assert len(rows) == 4 and rows[-1].split(",")[-2] != ""  # header, the eval before, 2 iterations (evaluated)
+    # --resume continues from the saved iteration
+    result = train(FinetuneArgs(**{**vars(args), "iterations": 3, "resume": True}))
+    assert result["iterations"] == 3
+
+
+def test_non_finite_reward_stops_with_the_last_good_checkpoint(tmp_path, monkeypatch):
+    from hgar_env.pusht import PushTEnv
+
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    monkeypatch.setattr(PushTEnv, "_reward", lambda self, cov: math.nan)
+    result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2,
+                                frames_per_batch=4, num_envs=1, eval_every=0, max_episode_steps=16, progress=False))
+    assert result["stopped"].startswith("error: the env returned a non-finite reward")
+    HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")  # the one written before the first iteration
