@@ -126,8 +126,11 @@ def train(args: FinetuneArgs) -> dict:
     collector_kw = dict(frames_per_batch=args.frames_per_batch, total_frames=total, policy_device=device,
                         env_device="cpu", storing_device=device, auto_register_policy_transforms=False)
     if args.num_collectors > 1:
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
+        # workers act with the weights of the last update_policy_weights_(), never a half-updated mix
         collector = Collector(env_fns, actor, num_collectors=args.num_collectors, sync=True, backend=args.backend,
-                              **collector_kw)
+                              weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **collector_kw)
     else:
         collector = Collector(env_fns[0](), actor, **collector_kw)
     collector.set_seed(args.seed)

@@ -139,3 +139,24 @@ def test_non_finite_reward_stops_with_the_last_good_checkpoint(tmp_path, monkeyp
                                 frames_per_batch=4, num_envs=1, eval_every=0, max_episode_steps=16, progress=False))
     assert result["stopped"].startswith("error: the env returned a non-finite reward")
     HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")  # the one written before the first iteration
+
+
+def test_sb3_residual_env_passes_check_env_and_zero_residual_is_the_policy():
+    import gymnasium as gym
+    from stable_baselines3.common.env_checker import check_env
+
+    from finetune.residual import ResidualEnv
+
+    check_env(ResidualEnv(tiny_policy(), max_episode_steps=20), warn=False)
+    env = ResidualEnv(tiny_policy(), max_episode_steps=20)
+    env.reset(seed=5)
+    actions = [env.step(np.zeros(2, np.float32))[4]["base_action"] for _ in range(10)]
+    alone = tiny_policy()
+    raw = gym.make("HGAR-PushT-v0", obs_type="keypoints")
+    obs, _ = raw.reset(seed=5)
+    alone.reset(1)
+    alone.seed_env(0, 5)
+    for k, want in enumerate(actions):
+        a = alone.select_action(obs, episode_start=k == 0)
+        np.testing.assert_array_equal(a, want)
+        obs = raw.step(a)[0]
