@@ -310,7 +310,7 @@ def metrics(episodes: list[Episode], chunk_seconds: list[float] = ()) -> dict:
 def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_start: int = SEED_START,
              num_envs: int = 1, vectorization: str = "sync", obs_type: str | None = None, out: str | Path | None = None,
              videos: int = 3, batched: bool = False, progress: bool = True, device: str = "cpu",
-             max_episode_steps: int | None = None, command: str | None = None) -> dict:
+             max_episode_steps: int | None = None, fvd_i3d: str | Path | None = None, command: str | None = None) -> dict:
     """Evaluate ``policy`` on seeds ``seed_start, ..., seed_start + episodes - 1``; with ``out``, write the
     run directory (results.json, episodes.csv, summary.md, videos, the prediction picture). Returns the
     results dict. ``batched`` predicts all envs' chunks in one batch: faster, but the actions then depend
@@ -359,7 +359,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         "package_versions": package_versions(),
     }
     if out is not None:
-        report.write_run(results, recordings, Path(out), getattr(policy, "cfg", None))
+        report.write_run(results, recordings, Path(out), getattr(policy, "cfg", None), fvd_i3d)
     return results
 
 
@@ -417,6 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--videos", type=int, default=3, help="episodes to record as GIFs (the first seeds)")
     p.add_argument("--batched", action="store_true",
                    help="one batched prediction for all envs: faster, not bit-identical across --num-envs")
+    p.add_argument("--fvd-i3d", help="a TorchScript I3D feature extractor (local file) for FVD of predicted frames")
     p.add_argument("--device", default="cuda" if _cuda() else "cpu")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -426,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else Path("runs/eval") / f"{name}-{task or 'own'}"
         results = evaluate(args.policy, task, args.episodes, args.seed_start, args.num_envs, args.vectorization,
                            out=out, videos=args.videos, batched=args.batched, progress=not args.no_progress,
-                           device=args.device, max_episode_steps=args.max_steps, command=" ".join(["hgar eval", *(argv if argv is not None else sys.argv[2:])]))
+                           device=args.device, max_episode_steps=args.max_steps, fvd_i3d=args.fvd_i3d, command=" ".join(["hgar eval", *(argv if argv is not None else sys.argv[2:])]))
     except (FileNotFoundError, ValueError) as err:
         print(f"hgar eval: {err}", file=sys.stderr)
         return 2

@@ -26,7 +26,7 @@ from hgar_policy.policy import replace_dir
 VIDEO_SIZE = 256
 
 
-def write_run(results: dict, recordings: dict, out: Path, cfg=None) -> Path:
+def write_run(results: dict, recordings: dict, out: Path, cfg=None, i3d: str | Path | None = None) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
@@ -37,7 +37,7 @@ def write_run(results: dict, recordings: dict, out: Path, cfg=None) -> Path:
     if cfg is not None:
         pairs = prediction_pairs(recordings, cfg.future_offsets)
         if pairs:
-            results["prediction"] = prediction_quality(pairs, cfg.obs_mode)
+            results["prediction"] = prediction_quality(pairs, cfg.obs_mode, i3d)
             prediction_figure(tmp / "prediction.png", pairs, cfg)
     (tmp / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
     with (tmp / "episodes.csv").open("w", newline="") as f:
@@ -106,6 +106,8 @@ def summary_markdown(results: dict) -> str:
                   "|---|" + "---|" * (len(pred["per_offset"][0]) - 1)]
         for row in pred["per_offset"]:
             lines.append(f"| t+{row['offset']} | " + " | ".join(f"{v:.3f}" for k, v in row.items() if k != "offset") + " |")
+        if pred.get("fvd") is not None:
+            lines += ["", f"FVD over {pred['predictions']} predicted clips of {pred['fvd_clip_frames']} frames: {pred['fvd']:.1f}"]
         lines += ["", "![goal and intermediate prediction](prediction.png)"]
     for video in results.get("videos", []):
         lines += ["", f"![{video}]({video})"]
@@ -153,7 +155,7 @@ def prediction_pairs(recordings: dict, offsets: list[int]) -> list[dict]:
     return pairs
 
 
-def prediction_quality(pairs: list[dict], obs_mode: str) -> dict:
+def prediction_quality(pairs: list[dict], obs_mode: str, i3d: str | Path | None = None) -> dict:
     offsets = pairs[0]["offsets"]
     rows = []
     if obs_mode == "pixels":
@@ -171,8 +173,47 @@ def prediction_quality(pairs: list[dict], obs_mode: str) -> dict:
         pred, real = np.stack([p["pred"] for p in pairs]), np.stack([p["real"] for p in pairs])
         for j, off in enumerate(offsets):
             rows.append({"offset": off, "rmse_px": float(np.sqrt(((pred[:, j] - real[:, j]) ** 2).mean()))})
-    return {"predictions": len(pairs), "per_offset": rows,
-            "note": "FVD needs an I3D checkpoint, which cannot be downloaded here; not computed"}
+    out = {"predictions": len(pairs), "per_offset": rows}
+    if obs_mode == "pixels" and i3d is not None:
+        out["fvd"] = fvd(np.stack([p["pred"] for p in pairs]), np.stack([p["real"] for p in pairs]), i3d)
+        out["fvd_clip_frames"] = len(offsets)
+    elif obs_mode == "pixels":
+        out["fvd"] = None  # needs an I3D checkpoint given by local path (--fvd-i3d); none can be downloaded here
+    return out
+
+
+def fvd(pred: np.ndarray, real: np.ndarray, i3d: str | Path) -> float:
+    """Frechet video distance between predicted and real clips (P, T, H, W, 3) uint8, with an I3D feature
+    extractor saved as TorchScript at the local path ``i3d``: it is called on (P, 3, T, 224, 224) floats
+    in [-1, 1] and returns (P, D) features."""
+    import torch
+    import torch.nn.functional as F
+
+    path = Path(i3d)
+    if not path.exists():
+        raise FileNotFoundError(f"no I3D checkpoint at {path}")
+    try:
+        model = torch.jit.load(str(path), map_location="cpu").eval()
+    except RuntimeError as err:
+        raise ValueError(f"{path}: not a TorchScript I3D feature extractor ({err})") from err
+
+    def features(clips: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(clips).float().div(127.5).sub(1.0)  # (P, T, H, W, 3)
+        P, T = x.shape[:2]
+        x = F.interpolate(x.flatten(0, 1).permute(0, 3, 1, 2), size=(224, 224), mode="bilinear", align_corners=False)
+        with torch.no_grad():
+            return model(x.view(P, T, 3, 224, 224).transpose(1, 2)).double().numpy()  # (P, D)
+
+    return frechet_distance(features(pred), features(real))
+
+
+def frechet_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """||mu_a - mu_b||^2 + tr(C_a + C_b - 2 (C_a C_b)^(1/2)) between Gaussians fitted to the rows of a and b."""
+    mu_a, mu_b = a.mean(0), b.mean(0)
+    ca, cb = np.atleast_2d(np.cov(a, rowvar=False)), np.atleast_2d(np.cov(b, rowvar=False))
+    # tr((C_a C_b)^(1/2)) is the sum of the square roots of C_a C_b's eigenvalues (real, >= 0 in theory)
+    root_trace = np.sqrt(np.clip(np.linalg.eigvals(ca @ cb).real, 0, None)).sum()
+    return float(((mu_a - mu_b) ** 2).sum() + np.trace(ca) + np.trace(cb) - 2 * root_trace)
 
 
 def prediction_figure(path: Path, pairs: list[dict], cfg) -> Path:

@@ -129,3 +129,31 @@ def test_any_object_with_predict_is_evaluated():
 
     r = evaluate(Centre(), task="pusht", episodes=2, num_envs=2, videos=0, progress=False, max_episode_steps=20)
     assert r["metrics"]["episodes"] == 2 and r["policy"]["kind"] == "Centre"
+
+
+def test_frechet_distance_and_fvd_with_a_local_torchscript_extractor(tmp_path):
+    from hgar_policy.report import frechet_distance, fvd
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(200, 3))
+    assert frechet_distance(a, a) == pytest.approx(0.0, abs=1e-9)
+    assert frechet_distance(a, a + [1.0, 2.0, 0.0]) == pytest.approx(5.0, abs=1e-9)  # same covariance: |shift|^2
+    b = rng.normal(size=(200, 3)) * 2.0
+    ca, cb = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
+    w, v = np.linalg.eigh(ca)
+    root_a = v @ np.diag(np.sqrt(w)) @ v.T  # the textbook form: tr(C_a + C_b - 2 (C_a^1/2 C_b C_a^1/2)^1/2)
+    w2, v2 = np.linalg.eigh(root_a @ cb @ root_a)
+    want = ((a.mean(0) - b.mean(0)) ** 2).sum() + np.trace(ca + cb) - 2 * np.sqrt(np.clip(w2, 0, None)).sum()
+    assert frechet_distance(a, b) == pytest.approx(want, rel=1e-9)
+
+    class MeanColour(torch.nn.Module):  # stands in for I3D: (P, 3, T, 224, 224) -> (P, 3 T) features
+        def forward(self, x):
+            return x.mean(dim=(3, 4)).flatten(1)
+
+    torch.jit.script(MeanColour()).save(str(tmp_path / "i3d.pt"))
+    clips = rng.integers(0, 256, (6, 4, 16, 16, 3), dtype=np.uint8)
+    assert fvd(clips, clips, tmp_path / "i3d.pt") == pytest.approx(0.0, abs=1e-6)
+    assert fvd(clips, clips // 2, tmp_path / "i3d.pt") > 1.0  # darker clips: the mean features move by ~0.5 each
+    (tmp_path / "bad.pt").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="not a TorchScript I3D"):
+        fvd(clips, clips, tmp_path / "bad.pt")
