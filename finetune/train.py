@@ -47,6 +47,9 @@ class FinetuneArgs:
     eta: float = 1.0
     min_std: float = 0.1
     noise_clip: float = 3.0
+    # the sampler of the saved (and evaluated) policy: "ddim", the checkpoint's own deterministic sampler
+    # run with the fine-tuned weights (as DPPO evaluates), or "train", the stochastic chain trained on
+    eval_sampler: str = "ddim"
     trainable: str = "iaar,fine_head"
     actor_lr: float = 1e-5
     critic_lr: float = 1e-3
@@ -98,6 +101,8 @@ def train(args: FinetuneArgs) -> dict:
     from hgar_policy.provenance import git_revision
 
     start = time.perf_counter()
+    if args.eval_sampler not in ("ddim", "train"):
+        raise SystemExit(f"hgar finetune: eval_sampler must be 'ddim' or 'train', got {args.eval_sampler!r}")
     out = Path(args.out)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(args.seed)
@@ -134,7 +139,7 @@ def train(args: FinetuneArgs) -> dict:
     else:
         collector = Collector(env_fns[0](), actor, **collector_kw)
     collector.set_seed(args.seed)
-    gae = GAE(gamma=args.gamma, lmbda=args.lmbda, value_network=critic.module(), average_gae=False)
+    gae = GAE(gamma=args.gamma, lmbda=args.lmbda, value_network=critic.module(), average_gae=False, deactivate_vmap=True)
     buffer = ReplayBuffer(storage=LazyTensorStorage(args.frames_per_batch, device=device),
                           sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
     loss_fn = DPPOLoss(actor, critic, args.clip_epsilon)
@@ -163,9 +168,10 @@ def train(args: FinetuneArgs) -> dict:
     writer = SummaryWriter(out / "tb")
 
     def finetuned_policy() -> HGARPolicy:
-        cfg = policy.cfg.replace(**actor.sampler_config(),
-                                 extra={**policy.cfg.extra, "finetune": {"iterations": iteration, "env_steps": frames,
-                                                                         "reward": args.reward}})
+        sampler = actor.sampler_config() if args.eval_sampler == "train" else {}
+        info = {"iterations": iteration, "env_steps": frames, "reward": args.reward, "chain": actor.sampler_config(),
+                "ft_steps": actor.K, "trainable": args.trainable}
+        cfg = policy.cfg.replace(**sampler, extra={**policy.cfg.extra, "finetune": info})
         ft = HGARPolicy(cfg, policy.normalizer)
         ft.load_state_dict(policy.state_dict())
         return ft.eval()

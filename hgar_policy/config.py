@@ -36,6 +36,7 @@ class HGARConfig:
     n_action_steps: int = 8
     n_future_frames: int = 4
     # observation tokens
+    vae: str = "own"  # "own" (trained in pretraining) or "diffusers:<dir>" (a pretrained AutoencoderKL)
     latent_channels: int = 4
     vae_downsample: int = 8
     patch_size: int = 3
@@ -87,6 +88,7 @@ class HGARConfig:
         need(0.0 < self.mask_ratio_min <= 1.0, "mask_ratio_min must lie in (0, 1]")
         need(1 <= self.sample_steps <= self.train_steps, "sample_steps must lie in [1, train_steps]")
         need(self.bank_size >= 2, "bank_size must be at least 2")
+        need(self.vae == "own" or self.vae.startswith("diffusers:"), f"vae {self.vae!r} is not 'own' or 'diffusers:<dir>'")
         need(0.0 <= self.sample_eta <= 1.0 and self.sample_min_std >= 0.0, "sample_eta must lie in [0, 1], sample_min_std >= 0")
         if self.obs_mode == "pixels":
             need(self.image_size % self.vae_downsample == 0, "image_size must be a multiple of vae_downsample")

@@ -31,7 +31,7 @@ from hgar_policy.memory import MemoryBank
 from hgar_policy.model import HGARModel
 from hgar_policy.normalize import Normalizer
 from hgar_policy.text import make_text_encoder
-from hgar_policy.vae import SmallKLVAE, images_to_tensor, patchify, tensor_to_images, unpatchify
+from hgar_policy.vae import images_to_tensor, make_vae, patchify, tensor_to_images, unpatchify
 
 CONFIG, WEIGHTS, NORMALIZER = "config.json", "model.safetensors", "normalizer.safetensors"
 
@@ -43,7 +43,7 @@ class HGARPolicy(nn.Module):
         self.text = make_text_encoder(cfg.text_encoder, cfg.instructions)
         self.net = HGARModel(cfg, text_dim=self.text.dim)
         # the image tokeniser, trained as the first stage of pretraining and saved with the policy
-        self.vae = SmallKLVAE(cfg.latent_channels) if cfg.obs_mode == "pixels" else None
+        self.vae = make_vae(cfg)
         self._envs = 0
         self._generators: list[torch.Generator | None] = []
         # Closed-loop options. ``batch_invariant``: predict each env's chunk on its own, so its actions are

@@ -27,6 +27,7 @@ from hgar_policy.config import ABLATIONS, PRESETS, preset
 from hgar_policy.data import TrainingData, fit_normalizer, lowdim_obs
 from hgar_policy.policy import HGARPolicy, replace_dir
 from hgar_policy.provenance import git_revision
+from hgar_policy.vae import DiffusersVAE
 
 STATE = "train_state.pt"
 
@@ -39,6 +40,8 @@ class TrainArgs:
     preset: str = "tiny"
     ablation: str = "full"  # one of the paper's ablations (hgar_policy.config.ABLATIONS)
     obs_mode: str = "lowdim"
+    vae: str = "own"  # pixels: "own" (trained as stage 1) or "diffusers:<dir>" (a local pretrained AutoencoderKL)
+    text_encoder: str = "learned"  # or "minilm", "minilm:<dir>", "clip:<dir>" (hgar_policy.text)
     steps: int = 7000
     minutes: float | None = None  # stop early (with a checkpoint) after this long
     batch_size: int = 64
@@ -141,10 +144,17 @@ def train(args: TrainArgs) -> dict:
     first_step = {k: v[:1] for k, v in demos.data.items()}
     seeds = demos.meta["episode_seeds"]
     cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
-                 instructions=tuple(demos.attrs.get("instructions", ())),
+                 instructions=tuple(demos.attrs.get("instructions", ())), vae=args.vae, text_encoder=args.text_encoder,
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
+    pretrained_vae = None
+    if cfg.obs_mode == "pixels" and cfg.vae != "own":  # its architecture goes into the config, its weights
+        pretrained_vae = DiffusersVAE(cfg.vae.partition(":")[2])  # into the checkpoint: self-contained
+        cfg = cfg.replace(latent_channels=pretrained_vae.latent_channels, vae_downsample=pretrained_vae.downsample,
+                          extra={**cfg.extra, "vae_config": pretrained_vae.config()})
     normalizer = fit_normalizer(demos, cfg)
     policy = HGARPolicy(cfg, normalizer).to(device)
+    if pretrained_vae is not None:
+        policy.vae.load_state_dict(pretrained_vae.state_dict())
     state, stage1 = None, {}
     if args.resume:
         state_file = out / "checkpoint" / STATE
@@ -156,7 +166,7 @@ def train(args: TrainArgs) -> dict:
     if cfg.obs_mode == "pixels":
         ends = demos.episode_ends
         train_steps_idx = np.concatenate([np.arange(ends[e - 1] if e else 0, ends[e]) for e in train_eps])
-        if state is None:
+        if state is None and cfg.vae == "own":
             stage1 = train_vae(policy.vae, demos.data["img"][train_steps_idx], args, device)
         for p in policy.vae.parameters():
             p.requires_grad_(False)

@@ -1,10 +1,13 @@
-"""Image tokeniser: a small KL-VAE trained on the demonstration frames (the first stage of pretraining).
+"""Image tokenisers: a small KL-VAE trained on the demonstration frames (the first stage of pretraining),
+or a pretrained diffusers ``AutoencoderKL`` from a local directory.
 
 Frames are (B, 3, H, W) floats in [-1, 1]; latents are (B, C, H/8, W/8). ``latent_scale`` rescales the
 latents to unit variance (fitted on the training frames, as Stable Diffusion's scaling factor).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import torch
 import torch.nn as nn
@@ -61,6 +64,49 @@ class SmallKLVAE(nn.Module):
         rec = F.mse_loss(recon, x)
         kl = 0.5 * (mean**2 + logvar.exp() - 1 - logvar).mean()
         return rec + kl_weight * kl, {"rec": rec.detach(), "kl": kl.detach()}
+
+
+class DiffusersVAE(nn.Module):
+    """A diffusers ``AutoencoderKL`` with ``SmallKLVAE``'s interface (scaled latent means; decode), frozen.
+
+    Built from ``directory`` (weights included) when new, or from ``config`` (the architecture saved in
+    the policy's config; the weights then come from the policy's checkpoint), so a checkpoint that uses
+    one does not depend on the directory any more."""
+
+    def __init__(self, directory: str | None = None, config: dict | None = None):
+        super().__init__()
+        try:
+            from diffusers import AutoencoderKL
+        except ImportError as err:
+            raise ImportError('a diffusers VAE needs diffusers: pip install "hgar[diffusers]"') from err
+        if config is not None:
+            self.vae = AutoencoderKL.from_config(config)
+        else:
+            if directory is None or not (Path(directory) / "config.json").exists():
+                raise FileNotFoundError(f"no diffusers AutoencoderKL at {directory} (missing config.json)")
+            self.vae = AutoencoderKL.from_pretrained(directory, local_files_only=True)
+        self.vae.eval().requires_grad_(False)
+        self.latent_channels = self.vae.config.latent_channels
+        self.downsample = 2 ** (len(self.vae.config.block_out_channels) - 1)
+        self.scaling = float(self.vae.config.scaling_factor)
+
+    def config(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(self.vae.config).items() if not k.startswith("_")}
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        return self.vae.encode(x).latent_dist.mean * self.scaling
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.vae.decode(z / self.scaling).sample
+
+
+def make_vae(cfg) -> nn.Module | None:
+    """The image tokeniser a config names: ``own`` (``SmallKLVAE``) or ``diffusers:<dir>``."""
+    if cfg.obs_mode != "pixels":
+        return None
+    if cfg.vae == "own":
+        return SmallKLVAE(cfg.latent_channels)
+    return DiffusersVAE(cfg.vae.partition(":")[2], cfg.extra.get("vae_config"))
 
 
 def images_to_tensor(images) -> torch.Tensor:
