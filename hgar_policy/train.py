@@ -55,6 +55,7 @@ class TrainArgs:
     val_every: int = 500
     val_episodes: float = 0.05  # share of episodes held out
     seed: int = 0
+    amp: bool = True  # bf16 autocast on CUDA (no loss scaling needed); ignored on the CPU
     resume: bool = False
     progress: bool = True
 
@@ -218,9 +219,11 @@ def train(args: TrainArgs) -> dict:
         replace_dir(out / "checkpoint.tmp-policy", out / "checkpoint")
 
     policy.train()
+    amp = args.amp and device.startswith("cuda")
     while step < args.steps:
         batch = train_data.batch(rng.integers(0, len(train_data), args.batch_size), device=device)
-        loss, info = model(batch)
+        with torch.autocast("cuda" if amp else "cpu", dtype=torch.bfloat16, enabled=amp):
+            loss, info = model(batch)
         optim.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(trainable, args.grad_clip)
@@ -260,8 +263,10 @@ def train(args: TrainArgs) -> dict:
 
 def _train_loop_worker(args, model, policy, ema, optim, sched, trainable, data, rng, step, device) -> dict:
     """A non-zero rank under torchrun: the same updates as rank 0, without logging or checkpoints."""
+    amp = args.amp and device.startswith("cuda")
     while step < args.steps:
-        loss, _ = model(data.batch(rng.integers(0, len(data), args.batch_size), device=device))
+        with torch.autocast("cuda" if amp else "cpu", dtype=torch.bfloat16, enabled=amp):
+            loss, _ = model(data.batch(rng.integers(0, len(data), args.batch_size), device=device))
         optim.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(trainable, args.grad_clip)
