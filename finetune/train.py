@@ -47,9 +47,10 @@ class FinetuneArgs:
     eta: float = 1.0
     min_std: float = 0.1
     noise_clip: float = 3.0
-    # the sampler of the saved (and evaluated) policy: "ddim", the checkpoint's own deterministic sampler
-    # run with the fine-tuned weights (as DPPO evaluates), or "train", the stochastic chain trained on
-    eval_sampler: str = "ddim"
+    # the sampler of the saved (and evaluated) policy, always with the fine-tuned weights: "ddim", the
+    # checkpoint's own deterministic DDIM; "mean", the trained chain's step means without noise (DPPO's
+    # deterministic evaluation); "train", the stochastic chain itself
+    eval_sampler: str = "mean"
     trainable: str = "iaar,fine_head"
     actor_lr: float = 1e-5
     critic_lr: float = 1e-3
@@ -101,8 +102,8 @@ def train(args: FinetuneArgs) -> dict:
     from hgar_policy.provenance import git_revision
 
     start = time.perf_counter()
-    if args.eval_sampler not in ("ddim", "train"):
-        raise SystemExit(f"hgar finetune: eval_sampler must be 'ddim' or 'train', got {args.eval_sampler!r}")
+    if args.eval_sampler not in ("ddim", "mean", "train"):
+        raise SystemExit(f"hgar finetune: eval_sampler must be 'ddim', 'mean' or 'train', got {args.eval_sampler!r}")
     out = Path(args.out)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(args.seed)
@@ -168,7 +169,8 @@ def train(args: FinetuneArgs) -> dict:
     writer = SummaryWriter(out / "tb")
 
     def finetuned_policy() -> HGARPolicy:
-        sampler = actor.sampler_config() if args.eval_sampler == "train" else {}
+        sampler = {"ddim": {}, "train": actor.sampler_config(),
+                   "mean": {"sample_eta": actor.eta, "sample_min_std": 0.0, "sample_noise_clip": 0.0}}[args.eval_sampler]
         info = {"iterations": iteration, "env_steps": frames, "reward": args.reward, "chain": actor.sampler_config(),
                 "ft_steps": actor.K, "trainable": args.trainable}
         cfg = policy.cfg.replace(**sampler, extra={**policy.cfg.extra, "finetune": info})

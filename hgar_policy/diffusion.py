@@ -65,7 +65,7 @@ class NoiseSchedule:
         ``generator``: None (torch's global RNG), one ``torch.Generator``, or one per batch row, so that a
         row's sample does not depend on the rows beside it (evaluation with any number of envs).
         ``min_std`` floors each step's std (DPPO's exploration floor; it makes the last step stochastic
-        too) and ``noise_clip`` clips the standard-normal noise. With ``return_chain``, also the chain
+        too) and ``noise_clip`` clips the standard-normal noise (0: no noise, the chain of step means). With ``return_chain``, also the chain
         (B, n_steps + 1, ...) from x_T to x_0, each step's Gaussian being exactly ``step``'s (mean, std
         floored) evaluated at the previous chain entry."""
         x = randn(shape, generator, device, dtype)
@@ -75,7 +75,7 @@ class NoiseSchedule:
             eps = eps_fn(x, torch.full((shape[0],), t, dtype=torch.long, device=x.device))
             mean, std = self.step(eps, x, t, t_prev, eta)
             std = std.clamp(min=min_std)
-            if float(std.max()) > 0:
+            if float(std.max()) > 0 and noise_clip != 0:  # noise_clip 0: the chain of step means
                 noise = randn(shape, generator, device, dtype)
                 x = mean + std * (noise.clamp(-noise_clip, noise_clip) if noise_clip is not None else noise)
             else:

@@ -121,7 +121,7 @@ def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
     result = train(args)
     assert result["stopped"] == "done" and result["iterations"] == 2 and result["env_steps"] > 0
     loaded = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")
-    assert (loaded.cfg.sample_eta, loaded.cfg.sample_min_std) == (0.0, 0.0)  # eval_sampler "ddim"
+    assert (loaded.cfg.sample_eta, loaded.cfg.sample_min_std, loaded.cfg.sample_noise_clip) == (1.0, 0.0, 0.0)  # "mean"
     assert loaded.cfg.extra["finetune"]["chain"] == {"sample_eta": 1.0, "sample_min_std": 0.1, "sample_noise_clip": 3.0}
     assert evaluate(loaded, "pusht", 1, videos=0, progress=False, max_episode_steps=8)["metrics"]["episodes"] == 1
     rows = (tmp_path / "ft" / "log.csv").read_text().splitlines()
