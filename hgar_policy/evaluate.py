@@ -337,9 +337,21 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     _check_action_space(policy, env_id)
     seeds = list(range(seed_start, seed_start + episodes))
     _warn_demo_overlap(desc.get("demo_seeds"), seeds)
+    import torch
+
+    # torch's CPU kernels split reductions by thread count, and PushT's contacts amplify the last bit:
+    # one intra-op thread makes results independent of the machine's core count (and batch-1 inference of
+    # the tiny preset is faster on one thread here: 23 against 37 ms per chunk)
+    threads = torch.get_num_threads()
+    pin = not batched and str(device).startswith("cpu")
+    if pin:
+        torch.set_num_threads(1)
     start = time.perf_counter()
-    eps, recordings = run_episodes(agent, env_id, seeds, num_envs, vectorization, video_episodes=videos,
-                                   max_episode_steps=max_episode_steps, progress=progress)
+    try:
+        eps, recordings = run_episodes(agent, env_id, seeds, num_envs, vectorization, video_episodes=videos,
+                                       max_episode_steps=max_episode_steps, progress=progress)
+    finally:
+        torch.set_num_threads(threads)
     wall = time.perf_counter() - start
     spec = gym.spec(env_id)
     results = {
@@ -352,6 +364,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         "num_envs": num_envs,
         "vectorization": vectorization,
         "batched": batched,
+        "torch_threads": 1 if pin else threads,
         "metrics": metrics(eps),
         "episodes": [vars(e) for e in eps],
         "timing": _timing(agent.chunk_seconds(), wall, eps),

@@ -42,6 +42,9 @@ def test_same_metrics_with_1_or_4_envs_sync_or_async():
     assert [e["seed"] for e in runs[0]["episodes"]] == list(range(100000, 100005))
     # the untrained policy does move the T on some seeds, so the comparison is not of constants
     assert len({e["ret"] for e in runs[0]["episodes"]}) > 1
+    # one intra-op thread during the run (the core count would change the rounding), restored after
+    threads = torch.get_num_threads()
+    assert runs[0]["torch_threads"] == 1 and torch.get_num_threads() == threads
 
 
 def test_the_expert_through_eval_reproduces_its_own_episodes():
