@@ -9,12 +9,18 @@ policy conditions on, so a policy call is a pure function of it:
     pixels        (To, H, W, 3) uint8      pixel policies, with agent_pos (To, Dp) float32
     bank_entries  (C, D) float32           the memory bank of this episode's executed chunks, encoded by
     bank_count    (1,) int64               the checkpoint's frozen chunk encoder; emptied at reset
-    state         (k,) float32             privileged state for the critic, where the task exposes it
+    state         (k,) float32             privileged state for the critic, where the task exposes it,
+                                           and the share of the time limit left
 
 Rewards: ``"success"`` (default) gives 1 for the chunk in which the task succeeds (the episode then
 terminates), else 0. PushT's dense reward pays clip(coverage / 0.95) per step, so an episode that ends
 in success earns less than one hovering just under the threshold: fine-tuning on it teaches hovering.
 ``"dense"`` sums the env's rewards anyway.
+
+Time-limit ends are bootstrapped, so the critic must know the deadline: success has to come within the
+episode's steps, and a critic blind to time values every state as if it had all the time in the world
+(it learned V = 0.95 everywhere on PushT, leaving PPO no advantage to follow). The state therefore ends
+with the share of the episode's steps left (Pardo et al., "Time limits in reinforcement learning").
 """
 
 from __future__ import annotations
@@ -72,8 +78,10 @@ class ChunkEnv(gym.Env):
             obs_spaces["agent_pos"] = spaces.Box(-np.inf, np.inf, (To, cfg.agent_pos_dim), np.float32)
         obs_spaces["bank_entries"] = spaces.Box(-np.inf, np.inf, (cfg.bank_size, cfg.width), np.float32)
         obs_spaces["bank_count"] = spaces.Box(0, cfg.bank_size, (1,), np.int64)
+        self._limit = self.env.spec.max_episode_steps if self.env.spec is not None else None
+        self._t = 0
         _, info = self.env.reset(seed=0)
-        state = privileged_state(info)
+        state = self._state(info)
         if state is not None:
             obs_spaces["state"] = spaces.Box(-np.inf, np.inf, state.shape, np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
@@ -97,14 +105,21 @@ class ChunkEnv(gym.Env):
             out["agent_pos"] = np.stack([a for _, a in frames])
         out["bank_entries"] = self._bank.entries[0].numpy().copy()
         out["bank_count"] = self._bank.count.numpy().copy()
-        state = privileged_state(info)
+        state = self._state(info)
         if state is not None:
             out["state"] = state
         return out
 
+    def _state(self, info: dict) -> np.ndarray | None:
+        state = privileged_state(info)
+        if state is None or self._limit is None:
+            return state
+        return np.append(state, np.float32(1.0 - self._t / self._limit))
+
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         obs, info = self.env.reset(seed=seed, options=options)
+        self._t = 0
         self._history.clear()
         self._history.append(self._frame(obs))
         self._bank.reset()
@@ -118,7 +133,7 @@ class ChunkEnv(gym.Env):
         for action in chunk:
             obs, reward, terminated, truncated, info = self.env.step(action)  # a NaN is passed on: the learner stops
             self._history.append(self._frame(obs))
-            total, executed = total + float(reward), executed + 1
+            total, executed, self._t = total + float(reward), executed + 1, self._t + 1
             success = success or bool(info.get("is_success"))
             if terminated or truncated:
                 break
