@@ -38,7 +38,6 @@ class Agent:
     """``start(i, seed)`` when env i begins an episode; ``act(obs, infos, active) -> (num_envs, Da)``."""
 
     obs_type = "state"
-    frames = False  # whether ``predicted(i)`` can return predicted future observations
 
     def start(self, i: int, seed: int) -> None: ...
 
@@ -46,6 +45,7 @@ class Agent:
         raise NotImplementedError
 
     def predicted(self, i: int):
+        """The future observations env i's policy last predicted (H-GAR only), else None."""
         return None
 
     def chunk_seconds(self) -> list[float]:
@@ -54,7 +54,7 @@ class Agent:
 
 class HGARAgent(Agent):
     def __init__(self, policy: HGARPolicy, batch_invariant: bool = True, keep_frames: bool = False):
-        self.policy, self.obs_type, self.frames = policy, policy.obs_type, keep_frames
+        self.policy, self.obs_type = policy, policy.obs_type
         policy.batch_invariant, policy.keep_frames = batch_invariant, keep_frames
         policy.chunk_seconds = []
         self._starting: dict[int, int] = {}  # env -> seed of the episode it starts
@@ -143,8 +143,9 @@ def _describe(policy: HGARPolicy) -> dict:
     import hashlib
 
     text = policy.cfg.to_json()
-    return {"config_sha256": hashlib.sha256(text.encode()).hexdigest()[:16], "preset_width": policy.cfg.width,
-            "obs_mode": policy.cfg.obs_mode, "demo_seeds": policy.cfg.extra.get("demo_seeds")}
+    extra = policy.cfg.extra
+    return {"config_sha256": hashlib.sha256(text.encode()).hexdigest()[:16], "obs_mode": policy.cfg.obs_mode,
+            "preset": extra.get("preset"), "ablation": extra.get("ablation"), "demo_seeds": extra.get("demo_seeds")}
 
 
 # -- episodes ------------------------------------------------------------------------------------------

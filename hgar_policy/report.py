@@ -32,8 +32,8 @@ def write_run(results: dict, recordings: dict, out: Path, cfg=None, i3d: str | P
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     if recordings:
         (tmp / "videos").mkdir()
-        results["videos"] = [write_video(tmp / "videos" / f"seed_{seed}.gif", seed, rec) for seed, rec in sorted(recordings.items())]
-        results["videos"] = [str(Path(p).relative_to(tmp)) for p in results["videos"]]
+        written = [write_video(tmp / "videos" / f"seed_{seed}.gif", seed, rec) for seed, rec in sorted(recordings.items())]
+        results["videos"] = [str(p.relative_to(tmp)) for p in written]
     if cfg is not None:
         pairs = prediction_pairs(recordings, cfg.future_offsets)
         if pairs:
