@@ -246,6 +246,7 @@ def train(args: FinetuneArgs) -> dict:
             if args.eval_every > 0 and (iteration % args.eval_every == 0 or iteration == args.iterations):
                 ev = run_eval()
                 writer.add_scalar("eval/success_rate", ev["success_rate"], frames)
+                log_file.flush()
             for key, value in (("train/success_rate", success), ("train/return", ret), ("train/kl", kl),
                                ("train/clip_fraction", clipfrac), ("train/value_mse", vmse)):
                 if value != "" and not math.isnan(value):
@@ -253,6 +254,8 @@ def train(args: FinetuneArgs) -> dict:
             log.writerow([iteration, round(time.perf_counter() - start, 1), frames, len(batch), episodes, success, ret,
                           float(nxt["reward"].mean()), kl, clipfrac, vmse, ev.get("success_rate", ""), ev.get("score", "")])
             log_file.flush()
+            if ev:
+                plot_curve(out / "log.csv", out / "curve.png")
             bar.update(1)
             bar.set_postfix(steps=frames, success=f"{success:.2f}", **({"eval": f"{ev['success_rate']:.2f}"} if ev else {}))
             checkpoint()
@@ -269,6 +272,38 @@ def train(args: FinetuneArgs) -> dict:
         log_file.close()
     return {**result, "iterations": iteration, "env_steps": frames,
             "minutes": round((time.perf_counter() - start) / 60, 1)}
+
+
+def plot_curve(log_csv: Path, out_png: Path) -> Path:
+    """Success rate against env steps from a run's log.csv: closed-loop evaluations and the training
+    rollouts (a moving average over 10 iterations)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(log_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    ev = [(int(r["train/env_steps"]), float(r["eval/success_rate"])) for r in rows if r["eval/success_rate"] != ""]
+    tr = [(int(r["train/env_steps"]), float(r["train/success_rate"])) for r in rows
+          if r["train/success_rate"] not in ("", "nan")]
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    if tr:
+        x, y = np.array(tr).T
+        k = min(10, len(y))
+        ax.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode="valid"), lw=1, alpha=0.6,
+                label="training rollouts (stochastic chain, 10-iteration mean)")
+    if ev:
+        x, y = np.array(ev).T
+        ax.plot(x, y, "o-", label="hgar eval, 50 seeds")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
 
 
 def main(argv: list[str] | None = None) -> int:
