@@ -20,7 +20,9 @@ in success earns less than one hovering just under the threshold: fine-tuning on
 Time-limit ends are bootstrapped, so the critic must know the deadline: success has to come within the
 episode's steps, and a critic blind to time values every state as if it had all the time in the world
 (it learned V = 0.95 everywhere on PushT, leaving PPO no advantage to follow). The state therefore ends
-with the share of the episode's steps left (Pardo et al., "Time limits in reinforcement learning").
+with the share of the episode's steps left (Pardo et al., "Time limits in reinforcement learning"),
+and the critic scales its value by it, so that a state with no time left is worth 0: otherwise the
+bootstrap at the time limit reads a value that nothing ever trained, and it stayed at 0.93.
 """
 
 from __future__ import annotations
@@ -112,9 +114,10 @@ class ChunkEnv(gym.Env):
 
     def _state(self, info: dict) -> np.ndarray | None:
         state = privileged_state(info)
-        if state is None or self._limit is None:
-            return state
-        return np.append(state, np.float32(1.0 - self._t / self._limit))
+        if state is None:
+            return None
+        left = 1.0 - self._t / self._limit if self._limit else 1.0  # always last; 1 without a time limit
+        return np.append(state, np.float32(left))
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)

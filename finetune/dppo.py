@@ -157,7 +157,10 @@ def log_prob_elements(x, mean, std) -> torch.Tensor:
 
 class Critic(nn.Module):
     """V(s) on the privileged state (``state``) when the env gives it; else on the frozen backbone's
-    pooled latents of the observation (detached). ``in_keys`` are what it reads."""
+    pooled latents of the observation (detached). ``in_keys`` are what it reads.
+
+    The chunk env's state ends with the share of the time limit left; V is scaled by it, so a state
+    at the limit is worth 0 and the bootstrap at a time-limit end is anchored."""
 
     def __init__(self, actor: ChainActor, state_dim: int | None, width: int = 256):
         super().__init__()
@@ -173,6 +176,7 @@ class Critic(nn.Module):
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         if self.use_state:
             x = inputs[0]
+            return self.net(x.float()) * x[..., -1:].float()  # (..., 1), 0 with no time left
         else:
             lead = inputs[0].shape[: -3 if self.in_keys[0] == "pixels" else -2]  # GAE may pass (B, T, ...)
             flat = TensorDict({k: v.reshape(-1, *v.shape[len(lead):]) for k, v in zip(self.in_keys, inputs)}, [])

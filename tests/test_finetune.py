@@ -105,6 +105,21 @@ def test_only_the_chosen_parameters_change():
     assert changed and all(k.startswith("net.fine_head.") for k in changed)
 
 
+def test_the_critic_values_a_state_with_no_time_left_at_zero():
+    policy = tiny_policy()
+    env = ChunkEnv(policy, max_episode_steps=16)
+    obs, _ = env.reset(seed=0)
+    assert obs["state"][-1] == 1.0
+    obs = env.step(np.full((8, 2), 200.0, np.float32))[0]
+    assert obs["state"][-1] == 0.5
+    obs, _, _, truncated, _ = env.step(np.full((8, 2), 200.0, np.float32))
+    assert truncated and obs["state"][-1] == 0.0
+    critic = Critic(ChainActor(policy), obs["state"].shape[0])
+    states = torch.as_tensor(np.stack([obs["state"], env.reset(seed=1)[0]["state"]]))
+    v = critic(states)
+    assert v[0, 0] == 0.0 and v[1, 0] != 0.0
+
+
 def test_a_checkpoint_without_a_refiner_is_refused():
     with pytest.raises(ValueError, match="no refiner"):
         ChainActor(tiny_policy(use_iaar=False))
