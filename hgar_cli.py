@@ -12,6 +12,7 @@ import sys
 
 # subcommand -> (module, function, one-line help)
 COMMANDS = {
+    "quickstart": ("finetune.quickstart", "main", "the whole pipeline on a small default: collect, pretrain, eval, finetune, eval, report"),
     "collect": ("hgar_env.collect", "main", "record scripted-expert demonstrations into a dataset"),
     "pretrain": ("hgar_policy.train", "main", "imitation pretraining of H-GAR on a dataset"),
     "eval": ("hgar_policy.evaluate", "main", "closed-loop evaluation of a policy over fixed seeds, with a report"),

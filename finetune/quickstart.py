@@ -1,0 +1,156 @@
+"""``hgar quickstart``: the whole pipeline on a small default, into one run directory.
+
+    hgar quickstart                      # PushT, about 25 minutes on a 2-core CPU
+    hgar quickstart --task pusht-m --budget smoke
+
+Stages, each skipped when its output is already there (so an interrupted quickstart resumes):
+collect expert demonstrations -> pretrain H-GAR (tiny preset, low-dim) -> evaluate closed loop -> fine-tune
+the refiner with RL (DPPO) -> evaluate again -> write ``report.md`` (metrics table, learning curves, a video,
+the goal/intermediate prediction picture). It lives in ``finetune`` because it sits on top of all three
+packages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+# name -> (demonstrations, pretraining steps, fine-tuning minutes, eval episodes, eval step limit)
+BUDGETS = {
+    "default": (200, 3000, 6.0, 50, None),
+    "smoke": (3, 4, None, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
+}
+# Rates measured on the 2-core CPU (README): expert PushT episodes 0.27 s each (hgar collect, 200 in 54 s),
+# tiny low-dim pretraining 0.27 s per step (6,686 in 30 min), 50 evaluation episodes 62 s with 2 envs,
+# and about 30 s of set-up for the fine-tuning stage (its envs load the checkpoint).
+SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S = 0.27, 0.27, 62 / 50, 30
+
+
+def expected_minutes(budget: str) -> float:
+    demos, steps, ft_minutes, episodes, max_steps = BUDGETS[budget]
+    short = 1.0 if max_steps is None else max_steps / 300  # evaluation time scales with the episode length
+    seconds = (demos * SEC_PER_DEMO + steps * SEC_PER_STEP + 2 * episodes * SEC_PER_EVAL_EPISODE * short
+               + FINETUNE_SETUP_S + 60 * (ft_minutes or 0))
+    return seconds / 60
+
+
+def _plot_pretrain(log_csv: Path, out_png: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(log_csv, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["train/loss"]]
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    ax.plot([int(r["step"]) for r in rows], [float(r["train/loss"]) for r in rows], lw=1)
+    ax.set_xlabel("pretraining step")
+    ax.set_ylabel("train/loss (sum of the four)")
+    ax.set_yscale("log")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/quickstart") -> Path:
+    import json
+
+    import hgar_env
+    from finetune.train import FinetuneArgs, train as finetune
+    from hgar_env.collect import collect
+    from hgar_policy.evaluate import evaluate
+    from hgar_policy.report import summary_line
+    from hgar_policy.train import TrainArgs, train as pretrain
+
+    if budget not in BUDGETS:
+        raise ValueError(f"unknown budget {budget!r}; valid: {', '.join(BUDGETS)}")
+    env_id = hgar_env.env_id(task)
+    demos, steps, ft_minutes, episodes, max_steps = BUDGETS[budget]
+    out = Path(out) / task
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"hgar quickstart: {env_id}, budget {budget!r}: about {expected_minutes(budget):.0f} min on a 2-core CPU "
+          f"(more on PushT-M, whose episodes are longer); results in {out}", flush=True)
+    start = time.perf_counter()
+
+    def stage(k: int, name: str, done: bool) -> bool:
+        state = "already there, reused" if done else "running"
+        print(f"[{k}/6] {name}: {state} ({(time.perf_counter() - start) / 60:.1f} min so far)", flush=True)
+        return not done
+
+    data = out / "demos.zarr"
+    if stage(1, f"collect {demos} expert demonstrations", data.exists()):
+        collect(task, demos, data)
+    pre = out / "pretrain"
+    if stage(2, f"pretrain H-GAR (tiny, low-dim, {steps} steps)", (pre / "checkpoint" / "config.json").exists()):
+        pretrain(TrainArgs(task=task, data=str(data), out=str(pre), obs_mode="lowdim", steps=steps,
+                           val_every=max(1, steps // 4)))
+    ev_kw = dict(episodes=episodes, num_envs=2, videos=1, max_episode_steps=max_steps)
+
+    def evaluated(run_dir: Path, checkpoint: Path, k: int, name: str) -> dict:
+        if stage(k, name, (run_dir / "results.json").exists()):
+            evaluate(checkpoint, task, out=run_dir, **ev_kw)
+        return json.loads((run_dir / "results.json").read_text())
+
+    before = evaluated(out / "eval_pretrained", pre / "checkpoint", 3, f"evaluate the pretrained policy ({episodes} seeds)")
+    ft = out / "finetune"
+    iterations = 1000 if ft_minutes else 1
+    if stage(4, "fine-tune the refiner with DPPO" + (f" ({ft_minutes:g} min)" if ft_minutes else ""),
+             (ft / "checkpoint" / "finetune_state.pt").exists() and (ft / "done").exists()):
+        finetune(FinetuneArgs(checkpoint=str(pre / "checkpoint"), task=task, out=str(ft), minutes=ft_minutes,
+                              iterations=iterations, frames_per_batch=256 if ft_minutes else 8,
+                              num_envs=4 if ft_minutes else 2, eval_every=0, max_episode_steps=max_steps,
+                              resume=(ft / "checkpoint" / "finetune_state.pt").exists(), actor_lr=1e-5, eta=0.0,
+                              min_std=0.05))
+        (ft / "done").write_text("")
+    after = evaluated(out / "eval_finetuned", ft / "checkpoint", 5, f"evaluate the fine-tuned policy ({episodes} seeds)")
+    stage(6, "write the report", False)
+    report = _report(out, env_id, before, after, summary_line)
+    print(f"hgar quickstart: done in {(time.perf_counter() - start) / 60:.1f} min; open {report}")
+    return report
+
+
+def _report(out: Path, env_id: str, before: dict, after: dict, summary_line) -> Path:
+    from finetune.train import plot_curve
+
+    curves = [_plot_pretrain(out / "pretrain" / "log.csv", out / "pretrain_loss.png")]
+    if (out / "finetune" / "log.csv").exists():
+        curves.append(plot_curve(out / "finetune" / "log.csv", out / "finetune_curve.png"))
+    lines = [f"# hgar quickstart: {env_id}", "",
+             "| policy | success rate (95% CI) | score | mean length |", "|---|---|---|---|"]
+    for name, r in (("pretrained (imitation)", before), ("fine-tuned (DPPO)", after)):
+        m = r["metrics"]
+        lo, hi = m["success_ci95"]
+        score = f"{m['score']:.3f}" if "score" in m else "-"
+        lines.append(f"| {name} | {m['success_rate']:.1%} ({lo:.1%}-{hi:.1%}) | {score} | {m['mean_length']:.1f} |")
+    lines += ["", f"- before: {summary_line(before)}", f"- after: {summary_line(after)}", "",
+              "## Learning curves", ""] + [f"![{c.stem}]({c.name})" for c in curves]
+    for label, run in (("pretrained", "eval_pretrained"), ("fine-tuned", "eval_finetuned")):
+        for video in (out / run).glob("videos/*.gif"):
+            lines += ["", f"## A {label} episode", "", f"![{video.name}]({run}/videos/{video.name})"]
+            break
+    if (out / "eval_pretrained" / "prediction.png").exists():
+        lines += ["", "## Goal and intermediate prediction (pretrained policy)", "",
+                  "![prediction](eval_pretrained/prediction.png)"]
+    report = out / "report.md"
+    tmp = report.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(report)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hgar quickstart", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="pusht")
+    p.add_argument("--budget", default="default", choices=list(BUDGETS))
+    p.add_argument("--out", default="runs/quickstart")
+    args = p.parse_args(argv)
+    try:
+        run(args.task, args.budget, args.out)
+    except ValueError as err:
+        print(f"hgar quickstart: {err}", file=sys.stderr)
+        return 2
+    return 0
