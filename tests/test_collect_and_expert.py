@@ -73,4 +73,4 @@ def test_cli_rejects_unknown_task_and_command(capsys):
         hgar_cli.main(["collect", "--task", "pushy"])
     assert "valid: pusht, pusht-m" in capsys.readouterr().err
     assert hgar_cli.main(["fly"]) == 2
-    assert "valid: collect" in capsys.readouterr().err
+    assert "valid: quickstart, collect, pretrain, eval, compare, finetune" in capsys.readouterr().err
