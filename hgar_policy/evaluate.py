@@ -56,7 +56,7 @@ class HGARAgent(Agent):
     def __init__(self, policy: HGARPolicy, batch_invariant: bool = True, keep_frames: bool = False):
         self.policy, self.obs_type = policy, policy.obs_type
         policy.batch_invariant, policy.keep_frames = batch_invariant, keep_frames
-        policy.chunk_seconds = []
+        policy.chunk_seconds.clear()
         self._starting: dict[int, int] = {}  # env -> seed of the episode it starts
 
     def start(self, i, seed):
@@ -256,8 +256,6 @@ def _record(recordings, record, slot, rows, envs, obs, infos, agent, first=False
     renders = envs.call("render")
     for i in want:
         rec = recordings.setdefault(slot[i], {"frames": [], "obs": [], "infos": [], "predictions": []})
-        if first:
-            rec.update(frames=[], obs=[], infos=[], predictions=[])
         rec["frames"].append(renders[i])
         rec["obs"].append(_obs_row(obs, i))
         rec["infos"].append({k: infos[i].get(k) for k in ("coverage", "is_success", "stage", "stages")})
@@ -283,7 +281,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def metrics(episodes: list[Episode], chunk_seconds: list[float] = ()) -> dict:
+def metrics(episodes: list[Episode]) -> dict:
     n = len(episodes)
     k = sum(e.success for e in episodes)
     out = {
@@ -301,9 +299,6 @@ def metrics(episodes: list[Episode], chunk_seconds: list[float] = ()) -> dict:
     names = list(dict.fromkeys(name for e in episodes for name in e.stages))
     if names:
         out["stage_rates"] = {name: float(np.mean([e.stages.get(name, False) for e in episodes])) for name in names}
-    if chunk_seconds:
-        out["latency_ms_per_chunk_median"] = 1000 * float(np.median(chunk_seconds))
-        out["chunks"] = len(chunk_seconds)
     return out
 
 

@@ -52,7 +52,7 @@ class HGARPolicy(nn.Module):
         self.batch_invariant = False
         self.keep_frames = False
         self.predicted_frames: dict[int, np.ndarray] = {}  # env -> (F, H, W, 3) uint8 or (F, obs_dim) floats
-        self.chunk_seconds: list[float] = []  # wall time of each chunk prediction, per env
+        self.chunk_seconds: deque[float] = deque(maxlen=100_000)  # wall time of recent chunk predictions, per env
 
     # -- training contract ----------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
