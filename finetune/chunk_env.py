@@ -15,7 +15,11 @@ policy conditions on, so a policy call is a pure function of it:
 Rewards: ``"success"`` (default) gives 1 for the chunk in which the task succeeds (the episode then
 terminates), else 0. PushT's dense reward pays clip(coverage / 0.95) per step, so an episode that ends
 in success earns less than one hovering just under the threshold: fine-tuning on it teaches hovering.
-``"dense"`` sums the env's rewards anyway.
+``"dense"`` sums the env's rewards anyway. ``"progress"`` pays the chunk's change of the task's progress
+potential Phi (PushT: ``info["reward_coverage"]`` = clip(coverage / 0.95)) plus 1 in the chunk that
+succeeds: over an episode it sums to Phi(end) - Phi(start) + success, so it is the success reward with
+potential-based shaping (Ng et al., 1999) that also credits ending closer. It gives a checkpoint that
+seldom succeeds a signal in every chunk, and never pays for hovering.
 
 Time-limit ends are bootstrapped, so the critic must know the deadline: success has to come within the
 episode's steps, and a critic blind to time values every state as if it had all the time in the world
@@ -39,7 +43,8 @@ import hgar_env
 from hgar_policy.memory import MemoryBank
 from hgar_policy.policy import HGARPolicy
 
-REWARDS = ("success", "dense")
+REWARDS = ("success", "dense", "progress")
+POTENTIAL = "reward_coverage"  # the info key of the progress potential
 
 
 def privileged_state(info: dict) -> np.ndarray | None:
@@ -83,6 +88,9 @@ class ChunkEnv(gym.Env):
         self._limit = self.env.spec.max_episode_steps if self.env.spec is not None else None
         self._t = 0
         _, info = self.env.reset(seed=0)
+        if reward == "progress" and POTENTIAL not in info:
+            raise ValueError(f"reward 'progress' needs info[{POTENTIAL!r}], which {env_id} does not give")
+        self._phi = 0.0
         state = self._state(info)
         if state is not None:
             obs_spaces["state"] = spaces.Box(-np.inf, np.inf, state.shape, np.float32)
@@ -126,6 +134,7 @@ class ChunkEnv(gym.Env):
         self._history.clear()
         self._history.append(self._frame(obs))
         self._bank.reset()
+        self._phi = float(info.get(POTENTIAL, 0.0))
         return self._obs(info), self._info(info, bool(info.get("is_success")), 0, 0.0)
 
     def step(self, chunk):
@@ -144,7 +153,13 @@ class ChunkEnv(gym.Env):
             with torch.no_grad():  # the executed chunk enters the bank, as in HGARPolicy
                 norm = self.policy.normalizer.normalize("action", torch.as_tensor(chunk))
                 self._bank.insert(self.policy.net.encode_chunks(norm[None, None])[0])
-        reward = float(success) if self.reward_mode == "success" else total
+        if self.reward_mode == "success":
+            reward = float(success)
+        elif self.reward_mode == "dense":
+            reward = total
+        else:
+            phi = float(info[POTENTIAL])
+            reward, self._phi = phi - self._phi + float(success), phi
         return self._obs(info), reward, terminated, truncated, self._info(info, success, executed, total)
 
     @staticmethod

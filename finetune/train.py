@@ -34,7 +34,7 @@ class FinetuneArgs:
     checkpoint: str = "runs/pretrain/pusht_lowdim_tiny/checkpoint"
     task: str | None = None  # default: the checkpoint's
     out: str = "runs/finetune/pusht"
-    reward: str = "success"  # "success" or "dense" (see finetune.chunk_env)
+    reward: str = "success"  # "success", "dense" or "progress" (see finetune.chunk_env)
     iterations: int = 100
     minutes: float | None = None  # stop early (with a checkpoint) after this long
     frames_per_batch: int = 256  # chunks per iteration, over all envs

@@ -52,6 +52,35 @@ def test_chunk_env_sums_rewards_and_keeps_truncation_apart():
         env.step(np.zeros((2, 8)))
 
 
+def test_progress_reward_sums_to_the_change_of_potential_plus_success():
+    import gymnasium as gym
+
+    env = ChunkEnv(tiny_policy(), reward="progress", max_episode_steps=40)
+    raw = gym.make("HGAR-PushT-v0", obs_type="keypoints", max_episode_steps=40)
+    start = {"reset_to_state": [200.0, 300.0, 286.0, 256.0, np.pi / 4]}  # the T part-way over its goal
+    _, info0 = raw.reset(seed=5, options=start)
+    env.reset(seed=5, options=start)
+    assert 0 < info0["reward_coverage"] < 1
+    rng = np.random.default_rng(0)
+    total, done, last = 0.0, False, info0
+    while not done:
+        bx, by, _ = last["block_pose"]  # jab at the T so that the coverage changes
+        chunk = (np.array([bx, by]) + rng.uniform(-60, 60, (8, 2))).astype(np.float32)
+        _, reward, terminated, truncated, _ = env.step(chunk)
+        for a in chunk:  # the same actions in the raw env give the potentials
+            *_, rt, rtr, last = raw.step(a)
+            if rt or rtr:
+                break
+        total, done = total + reward, terminated or truncated
+    want = last["reward_coverage"] - info0["reward_coverage"] + float(last["is_success"])
+    assert total == pytest.approx(want, abs=1e-9) and want != 0.0
+
+
+def test_progress_reward_needs_a_potential():
+    with pytest.raises(ValueError, match="unknown reward 'bogus'"):
+        ChunkEnv(tiny_policy(), reward="bogus")
+
+
 def test_chunk_env_passes_torchrl_check_env_specs():
     from torchrl.envs.utils import check_env_specs
 
