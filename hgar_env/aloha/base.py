@@ -1,0 +1,273 @@
+"""What the single-arm ALOHA tasks share: the MuJoCo step, cameras, observations, stages and checks.
+
+A task subclasses ``AlohaTask`` and supplies its scene (``_scene``), where the objects start
+(``_place``), the geometric condition of each stage (``_conditions``) and, optionally, dense reward terms
+(``_dense_terms``). The class docstrings of the tasks hold their specs; this module holds the common ones:
+
+Action: 7 absolute joint targets (waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate in rad;
+gripper = each finger's offset in m), bounded by the actuator ranges (``hgar_env.aloha.scene``). A
+target outside them is clipped and ``info["action_clipped"]`` says so; a NaN raises ``ValueError``.
+
+Observation (a flat Dict): ``pixels_<camera>`` (H, W, 3) uint8 for each of ``cameras`` (default
+``top`` and ``left_wrist``, 96 x 96); ``agent_pos`` (7,) the joint positions in the action's units;
+with ``environment_state=True`` also ``environment_state``: the task's object poses (x, y, z, qw, qx, qy,
+qz each) and joint values, in the order of ``state_names``.
+
+Stages are completed in order: a stage counts once its condition holds with all earlier stages done,
+and stays done. ``info["stages"]`` holds each flag, ``info["stage"]`` the count, ``info["is_success"]``
+the task's success. Reward: ``"sparse"`` (default) pays the stage count at each step; ``"dense"`` adds the
+task's shaping terms, each reported in ``info`` as ``reward_<term>``. The episode terminates on success
+(``terminate_on_success``). A physics blow-up (NaN or velocities above 1e3) restores the last good state
+and truncates the episode with ``info["physics_unstable"] = True``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from hgar_env.aloha import scene
+
+ACTION_LOW = np.append(scene.JOINT_RANGES[:, 0], scene.GRIPPER_RANGE[0]).astype(np.float32)
+ACTION_HIGH = np.append(scene.JOINT_RANGES[:, 1], scene.GRIPPER_RANGE[1]).astype(np.float32)
+REWARDS = ("sparse", "dense")
+MAX_QVEL = 1e3
+
+
+class AlohaTask(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(1 / (scene.TIMESTEP * scene.SUBSTEPS))}
+    instruction: str = ""
+    stage_names: tuple[str, ...] = ()
+    state_bodies: tuple[str, ...] = ()  # free bodies whose poses enter environment_state
+    state_joints: tuple[str, ...] = ()  # and scalar joints (a drawer's slide)
+    randomizable = False
+
+    def __init__(self, render_mode: str | None = None, image_size: int | tuple[int, int] = 96,
+                 cameras: tuple[str, ...] = scene.CAMERAS, environment_state: bool = False, reward: str = "sparse",
+                 randomize: bool = False, render_width: int = 640, render_height: int = 480,
+                 terminate_on_success: bool = True):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+        for cam in cameras:
+            if cam not in scene.CAMERAS:
+                raise ValueError(f"unknown camera {cam!r}; valid: {', '.join(scene.CAMERAS)}")
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
+        if randomize and not self.randomizable:
+            raise ValueError(f"{type(self).__name__} has no randomisation option")
+        size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        if len(size) != 2 or min(size) < 8:
+            raise ValueError(f"image_size must be an int or (height, width) of at least 8, got {image_size!r}")
+        self._init_kwargs = dict(render_mode=render_mode, image_size=image_size, cameras=cameras,
+                                 environment_state=environment_state, reward=reward, randomize=randomize,
+                                 render_width=render_width, render_height=render_height,
+                                 terminate_on_success=terminate_on_success)
+        self.render_mode, self.cameras, self.image_size = render_mode, cameras, size
+        self.reward_mode, self.randomize = reward, randomize
+        self.render_size = (int(render_height), int(render_width))
+        self.terminate_on_success = terminate_on_success
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.layout = self._nominal_layout()
+        self._build()
+
+        self.action_space = spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
+        obs = {f"pixels_{cam}": spaces.Box(0, 255, (*size, 3), np.uint8) for cam in cameras}
+        margin = 0.1  # joint limits are soft: positions may pass them by a little under load
+        obs["agent_pos"] = spaces.Box(ACTION_LOW - margin, ACTION_HIGH + margin, dtype=np.float32)
+        if environment_state:
+            obs["environment_state"] = spaces.Box(-np.inf, np.inf, (len(self.state_names),), np.float32)
+        self.observation_space = spaces.Dict(obs)
+        self._stages = [False] * len(self.stage_names)
+
+    # ---- the task's parts (subclasses) ----------------------------------------------------------------
+
+    def _nominal_layout(self) -> dict:
+        """Sizes, colours, kinds and fixture positions of the default scene (floats and strings)."""
+        return {}
+
+    def _random_layout(self, rng: np.random.Generator) -> dict:
+        """A layout drawn for ``randomize=True``."""
+        raise NotImplementedError
+
+    def _scene(self, layout: dict) -> tuple[str, str, str]:
+        """(worldbody objects, assets, extra sections) of the MJCF for ``layout``."""
+        raise NotImplementedError
+
+    def _place(self, rng: np.random.Generator) -> None:
+        """Set the objects' start poses in ``self.data`` (after the reset to the model's defaults)."""
+
+    def _conditions(self) -> dict[str, bool]:
+        """Each stage's geometric condition now."""
+        raise NotImplementedError
+
+    def _success(self) -> bool:
+        return all(self._stages)
+
+    def _dense_terms(self) -> dict[str, float]:
+        return {}
+
+    # ---- model ----------------------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        objects, assets, extra = self._scene(self.layout)
+        self.model = mujoco.MjModel.from_xml_string(scene.scene_xml(objects, assets, extra, self.render_size))
+        self.data = mujoco.MjData(self.model)
+        self._qadr = np.array([self.model.joint(n).qposadr[0] for n in (*scene.ARM_JOINTS, "left_finger")])
+        self._close_renderers()
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        names = [f"{b}_{c}" for b in self.state_bodies for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+        return tuple(names + list(self.state_joints))
+
+    def body_pose(self, name: str) -> np.ndarray:
+        """(x, y, z, qw, qx, qy, qz) of a body in the world."""
+        b = self.data.body(name)
+        return np.concatenate([b.xpos, b.xquat])
+
+    def joint_value(self, name: str) -> float:
+        return float(self.data.joint(name).qpos[0])
+
+    # ---- Gymnasium API ---------------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if self.randomize:
+            self.layout = self._random_layout(self.np_random)
+            self._build()
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._qadr] = scene.HOME
+        self.data.qpos[self.model.joint("right_finger").qposadr[0]] = scene.HOME[6]
+        self.data.ctrl[:] = scene.HOME
+        self._place(self.np_random)
+        mujoco.mj_forward(self.model, self.data)
+        self._stages = [False] * len(self.stage_names)
+        self._good_state = self._physics_state()
+        self._update_stages()
+        return self._obs(), self._info(False, False)
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"an action has shape {self.action_space.shape}, got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"the action has a non-finite entry: {action}")
+        target = np.clip(action, ACTION_LOW, ACTION_HIGH)
+        clipped = bool((target != action).any())
+        self.data.ctrl[:] = target
+        mujoco.mj_step(self.model, self.data, nstep=scene.SUBSTEPS)
+        unstable = not (np.isfinite(self.data.qpos).all() and np.abs(self.data.qvel).max(initial=0) < MAX_QVEL)
+        if unstable:
+            self._set_physics_state(self._good_state)
+        else:
+            self._good_state = self._physics_state()
+        self._update_stages()
+        success = self._success()
+        reward, terms = self._reward()
+        terminated = success and self.terminate_on_success
+        info = self._info(clipped, unstable)
+        info.update({f"reward_{k}": v for k, v in terms.items()})
+        return self._obs(), reward, terminated, unstable, info
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        return self._render("top", self.render_size)
+
+    def close(self):
+        self._close_renderers()
+
+    # ---- internals -------------------------------------------------------------------------------------
+
+    def _physics_state(self) -> np.ndarray:
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state
+
+    def _set_physics_state(self, state: np.ndarray) -> None:
+        mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _update_stages(self) -> None:
+        cond = self._conditions()
+        for i, name in enumerate(self.stage_names):
+            if not self._stages[i] and all(self._stages[:i]) and cond[name]:
+                self._stages[i] = True
+
+    def _reward(self) -> tuple[float, dict]:
+        stage = float(sum(self._stages))
+        if self.reward_mode == "sparse":
+            return stage, {"stage": stage}
+        terms = {"stage": stage, **self._dense_terms()}
+        return float(sum(terms.values())), terms
+
+    def _agent_pos(self) -> np.ndarray:
+        return self.data.qpos[self._qadr].astype(np.float32)
+
+    def _obs(self) -> dict:
+        obs = {f"pixels_{cam}": self._render(cam, self.image_size) for cam in self.cameras}
+        obs["agent_pos"] = self._agent_pos()
+        if "environment_state" in self.observation_space.spaces:
+            obs["environment_state"] = self._environment_state().astype(np.float32)
+        return obs
+
+    def _environment_state(self) -> np.ndarray:
+        parts = [self.body_pose(b) for b in self.state_bodies] + [[self.joint_value(j)] for j in self.state_joints]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def _info(self, clipped: bool, unstable: bool) -> dict:
+        return {
+            "stages": dict(zip(self.stage_names, self._stages)),
+            "stage": int(sum(self._stages)),
+            "is_success": bool(self._success()),
+            "instruction": self.instruction,
+            "agent_pos": self._agent_pos().astype(np.float64),
+            "objects": {b: self.body_pose(b) for b in self.state_bodies},
+            "joints": {j: self.joint_value(j) for j in self.state_joints},
+            "layout": dict(self.layout),
+            "action_clipped": clipped,
+            "physics_unstable": unstable,
+        }
+
+    def _render(self, camera: str, size: tuple[int, int]) -> np.ndarray:
+        r = self._renderers.get(size)
+        if r is None:
+            r = self._renderers[size] = mujoco.Renderer(self.model, *size)
+        r.update_scene(self.data, camera=camera)
+        return r.render()
+
+    def _close_renderers(self) -> None:
+        for r in getattr(self, "_renderers", {}).values():
+            r.close()
+        self._renderers = {}
+
+    def __getstate__(self):
+        return {"kwargs": self._init_kwargs, "layout": self.layout, "physics": self._physics_state(),
+                "stages": list(self._stages), "np_random": self.np_random.bit_generator.state,
+                "good": getattr(self, "_good_state", None)}
+
+    def __setstate__(self, state):
+        self.__init__(**state["kwargs"])
+        if state["layout"] != self.layout:
+            self.layout = state["layout"]
+            self._build()
+        self._set_physics_state(state["physics"])
+        self._stages = state["stages"]
+        self.np_random.bit_generator.state = state["np_random"]
+        self._good_state = state["good"]
+
+
+def yaw_of(quat: np.ndarray) -> float:
+    """Heading (rad) of a body's x axis about world z, from its (qw, qx, qy, qz)."""
+    w, x, y, z = quat
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def in_box(point_local: np.ndarray, half: np.ndarray) -> bool:
+    return bool(np.all(np.abs(point_local) <= half))
