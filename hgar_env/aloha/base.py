@@ -105,6 +105,9 @@ class AlohaTask(gym.Env):
         """Each stage's geometric condition now."""
         raise NotImplementedError
 
+    def _after_step(self) -> None:
+        """Called once per control step before the stages are updated (for conditions that must last)."""
+
     def _success(self) -> bool:
         return all(self._stages)
 
@@ -166,6 +169,7 @@ class AlohaTask(gym.Env):
             self._set_physics_state(self._good_state)
         else:
             self._good_state = self._physics_state()
+        self._after_step()
         self._update_stages()
         success = self._success()
         reward, terms = self._reward()

@@ -47,9 +47,14 @@ class ArmIK:
         mujoco.mj_kinematics(self.model, self.data)
         return self.data.site_xpos[self.site].copy(), self.data.site_xmat[self.site].reshape(3, 3).copy()
 
-    def solve(self, pos, rot, q0, iters: int = 60, tol: float = 2e-4) -> tuple[np.ndarray, float]:
+    def solve(self, pos, rot, q0, iters: int = 60, tol: float = 2e-4,
+              free: tuple[int, ...] = (0, 1, 2, 4, 5)) -> tuple[np.ndarray, float]:
         """Arm joints (6,) that bring the grip site to ``pos`` with orientation ``rot``, from ``q0``; and
-        the remaining position error (m). Joint ranges are respected by clipping after each step."""
+        the remaining position error (m). Joint ranges are respected by clipping after each step.
+
+        Only the joints in ``free`` move. The default holds the forearm roll: any top-down pose is
+        reachable without it (the approach axis lies in the arm's vertical plane), and with it free the
+        solver drifts to the flipped wrist (roll at pi, a joint limit), where grasps shake loose."""
         q = np.array(q0, dtype=np.float64)
         lo, hi = scene.JOINT_RANGES.T
         pos, rot = np.asarray(pos, float), np.asarray(rot, float)
@@ -63,9 +68,11 @@ class ArmIK:
                 break
             mujoco.mj_comPos(self.model, self.data)
             mujoco.mj_jacSite(self.model, self.data, self._jp, self._jr, self.site)
-            J = np.vstack([self._jp[:, self.dofs], self.rot_weight * self._jr[:, self.dofs]])  # (6, 6)
+            cols = self.dofs[list(free)]
+            J = np.vstack([self._jp[:, cols], self.rot_weight * self._jr[:, cols]])  # (6, F)
             e = np.concatenate([err_p_vec, self.rot_weight * err_r])
-            dq = J.T @ np.linalg.solve(J @ J.T + self.damping ** 2 * np.eye(6), e)
+            dq = np.zeros(6)
+            dq[list(free)] = J.T @ np.linalg.solve(J @ J.T + self.damping ** 2 * np.eye(6), e)
             step = np.abs(dq).max()
             if step > 0.3:  # keep each step inside the linearisation's validity
                 dq *= 0.3 / step

@@ -173,8 +173,8 @@ class AlohaPlacementEnv(AlohaTask):
 
 
 def grip_target(half_width: float) -> float:
-    """The finger target that squeezes an object of half width ``half_width`` by 1 cm per finger."""
-    return max(scene.GRIPPER_RANGE[0], half_width + scene.FINGER_PAD - 0.01)
+    """The finger target that squeezes an object of half width ``half_width`` by 1.2 cm per finger (2.4 N at kp 200)."""
+    return max(scene.GRIPPER_RANGE[0], half_width + scene.FINGER_PAD - 0.012)
 
 
 class PlacementExpert(WaypointExpert):
