@@ -6,22 +6,34 @@ from gymnasium.envs.registration import register, registry
 TASKS = {
     "pusht": "HGAR-PushT-v0",
     "pusht-m": "HGAR-PushT-M-v0",
+    "aloha-placement": "HGAR-AlohaPlacement-v0",
+    "aloha-drawer": "HGAR-AlohaDrawer-v0",
+    "aloha-mouse": "HGAR-AlohaMouse-v0",
 }
 
 _ENTRY_POINTS = {
     "HGAR-PushT-v0": "hgar_env.pusht:PushTEnv",
     "HGAR-PushT-M-v0": "hgar_env.pusht_m:PushTMEnv",
+    "HGAR-AlohaPlacement-v0": "hgar_env.aloha.placement:AlohaPlacementEnv",
+    "HGAR-AlohaDrawer-v0": "hgar_env.aloha.drawer:AlohaDrawerEnv",
+    "HGAR-AlohaMouse-v0": "hgar_env.aloha.mouse:AlohaMouseEnv",
 }
+# Time limits (control steps) set at registration.
+_MAX_STEPS = {"HGAR-AlohaPlacement-v0": 600, "HGAR-AlohaDrawer-v0": 700, "HGAR-AlohaMouse-v0": 300}
+ALOHA_IDS = tuple(i for i in _ENTRY_POINTS if i.startswith("HGAR-Aloha"))
 
 # Scripted expert of each env: "module:Class", imported on use.
 _EXPERTS = {
     "HGAR-PushT-v0": "hgar_env.pusht_expert:PushTExpert",
     "HGAR-PushT-M-v0": "hgar_env.pusht_expert:PushTExpert",
+    "HGAR-AlohaPlacement-v0": "hgar_env.aloha.placement:PlacementExpert",
+    "HGAR-AlohaDrawer-v0": "hgar_env.aloha.drawer:DrawerExpert",
+    "HGAR-AlohaMouse-v0": "hgar_env.aloha.mouse:MouseExpert",
 }
 
 for _env_id, _entry in _ENTRY_POINTS.items():
     if _env_id not in registry:
-        register(id=_env_id, entry_point=_entry, max_episode_steps=300)
+        register(id=_env_id, entry_point=_entry, max_episode_steps=_MAX_STEPS.get(_env_id, 300))
 
 
 def env_id(task: str) -> str:

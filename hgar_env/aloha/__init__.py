@@ -1,0 +1,6 @@
+"""Single-arm ALOHA tasks of the H-GAR paper in MuJoCo: placement, drawer, mouse (and their experts).
+
+One file per task on one shared scene (``scene``: the arm, table and cameras), the common env
+machinery in ``base``, damped-least-squares IK in ``ik`` and the waypoint executor of the scripted
+experts in ``expert``. Importing this package loads MuJoCo; ``import hgar_env`` does not.
+"""

@@ -11,13 +11,15 @@ target outside them is clipped and ``info["action_clipped"]`` says so; a NaN rai
 Observation (a flat Dict): ``pixels_<camera>`` (H, W, 3) uint8 for each of ``cameras`` (default
 ``top`` and ``left_wrist``, 96 x 96); ``agent_pos`` (7,) the joint positions in the action's units;
 with ``environment_state=True`` also ``environment_state``: the task's object poses (x, y, z, qw, qx, qy,
-qz each) and joint values, in the order of ``state_names``.
+qz each) and joint values, in the order of ``state_names``. ``obs_type="state"`` (for low-dim policies
+and fast RL) drops the cameras: ``agent_pos`` and ``environment_state`` only, nothing rendered.
 
 Stages are completed in order: a stage counts once its condition holds with all earlier stages done,
 and stays done. ``info["stages"]`` holds each flag, ``info["stage"]`` the count, ``info["is_success"]``
 the task's success. Reward: ``"sparse"`` (default) pays the stage count at each step; ``"dense"`` adds the
 task's shaping terms, each reported in ``info`` as ``reward_<term>``. The episode terminates on success
-(``terminate_on_success``). A physics blow-up (NaN or velocities above 1e3) restores the last good state
+(``terminate_on_success``). A physics blow-up (a non-finite acceleration, which MuJoCo answers by resetting the data, or velocities
+above 1e3) restores the last good state
 and truncates the episode with ``info["physics_unstable"] = True``.
 """
 
@@ -35,6 +37,7 @@ from hgar_env.aloha import scene
 ACTION_LOW = np.append(scene.JOINT_RANGES[:, 0], scene.GRIPPER_RANGE[0]).astype(np.float32)
 ACTION_HIGH = np.append(scene.JOINT_RANGES[:, 1], scene.GRIPPER_RANGE[1]).astype(np.float32)
 REWARDS = ("sparse", "dense")
+OBS_TYPES = ("pixels_agent_pos", "state")
 MAX_QVEL = 1e3
 
 
@@ -49,7 +52,9 @@ class AlohaTask(gym.Env):
     def __init__(self, render_mode: str | None = None, image_size: int | tuple[int, int] = 96,
                  cameras: tuple[str, ...] = scene.CAMERAS, environment_state: bool = False, reward: str = "sparse",
                  randomize: bool = False, render_width: int = 640, render_height: int = 480,
-                 terminate_on_success: bool = True):
+                 terminate_on_success: bool = True, obs_type: str = "pixels_agent_pos"):
+        if obs_type not in OBS_TYPES:
+            raise ValueError(f"unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
@@ -66,7 +71,9 @@ class AlohaTask(gym.Env):
         self._init_kwargs = dict(render_mode=render_mode, image_size=image_size, cameras=cameras,
                                  environment_state=environment_state, reward=reward, randomize=randomize,
                                  render_width=render_width, render_height=render_height,
-                                 terminate_on_success=terminate_on_success)
+                                 terminate_on_success=terminate_on_success, obs_type=obs_type)
+        if obs_type == "state":
+            cameras, environment_state = (), True
         self.render_mode, self.cameras, self.image_size = render_mode, cameras, size
         self.reward_mode, self.randomize = reward, randomize
         self.render_size = (int(render_height), int(render_width))
@@ -83,6 +90,7 @@ class AlohaTask(gym.Env):
             obs["environment_state"] = spaces.Box(-np.inf, np.inf, (len(self.state_names),), np.float32)
         self.observation_space = spaces.Dict(obs)
         self._stages = [False] * len(self.stage_names)
+        self._task_state: dict = {}  # a task's own per-episode counters (pickled with the env)
 
     # ---- the task's parts (subclasses) ----------------------------------------------------------------
 
@@ -144,15 +152,35 @@ class AlohaTask(gym.Env):
             self.layout = self._random_layout(self.np_random)
             self._build()
         mujoco.mj_resetData(self.model, self.data)
+        self._task_state = {}
         self.data.qpos[self._qadr] = scene.HOME
         self.data.qpos[self.model.joint("right_finger").qposadr[0]] = scene.HOME[6]
         self.data.ctrl[:] = scene.HOME
         self._place(self.np_random)
+        self._apply_options(options or {})
         mujoco.mj_forward(self.model, self.data)
         self._stages = [False] * len(self.stage_names)
         self._good_state = self._physics_state()
         self._update_stages()
         return self._obs(), self._info(False, False)
+
+    def _apply_options(self, options: dict) -> None:
+        """``reset(options=...)``: ``object_poses`` {body: (x, y, z, qw, qx, qy, qz)} and ``joints``
+        {name: value} (a drawer's slide, or arm joints) override the drawn start."""
+        unknown = set(options) - {"object_poses", "joints"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: object_poses, joints")
+        for body, pose in options.get("object_poses", {}).items():
+            if body not in self.state_bodies:
+                raise ValueError(f"unknown object {body!r}; valid: {', '.join(self.state_bodies)}")
+            self.data.joint(f"{body}_joint").qpos[:] = np.asarray(pose, dtype=np.float64)
+        valid = (*self.state_joints, *scene.ARM_JOINTS)
+        for name, value in options.get("joints", {}).items():
+            if name not in valid:
+                raise ValueError(f"unknown joint {name!r}; valid: {', '.join(valid)}")
+            self.data.joint(name).qpos[0] = float(value)
+            if name in scene.ARM_JOINTS:
+                self.data.ctrl[scene.ARM_JOINTS.index(name)] = float(value)
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
@@ -163,8 +191,12 @@ class AlohaTask(gym.Env):
         target = np.clip(action, ACTION_LOW, ACTION_HIGH)
         clipped = bool((target != action).any())
         self.data.ctrl[:] = target
+        bad = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
         mujoco.mj_step(self.model, self.data, nstep=scene.SUBSTEPS)
-        unstable = not (np.isfinite(self.data.qpos).all() and np.abs(self.data.qvel).max(initial=0) < MAX_QVEL)
+        # MuJoCo answers a non-finite acceleration by resetting the data to the model's defaults (and
+        # counting a warning); either that or a state gone wild is a blow-up
+        unstable = bool(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > bad
+                        or not np.isfinite(self.data.qpos).all() or np.abs(self.data.qvel).max(initial=0) > MAX_QVEL)
         if unstable:
             self._set_physics_state(self._good_state)
         else:
@@ -253,7 +285,7 @@ class AlohaTask(gym.Env):
 
     def __getstate__(self):
         return {"kwargs": self._init_kwargs, "layout": self.layout, "physics": self._physics_state(),
-                "stages": list(self._stages), "np_random": self.np_random.bit_generator.state,
+                "stages": list(self._stages), "task_state": dict(self._task_state), "np_random": self.np_random.bit_generator.state,
                 "good": getattr(self, "_good_state", None)}
 
     def __setstate__(self, state):
@@ -263,6 +295,7 @@ class AlohaTask(gym.Env):
             self._build()
         self._set_physics_state(state["physics"])
         self._stages = state["stages"]
+        self._task_state = state["task_state"]
         self.np_random.bit_generator.state = state["np_random"]
         self._good_state = state["good"]
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from hgar_env.aloha.base import AlohaTask
 from hgar_env.aloha.expert import Move, Pose, WaypointExpert, pick_and_place, stay
-from hgar_env.aloha.placement import SETTLED_SPEED, TOY_KINDS, grip_target, rgba, toy_xml
+from hgar_env.aloha.placement import SETTLED_SPEED, TOY_KINDS, rgba, toy_grasp, toy_xml
 
 DEPTH, HALF_W, HEIGHT = 0.17, 0.1, 0.10  # cabinet, m; its open front faces the arm (-x)
 TRAVEL = 0.13  # the drawer's slide range is [-TRAVEL, 0]; negative = open
@@ -197,10 +197,7 @@ class DrawerExpert(WaypointExpert):
             x = front - BAR_OFFSET - 0.004 - 0.014 + 0.004  # the pad's face a little past the closed bar
             return Pose(np.array([x, pose.pos[1], pose.pos[2]]), 0.0)
 
-        toy_width = lay["toy_half"] * (0.9 if lay["toy_kind"] == "can" else 1.0)
-        toy_symmetry = 2 * math.pi if lay["toy_kind"] == "duck" else math.pi / 2
         return ([Move(hook_above, 45, gripper=closed_q), Move(down_to_bar, 25), Move(pull, 60), Move(up, 20)]
-                + pick_and_place("toy", "toy_half", drop_point, toy_symmetry, grip_target(toy_width),
-                                 release_height=0.012)
+                + pick_and_place("toy", "toy_half", drop_point, *toy_grasp(lay), release_height=0.012)
                 + [Move(behind_bar, 40, gripper=closed_q), Move(down_to_bar, 25), Move(push, 60), Move(stay, 10),
                    Move(up, 20)])

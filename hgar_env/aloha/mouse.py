@@ -81,7 +81,6 @@ class AlohaMouseEnv(AlohaTask):
                                                   math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
         pad_yaw = rng.uniform(-0.3, 0.3)
         self.data.mocap_quat[0] = [math.cos(pad_yaw / 2), 0, 0, math.sin(pad_yaw / 2)]
-        self._stable = 0
 
     def _on_pad_now(self) -> bool:
         m = self.data.body("mouse")
@@ -98,10 +97,11 @@ class AlohaMouseEnv(AlohaTask):
         return bool(inside and resting and slow and released)
 
     def _after_step(self) -> None:
-        self._stable = self._stable + 1 if self._on_pad_now() else 0
+        stable = self._task_state.get("stable", 0)
+        self._task_state["stable"] = stable + 1 if self._on_pad_now() else 0
 
     def _conditions(self) -> dict[str, bool]:
-        return {"mouse_on_pad": getattr(self, "_stable", 0) >= STABLE_STEPS}
+        return {"mouse_on_pad": self._task_state.get("stable", 0) >= STABLE_STEPS}
 
     def _dense_terms(self) -> dict[str, float]:
         if self._stages[0]:

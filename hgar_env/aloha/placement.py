@@ -14,7 +14,7 @@ PLATE_TOP = 0.008  # m above the table
 BOWL_WALL = 0.04  # height of the bowl's wall
 BOWL_FLOOR = 0.006
 BOWL_WALL_SEGMENTS = 16
-TOY_KINDS = ("duck", "ball", "can")
+TOY_KINDS = ("duck", "bear", "can")
 SETTLED_SPEED = 0.05  # m/s: an object slower than this rests
 
 
@@ -23,19 +23,32 @@ def rgba(text: str) -> str:
 
 
 def toy_xml(kind: str, half: float, colour: str) -> str:
-    """A graspable toy of half height ``half`` whose centre is the body origin."""
+    """A graspable toy of half height ``half`` whose centre is the body origin; each stands on a flat base
+    (a round toy would roll away when set down)."""
     c = rgba(colour)
     common = f'friction="1.2 0.01 0.001" condim="4" rgba="{c}"'
-    if kind == "ball":
-        return f'<geom type="sphere" size="{half}" mass="0.03" {common}/>'
-    if kind == "can":
-        return f'<geom type="cylinder" size="{half * 0.9} {half}" mass="0.03" {common}/>'
-    # duck: a body, a head over its front and a beak
     r = half
-    return (f'<geom type="sphere" size="{r}" mass="0.025" {common}/>'
-            f'<geom type="sphere" size="{0.55 * r}" pos="{0.6 * r} 0 {0.75 * r}" mass="0.004" {common}/>'
-            f'<geom type="box" size="{0.3 * r} {0.2 * r} {0.1 * r}" pos="{1.2 * r} 0 {0.75 * r}" mass="0.001" '
+    if kind == "can":
+        return f'<geom type="cylinder" size="{0.9 * r} {r}" mass="0.03" {common}/>'
+    if kind == "bear":  # a torso, a head on top, two ears
+        return (f'<geom type="box" size="{0.75 * r} {0.9 * r} {0.7 * r}" pos="0 0 {-0.3 * r}" mass="0.025" {common}/>'
+                f'<geom type="sphere" size="{0.55 * r}" pos="0 0 {0.75 * r}" mass="0.004" {common}/>'
+                f'<geom type="sphere" size="{0.2 * r}" pos="0 {0.4 * r} {1.2 * r}" mass="0.0005" {common}/>'
+                f'<geom type="sphere" size="{0.2 * r}" pos="0 {-0.4 * r} {1.2 * r}" mass="0.0005" {common}/>')
+    # duck: a round body on a flat base, a head over its front and a beak
+    return (f'<geom type="sphere" size="{r}" pos="0 0 {0.1 * r}" mass="0.02" {common}/>'
+            f'<geom type="cylinder" size="{0.75 * r} {0.2 * r}" pos="0 0 {-0.8 * r}" mass="0.005" {common}/>'
+            f'<geom type="sphere" size="{0.5 * r}" pos="{0.55 * r} 0 {0.8 * r}" mass="0.003" {common}/>'
+            f'<geom type="box" size="{0.3 * r} {0.2 * r} {0.1 * r}" pos="{1.1 * r} 0 {0.8 * r}" mass="0.001" '
             f'rgba="0.95 0.55 0.1 1" contype="0" conaffinity="0"/>')
+
+
+def toy_grasp(layout: dict) -> tuple[float, float]:
+    """(heading symmetry, finger target) of a top-down grasp of the layout's toy across its y axis."""
+    kind, r = layout["toy_kind"], layout["toy_half"]
+    symmetry = {"duck": 2 * math.pi, "bear": math.pi, "can": 2 * math.pi}[kind]
+    half_width = {"duck": r, "bear": 0.9 * r, "can": 0.9 * r}[kind]
+    return symmetry, grip_target(half_width)
 
 
 class AlohaPlacementEnv(AlohaTask):
@@ -67,7 +80,7 @@ class AlohaPlacementEnv(AlohaTask):
     The arm at ALOHA's start pose, gripper open. The cube within 2.5 cm of (0.28, 0.10) m with a
     random heading, the toy within 2.5 cm of (0.28, -0.10); plate at (0.44, 0.13), bowl at (0.44, -0.13).
     ``randomize=True`` (the paper's augmented task) draws object colours, the cube's size (3.6 to 4.8 cm),
-    the toy's kind (duck, ball, can) and size, and the layout: the fixtures' sides swap and every position
+    the toy's kind (duck, bear, can) and size, and the layout: the fixtures' sides swap and every position
     moves.
 
     ## Episode End
@@ -186,7 +199,6 @@ class PlacementExpert(WaypointExpert):
     @staticmethod
     def _plan(info: dict) -> list[Move]:
         lay = info["layout"]
-        toy_symmetry = 2 * math.pi if lay["toy_kind"] == "duck" else math.pi / 2
 
         def plate(i):
             return np.array([i["layout"]["plate_x"], i["layout"]["plate_y"], PLATE_TOP])
@@ -194,7 +206,5 @@ class PlacementExpert(WaypointExpert):
         def bowl(i):
             return np.array([i["layout"]["bowl_x"], i["layout"]["bowl_y"], BOWL_FLOOR])
 
-        toy_width = lay["toy_half"] * (0.9 if lay["toy_kind"] == "can" else 1.0)
         return (pick_and_place("cube", "cube_half", plate, math.pi / 2, grip_target(lay["cube_half"]))
-                + pick_and_place("toy", "toy_half", bowl, toy_symmetry, grip_target(toy_width),
-                                 release_height=0.015))
+                + pick_and_place("toy", "toy_half", bowl, *toy_grasp(lay), release_height=0.015))
