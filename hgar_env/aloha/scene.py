@@ -35,7 +35,7 @@ JOINT_RANGES = np.array([
     (-3.14158, 3.14158), (-1.8675, 2.23402), (-3.14158, 3.14158),
 ])
 GRIPPER_RANGE = (0.021, 0.057)  # m, each finger's offset from the centre line
-FINGER_PAD = 0.012  # m from a finger's joint axis to its inner face: the gap is 2 q - 2 * FINGER_PAD
+FINGER_PAD = 0.021  # m from a finger's joint axis to its inner face: the gap is 2 (q - FINGER_PAD); shut at 0.021
 KP = (800.0, 1600.0, 800.0, 10.0, 50.0, 20.0, 200.0)
 DAMPING = (20.0, 40.0, 15.0, 0.5, 1.5, 0.5, 5.0)  # near critical for each servo with these links
 # The start pose: ALOHA's, the gripper open, high above the table and out of the top camera's way.
