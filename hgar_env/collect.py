@@ -24,8 +24,14 @@ from hgar_env import dataset
 from hgar_env import pusht_geometry as geom
 
 
+def is_aloha(env_id: str) -> bool:
+    return env_id in hgar_env.ALOHA_IDS
+
+
 def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarray], dict]:
     """Play one expert episode; return per-step arrays and a summary (success, score, goal image)."""
+    if is_aloha(env.spec.id):
+        return record_aloha_episode(env, expert, seed)
     obs, info = env.reset(seed=seed)
     instruction = info["instruction"]
     expert.reset()
@@ -55,6 +61,56 @@ def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarra
     if has_goal:
         summary["goal_img"] = obs["goal_pixels"]
     return arrays, summary
+
+
+def record_aloha_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarray], dict]:
+    """An ALOHA task's episode: both cameras, joints, object state, the stage count; score = the share of
+    stages done."""
+    obs, info = env.reset(seed=seed)
+    expert.reset()
+    steps: dict[str, list] = {k: [] for k in ("img", "img_left_wrist", "agent_pos", "state", "action", "reward",
+                                               "stage")}
+    n_stages = len(info["stages"])
+    while True:
+        action = expert.act(info)
+        steps["img"].append(obs["pixels_top"])
+        steps["img_left_wrist"].append(obs["pixels_left_wrist"])
+        steps["agent_pos"].append(obs["agent_pos"])
+        steps["state"].append(np.concatenate([obs["agent_pos"], obs["environment_state"]]))
+        steps["stage"].append(info["stage"])
+        steps["action"].append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps["reward"].append(reward)
+        if terminated or truncated:
+            break
+    dtypes = {"img": np.uint8, "img_left_wrist": np.uint8, "action": np.float32, "agent_pos": np.float32,
+              "state": np.float32, "stage": np.int64}
+    arrays = {k: np.asarray(v, dtype=dtypes.get(k, np.float64)) for k, v in steps.items()}
+    summary = {"seed": seed, "success": bool(info["is_success"]), "score": info["stage"] / n_stages,
+               "length": len(arrays["action"]), "instruction": info["instruction"],
+               "stages": {k: bool(v) for k, v in info["stages"].items()}}
+    return arrays, summary
+
+
+def _make_env(env_id: str, obs_size: int, randomize: bool) -> gym.Env:
+    if is_aloha(env_id):
+        return gym.make(env_id, image_size=obs_size, environment_state=True,
+                        **({"randomize": True} if randomize else {}))
+    if randomize:
+        raise SystemExit(f"hgar collect: {env_id} has no randomisation option")
+    return gym.make(env_id, obs_type="pixels_agent_pos", observation_width=obs_size, observation_height=obs_size)
+
+
+def _conventions(env, env_id: str) -> dict:
+    if is_aloha(env_id):
+        names = env.unwrapped.state_names
+        return {"state_convention": "agent_pos (7: waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate "
+                                    "rad, gripper m) then environment_state (" + ", ".join(names) + ")",
+                "action_convention": "absolute joint targets (7), as agent_pos",
+                "image_keys": {"img": "top", "img_left_wrist": "left_wrist"},
+                "stage_names": list(env.unwrapped.stage_names)}
+    return {"state_convention": "agent_x, agent_y, block_x, block_y, block_angle (px, rad), as obs_type='state'",
+            "action_convention": "absolute agent target (x, y), px"}
 
 
 def _save_atomic(path: Path, arrays: dict) -> None:
@@ -109,7 +165,8 @@ class Staging:
 
 
 def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: int = 96,
-            keep_failures: bool = False, overwrite: bool = False, progress: bool = True) -> dict:
+            keep_failures: bool = False, overwrite: bool = False, progress: bool = True,
+            randomize: bool = False) -> dict:
     """Record ``episodes`` expert episodes of ``task`` into ``out``; returns the run's statistics."""
     from tqdm import tqdm
 
@@ -119,12 +176,13 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
     out = Path(out)
     if out.exists() and not overwrite:
         raise SystemExit(f"hgar collect: {out} exists; pass --overwrite to replace it")
-    settings = {"env_id": env_id, "seed_start": seed_start, "obs_size": obs_size, "keep_failures": keep_failures}
+    settings = {"env_id": env_id, "seed_start": seed_start, "obs_size": obs_size, "keep_failures": keep_failures,
+                "randomize": randomize}
     staging_dir = out.with_name(out.name + ".partial")
     if overwrite and staging_dir.exists():
         shutil.rmtree(staging_dir)
     staging = Staging(out, settings)
-    env = gym.make(env_id, obs_type="pixels_agent_pos", observation_width=obs_size, observation_height=obs_size)
+    env = _make_env(env_id, obs_size, randomize)
     expert = hgar_env.make_expert(env_id)
     done = staging.done()
     kept = sorted(s for s, summary in done.items() if summary["kept"])
@@ -173,14 +231,16 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
         "median_length": statistics.median(s["length"] for s in played),
         "collect_seconds": round(time.perf_counter() - start, 1),
     }
+    if "stages" in played[0]:
+        stats["stage_rates"] = {k: statistics.mean(s["stages"][k] for s in played) for k in played[0]["stages"]}
     spec = env.spec
     attrs = {
         "env_id": env_id,
         "env_version": spec.version,
         "task": task,
         "obs_size": obs_size,
-        "state_convention": "agent_x, agent_y, block_x, block_y, block_angle (px, rad), as obs_type='state'",
-        "action_convention": "absolute agent target (x, y), px",
+        "randomize": randomize,
+        **_conventions(env, env_id),
         "instructions": instructions,  # meta/episode_instruction indexes this list
         "expert": type(expert).__module__ + "." + type(expert).__qualname__,
         "expert_stats": stats,
@@ -208,6 +268,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed-start", type=int, default=0, help="seed of the first episode; then +1 each")
     parser.add_argument("--obs-size", type=int, default=96, help="image width and height (default 96)")
     parser.add_argument("--keep-failures", action="store_true", help="keep episodes the expert failed")
+    parser.add_argument("--randomize", action="store_true",
+                        help="the augmented scenes (ALOHA placement and drawer: colours, sizes, toys, layouts)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
@@ -219,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         stats = collect(args.task, args.episodes, out, args.seed_start, args.obs_size, args.keep_failures,
-                        args.overwrite, progress=not args.no_progress)
+                        args.overwrite, progress=not args.no_progress, randomize=args.randomize)
     except KeyboardInterrupt:
         return 130
     print(f"wrote {out}: {args.episodes} episodes of {env_id}")
@@ -228,4 +290,6 @@ def main(argv: list[str] | None = None) -> int:
         f"score {stats['mean_score']:.3f}, median length {stats['median_length']:.0f} steps, "
         f"{stats['collect_seconds']:.0f} s"
     )
+    if "stage_rates" in stats:
+        print("stages: " + ", ".join(f"{k} {v:.1%}" for k, v in stats["stage_rates"].items()))
     return 0

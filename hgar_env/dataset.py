@@ -3,8 +3,12 @@
 Layout of ``<name>.zarr`` (zarr format 2, readable by diffusion_policy's ``ReplayBuffer`` and by any
 zarr reader; step ``t`` holds the observation before action ``t`` and the reward after it)::
 
-    data/img            (N, H, W, 3) uint8    top-view image (pixel tasks)
-    data/state          (N, S) float64        the env's ``state`` observation
+    data/img            (N, H, W, 3) uint8    top-view image (pixel tasks; ALOHA: the ``top`` camera)
+    data/img_left_wrist (N, H, W, 3) uint8    ALOHA: the ``left_wrist`` camera
+    data/state          (N, S) float64        the env's ``state`` observation (ALOHA, float32: agent_pos
+                                              then environment_state)
+    data/agent_pos      (N, 7) float32        ALOHA: joint positions
+    data/stage          (N,) int64            ALOHA: stages done before the step
     data/keypoint       (N, 9, 2) float64     T keypoints (PushT family)
     data/action         (N, A) float32
     data/reward         (N,) float64

@@ -218,3 +218,22 @@ def test_expert_succeeds_and_its_demonstration_replays_exactly(env_id, seed):
     for a in actions:
         again, *_ = replay.step(a)
     np.testing.assert_array_equal(again["environment_state"], obs["environment_state"])
+
+
+def test_collect_writes_a_dataset_whose_actions_replay(tmp_path):
+    from hgar_env import dataset
+    from hgar_env.collect import collect
+
+    out = tmp_path / "mouse.zarr"
+    stats = collect("aloha-mouse", 2, out, obs_size=32, progress=False)
+    assert stats["stage_rates"] == {"mouse_on_pad": 1.0}
+    demos = dataset.load(out)
+    assert demos.attrs["image_keys"] == {"img": "top", "img_left_wrist": "left_wrist"}
+    assert demos.data["img"].shape[1:] == (32, 32, 3) and demos.data["state"].shape[1] == 7 + 7
+    ep = demos.episode(0)
+    env = gym.make("HGAR-AlohaMouse-v0", obs_type="state")
+    obs, info = env.reset(seed=int(demos.meta["episode_seeds"][0]))
+    np.testing.assert_array_equal(np.concatenate([obs["agent_pos"], obs["environment_state"]]), ep["state"][0])
+    for a in ep["action"]:
+        obs, reward, terminated, truncated, info = env.step(a)
+    assert terminated and info["is_success"]
