@@ -11,6 +11,8 @@ HERE = Path(__file__).resolve().parent
 
 # gym-pusht 0.1.8 pins pymunk < 7 and needs pygame, shapely and OpenCV.
 GYM_PUSHT = ("gym-pusht==0.1.8",)
+# gym-aloha 0.1.5 pins mujoco < 3.9 and dm_control 1.0.x.
+GYM_ALOHA = ("gym-aloha==0.1.5",)
 
 
 def peer_python(name: str, requirements: tuple[str, ...]) -> Path:

@@ -306,7 +306,8 @@ def metrics(episodes: list[Episode]) -> dict:
 def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_start: int = SEED_START,
              num_envs: int = 1, vectorization: str = "sync", obs_type: str | None = None, out: str | Path | None = None,
              videos: int = 3, batched: bool = False, progress: bool = True, device: str = "cpu",
-             max_episode_steps: int | None = None, fvd_i3d: str | Path | None = None, command: str | None = None) -> dict:
+             max_episode_steps: int | None = None, fvd_i3d: str | Path | None = None, command: str | None = None,
+             env_kwargs: dict | None = None) -> dict:
     """Evaluate ``policy`` on seeds ``seed_start, ..., seed_start + episodes - 1``; with ``out``, write the
     run directory (results.json, episodes.csv, summary.md, videos, the prediction picture). Returns the
     results dict. ``batched`` predicts all envs' chunks in one batch: faster, but the actions then depend
@@ -345,7 +346,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     start = time.perf_counter()
     try:
         eps, recordings = run_episodes(agent, env_id, seeds, num_envs, vectorization, video_episodes=videos,
-                                       max_episode_steps=max_episode_steps, progress=progress)
+                                       env_kwargs=env_kwargs, max_episode_steps=max_episode_steps, progress=progress)
     finally:
         torch.set_num_threads(threads)
     wall = time.perf_counter() - start
@@ -355,6 +356,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         "env_id": env_id,
         "env_version": spec.version,
         "max_episode_steps": max_episode_steps or spec.max_episode_steps,
+        "env_kwargs": env_kwargs or {},
         "policy": desc,
         "seeds": {"start": seed_start, "count": episodes},
         "num_envs": num_envs,
@@ -423,6 +425,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vectorization", choices=("sync", "async"), default="sync")
     p.add_argument("--out", help="run directory (default runs/eval/<policy>-<task>)")
     p.add_argument("--max-steps", type=int, help="episode step limit (default: the env's)")
+    p.add_argument("--randomize", action="store_true",
+                   help="the augmented scenes (ALOHA placement and drawer: colours, sizes, toys, layouts)")
     p.add_argument("--videos", type=int, default=3, help="episodes to record as GIFs (the first seeds)")
     p.add_argument("--batched", action="store_true",
                    help="one batched prediction for all envs: faster, not bit-identical across --num-envs")
@@ -436,7 +440,9 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out) if args.out else Path("runs/eval") / f"{name}-{task or 'own'}"
         results = evaluate(args.policy, task, args.episodes, args.seed_start, args.num_envs, args.vectorization,
                            out=out, videos=args.videos, batched=args.batched, progress=not args.no_progress,
-                           device=args.device, max_episode_steps=args.max_steps, fvd_i3d=args.fvd_i3d, command=" ".join(["hgar eval", *(argv if argv is not None else sys.argv[2:])]))
+                           device=args.device, max_episode_steps=args.max_steps, fvd_i3d=args.fvd_i3d,
+                           command=" ".join(["hgar eval", *(argv if argv is not None else sys.argv[2:])]),
+                           env_kwargs={"randomize": True} if args.randomize else None)
     except (FileNotFoundError, ValueError) as err:
         print(f"hgar eval: {err}", file=sys.stderr)
         return 2

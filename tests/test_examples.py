@@ -81,3 +81,13 @@ def test_torchrl_rollout(tmp_path, monkeypatch, capsys):
     ckpt = tiny_checkpoint(tmp_path / "ckpt")
     run_example("torchrl_rollout.py", str(ckpt), "--steps", "12", monkeypatch=monkeypatch)
     assert "torchrl rollout of 12 steps on HGAR-PushT-v0" in capsys.readouterr().out
+
+
+def test_aloha_expert_video(tmp_path, monkeypatch, capsys):
+    run_example("aloha_expert_video.py", "--tasks", "aloha-mouse", "--size", "32", "--frames", "3", "--max-steps",
+                "30", "--gif", "--out", str(tmp_path), monkeypatch=monkeypatch)
+    assert "aloha-mouse seed 0: 30 steps, success False (mouse_on_pad no)" in capsys.readouterr().out
+    import imageio.v3 as iio
+
+    sheet = iio.imread(tmp_path / "aloha-mouse.png")
+    assert sheet.shape == (2 * 32 + 4, 3 * 32, 3) and (tmp_path / "aloha-mouse.gif").stat().st_size > 0
