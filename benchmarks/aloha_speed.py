@@ -16,7 +16,7 @@ import sys
 
 from _peer import GYM_ALOHA, HERE, peer_python
 
-OURS = ("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0")
+OURS = ("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0")
 PEER = "gym_aloha/AlohaTransferCube-v0"
 STEPS = {"default": 1500, "physics": 4000}
 PEER_STEPS = {"default": 100, "physics": 4000}

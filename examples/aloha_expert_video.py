@@ -20,7 +20,7 @@ import numpy as np
 
 import hgar_env
 
-TASKS = ("aloha-placement", "aloha-drawer", "aloha-mouse")
+TASKS = ("aloha-placement", "aloha-drawer", "aloha-mouse", "aloha-towel")
 
 
 def play(task: str, seed: int, size: int, randomize: bool, max_steps: int | None):

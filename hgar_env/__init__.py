@@ -9,6 +9,7 @@ TASKS = {
     "aloha-placement": "HGAR-AlohaPlacement-v0",
     "aloha-drawer": "HGAR-AlohaDrawer-v0",
     "aloha-mouse": "HGAR-AlohaMouse-v0",
+    "aloha-towel": "HGAR-AlohaTowel-v0",
 }
 
 _ENTRY_POINTS = {
@@ -17,9 +18,11 @@ _ENTRY_POINTS = {
     "HGAR-AlohaPlacement-v0": "hgar_env.aloha.placement:AlohaPlacementEnv",
     "HGAR-AlohaDrawer-v0": "hgar_env.aloha.drawer:AlohaDrawerEnv",
     "HGAR-AlohaMouse-v0": "hgar_env.aloha.mouse:AlohaMouseEnv",
+    "HGAR-AlohaTowel-v0": "hgar_env.aloha.towel:AlohaTowelEnv",
 }
 # Time limits (control steps) set at registration.
-_MAX_STEPS = {"HGAR-AlohaPlacement-v0": 600, "HGAR-AlohaDrawer-v0": 700, "HGAR-AlohaMouse-v0": 300}
+_MAX_STEPS = {"HGAR-AlohaPlacement-v0": 600, "HGAR-AlohaDrawer-v0": 700, "HGAR-AlohaMouse-v0": 300,
+              "HGAR-AlohaTowel-v0": 400}
 ALOHA_IDS = tuple(i for i in _ENTRY_POINTS if i.startswith("HGAR-Aloha"))
 
 # Scripted expert of each env: "module:Class", imported on use.
@@ -29,6 +32,7 @@ _EXPERTS = {
     "HGAR-AlohaPlacement-v0": "hgar_env.aloha.placement:PlacementExpert",
     "HGAR-AlohaDrawer-v0": "hgar_env.aloha.drawer:DrawerExpert",
     "HGAR-AlohaMouse-v0": "hgar_env.aloha.mouse:MouseExpert",
+    "HGAR-AlohaTowel-v0": "hgar_env.aloha.towel:TowelExpert",
 }
 
 for _env_id, _entry in _ENTRY_POINTS.items():

@@ -200,7 +200,7 @@ def test_mouse_counts_only_after_it_rests_on_the_pad():
 
 
 @pytest.mark.parametrize("env_id, seed", [("HGAR-AlohaPlacement-v0", 0), ("HGAR-AlohaDrawer-v0", 1),
-                                           ("HGAR-AlohaMouse-v0", 2)])
+                                           ("HGAR-AlohaMouse-v0", 2), ("HGAR-AlohaTowel-v0", 3)])
 def test_expert_succeeds_and_its_demonstration_replays_exactly(env_id, seed):
     env = gym.make(env_id, obs_type="state")
     expert = hgar_env.make_expert(env_id)
@@ -237,3 +237,39 @@ def test_collect_writes_a_dataset_whose_actions_replay(tmp_path):
     for a in ep["action"]:
         obs, reward, terminated, truncated, info = env.step(a)
     assert terminated and info["is_success"]
+
+
+def test_towel_counts_a_fold_only_after_the_edge_was_lifted_and_let_go():
+    from hgar_env.aloha import towel
+
+    env = gym.make("HGAR-AlohaTowel-v0", obs_type="state")
+    env.reset(seed=0)
+    u = env.unwrapped
+    nx, ny = towel.COUNT
+    grid = np.arange(nx * ny).reshape(nx, ny)
+    hold = scene.HOME.astype(np.float32)
+
+    def set_vertices(pos):
+        for adr, p, rest in zip(u._vqadr, pos, u._rest):
+            u.data.qpos[adr: adr + 3] = p - rest
+        u.data.qvel[:] = 0
+
+    flat = u.vertices().copy()
+    folded = flat.copy()
+    for j in range(ny // 2 + 1, ny):  # the left half laid over the right half, one layer up
+        folded[grid[:, j]] = flat[grid[:, ny - 1 - j]] + [0, 0, 2 * towel.RADIUS]
+    set_vertices(folded)
+    for _ in range(15):
+        _, _, terminated, _, info = env.step(hold)
+    assert info["stage"] == 0 and not terminated  # folded, but the edge was never lifted
+    lifted = folded.copy()
+    lifted[grid[:, -1], 2] = 0.05
+    set_vertices(lifted)
+    _, _, _, _, info = env.step(hold)
+    assert info["stages"] == {"edge_lifted": True, "towel_folded": False}
+    set_vertices(folded)
+    steps = 0
+    while not info["is_success"] and steps < 40:
+        _, _, terminated, _, info = env.step(hold)
+        steps += 1
+    assert info["is_success"] and terminated and towel.STABLE_STEPS <= steps < 40

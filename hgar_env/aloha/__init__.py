@@ -1,4 +1,4 @@
-"""Single-arm ALOHA tasks of the H-GAR paper in MuJoCo: placement, drawer, mouse (and their experts).
+"""Single-arm ALOHA tasks of the H-GAR paper in MuJoCo: placement, drawer, mouse, towel (and experts).
 
 One file per task on one shared scene (``scene``: the arm, table and cameras), the common env
 machinery in ``base``, damped-least-squares IK in ``ik`` and the waypoint executor of the scripted

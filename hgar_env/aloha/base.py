@@ -48,6 +48,7 @@ class AlohaTask(gym.Env):
     state_bodies: tuple[str, ...] = ()  # free bodies whose poses enter environment_state
     state_joints: tuple[str, ...] = ()  # and scalar joints (a drawer's slide)
     randomizable = False
+    integrator = "implicitfast"
 
     def __init__(self, render_mode: str | None = None, image_size: int | tuple[int, int] = 96,
                  cameras: tuple[str, ...] = scene.CAMERAS, environment_state: bool = False, reward: str = "sparse",
@@ -122,11 +123,16 @@ class AlohaTask(gym.Env):
     def _dense_terms(self) -> dict[str, float]:
         return {}
 
+    def _extra_info(self) -> dict:
+        """Task-specific entries of ``info`` (what the expert reads beyond object poses)."""
+        return {}
+
     # ---- model ----------------------------------------------------------------------------------------
 
     def _build(self) -> None:
         objects, assets, extra = self._scene(self.layout)
-        self.model = mujoco.MjModel.from_xml_string(scene.scene_xml(objects, assets, extra, self.render_size))
+        self.model = mujoco.MjModel.from_xml_string(scene.scene_xml(objects, assets, extra, self.render_size,
+                                                                    self.integrator))
         self.data = mujoco.MjData(self.model)
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in (*scene.ARM_JOINTS, "left_finger")])
         self._close_renderers()
@@ -269,6 +275,7 @@ class AlohaTask(gym.Env):
             "layout": dict(self.layout),
             "action_clipped": clipped,
             "physics_unstable": unstable,
+            **self._extra_info(),
         }
 
     def _render(self, camera: str, size: tuple[int, int]) -> np.ndarray:

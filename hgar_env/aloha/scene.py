@@ -100,14 +100,16 @@ def _actuators_xml() -> str:
     return "\n    ".join(rows)
 
 
-def scene_xml(objects: str = "", assets: str = "", extra: str = "", render_size: tuple[int, int] = (480, 640)) -> str:
+def scene_xml(objects: str = "", assets: str = "", extra: str = "", render_size: tuple[int, int] = (480, 640),
+              integrator: str = "implicitfast") -> str:
     """The MJCF of the arm on its table with a task's ``objects`` (worldbody XML), ``assets`` and ``extra``
     (top-level sections such as ``<equality>`` or ``<contact>``). ``render_size`` (h, w) bounds the
-    offscreen buffer."""
+    offscreen buffer. ``integrator``: implicit-fast, except for flex elasticity (the towel), which MuJoCo 4
+    integrates implicitly only under "discrete"."""
     h, w = render_size
     return f"""<mujoco model="hgar_aloha_single_arm">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="10"/>
+  <option timestep="{TIMESTEP}" integrator="{integrator}" cone="elliptic" impratio="10"/>
   <visual>
     <global offwidth="{max(w, 96)}" offheight="{max(h, 96)}"/>
     <quality shadowsize="0" offsamples="0"/>
