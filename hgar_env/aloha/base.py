@@ -18,9 +18,9 @@ Stages are completed in order: a stage counts once its condition holds with all 
 and stays done. ``info["stages"]`` holds each flag, ``info["stage"]`` the count, ``info["is_success"]``
 the task's success. Reward: ``"sparse"`` (default) pays the stage count at each step; ``"dense"`` adds the
 task's shaping terms, each reported in ``info`` as ``reward_<term>``. The episode terminates on success
-(``terminate_on_success``). A physics blow-up (a non-finite acceleration, which MuJoCo answers by resetting the data, or velocities
-above 1e3) restores the last good state
-and truncates the episode with ``info["physics_unstable"] = True``.
+(``terminate_on_success``). A physics blow-up (a non-finite acceleration, which MuJoCo answers by
+resetting the data, or velocities above 1e3) restores the last good state and truncates the episode with
+``info["physics_unstable"] = True``.
 """
 
 from __future__ import annotations
@@ -312,6 +312,3 @@ def yaw_of(quat: np.ndarray) -> float:
     w, x, y, z = quat
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
-
-def in_box(point_local: np.ndarray, half: np.ndarray) -> bool:
-    return bool(np.all(np.abs(point_local) <= half))

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from hgar_env.aloha import scene
-from hgar_env.aloha.base import AlohaTask, yaw_of
+from hgar_env.aloha.base import AlohaTask
 from hgar_env.aloha.expert import Move, WaypointExpert, pick_and_place
 
 PLATE_TOP = 0.008  # m above the table
