@@ -15,7 +15,8 @@ ViperX 300s's link offsets and joint ranges and ALOHA's position-servo gains (FA
 World frame: the table top is z = 0, the arm's base stands at the origin and faces +x. At all-zero
 joints the upper arm points up and the forearm forwards. The gripper link's +x is the approach axis,
 its +y the direction in which the fingers open, and the site ``grip`` lies between the fingertips.
-The arm's bodies are gravity-compensated (the real servos hold the arm's weight with integral action,
+The table is a plane (one contact per towel vertex instead of four on a box: the towel steps twice as
+fast). The arm's bodies are gravity-compensated (the real servos hold the arm's weight with integral action,
 which a position actuator lacks); objects are not.
 
 Physics: timestep 2 ms, 10 substeps per control step (50 Hz), implicit-fast integration, elliptic
@@ -130,7 +131,7 @@ def scene_xml(objects: str = "", assets: str = "", extra: str = "", render_size:
   </default>
   <worldbody>
     <light name="sun" pos="0.3 0 1.5" dir="0 0 -1" directional="true" castshadow="false" diffuse="0.6 0.6 0.6"/>
-    <geom name="table" type="box" size="0.45 0.45 0.02" pos="0.35 0 -0.02" material="table"/>
+    <geom name="table" type="plane" size="0.45 0.45 0.01" pos="0.35 0 0" material="table"/>
     <camera name="top" pos="0.36 0 0.82" xyaxes="0 -1 0 1 0 0" fovy="52"/>
     {_arm_xml()}
     {objects}

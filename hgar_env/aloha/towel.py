@@ -24,7 +24,7 @@ class AlohaTowelEnv(AlohaTask):
     ## Description
     The paper's fourth real-world task. A 12 x 20 cm towel lies flat in front of the arm, its left edge
     (in the top camera: the edge at the towel's +y) to be laid over its right edge. The towel is a MuJoCo
-    flex: a 5 x 7 grid of vertices, 3 mm thick, inextensible edges, bending stiffness, self-collision.
+    flex: a 5 x 7 grid of vertices, 3 mm thick, inextensible edges, bending stiffness, self-collision, a terry towel's high friction (2).
     The fingers can only take it by pinching: pressed on the cloth and closed, they buckle a fold up
     between them. Flex elasticity needs MuJoCo's ``discrete`` integrator, which this task uses.
 
@@ -70,7 +70,7 @@ class AlohaTowelEnv(AlohaTask):
     <flexcomp name="towel" type="grid" count="{nx} {ny} 1" spacing="{sx:.5f} {sy:.5f} {sx:.5f}"
               pos="{lay['towel_x']} {lay['towel_y']} {RADIUS}" radius="{RADIUS}" dim="2" mass="0.03"
               rgba="{lay['towel_rgba']} 1">
-      <contact condim="3" selfcollide="auto" friction="1.0 0.005 0.0001"/>
+      <contact condim="3" selfcollide="auto" friction="2.0 0.005 0.0001"/>
       <edge equality="true"/>
       <elasticity young="2e4" poisson="0.2" thickness="{2 * RADIUS}" elastic2d="bend"/>
     </flexcomp>"""
