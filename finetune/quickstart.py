@@ -1,6 +1,6 @@
 """``hgar quickstart``: the whole pipeline on a small default, into one run directory.
 
-    hgar quickstart                      # PushT, about 25 minutes on a 2-core CPU
+    hgar quickstart                      # PushT, 25 minutes on a 2-core CPU
     hgar quickstart --task pusht-m --budget smoke
 
 Stages, each skipped when its output is already there (so an interrupted quickstart resumes):
@@ -23,10 +23,11 @@ BUDGETS = {
     "default": (200, 3000, 6.0, 50, None),
     "smoke": (3, 4, None, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
 }
-# Rates measured on the 2-core CPU (README): expert PushT episodes 0.27 s each (hgar collect, 200 in 54 s),
-# tiny low-dim pretraining 0.27 s per step (6,686 in 30 min), 50 evaluation episodes 62 s with 2 envs,
-# and about 30 s of set-up for the fine-tuning stage (its envs load the checkpoint).
-SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S = 0.27, 0.27, 62 / 50, 30
+# Rates measured on the 2-core CPU by the default quickstart, timed end to end (25.0 min): expert PushT
+# episodes 0.27 s each, tiny low-dim pretraining 0.29 s per step (3,000 in 14.7 min), 50 evaluation
+# episodes 90 s with 2 envs (a weak policy's episodes run to the time limit), about 20 s of set-up for the
+# fine-tuning stage (its envs load the checkpoint).
+SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S = 0.27, 0.29, 90 / 50, 20
 
 
 def expected_minutes(budget: str) -> float:

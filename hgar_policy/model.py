@@ -358,8 +358,13 @@ class HGARModel(nn.Module):
                                              noise_clip=cfg.sample_noise_clip).clamp(-1, 1)
         out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}
         if with_frames:
-            goal = self._sample_tokens(z[:, -1:], n_steps, generator)
-            inter = self._sample_tokens(z_inter if z_inter is not None else z[:, :-1], n_steps, generator)
+            # from copies of the random streams: looking at the predicted frames (videos, the prediction
+            # picture) must not shift the noise of the next chunks, or recording would change the episode
+            gen = _forked(generator)
+            devices = [obs_tokens.device] if obs_tokens.device.type == "cuda" else []
+            with torch.random.fork_rng(devices=devices, enabled=generator is None):
+                goal = self._sample_tokens(z[:, -1:], n_steps, gen)
+                inter = self._sample_tokens(z_inter if z_inter is not None else z[:, :-1], n_steps, gen)
             out["frames"] = torch.cat([inter, goal], dim=1)  # (B, F, N, Dt)
         return out
 
@@ -374,3 +379,14 @@ class HGARModel(nn.Module):
             return eps.view(shape)
 
         return self.obs_schedule.sample(eps_fn, shape, n_steps, generator=generator, device=cond.device)
+
+
+def _forked(generator):
+    """An independent copy of a generator (or of a per-row list of them) in its current state."""
+    if generator is None:
+        return None
+    if isinstance(generator, (list, tuple)):
+        return [_forked(g) for g in generator]
+    copy = torch.Generator(generator.device)
+    copy.set_state(generator.get_state())
+    return copy

@@ -47,6 +47,16 @@ def test_same_metrics_with_1_or_4_envs_sync_or_async():
     assert runs[0]["torch_threads"] == 1 and torch.get_num_threads() == threads
 
 
+def test_recording_videos_and_predictions_does_not_change_the_episodes(tmp_path):
+    # sampling the predicted frames once drew from the episode's noise stream: --videos moved outcomes
+    policy = untrained_policy()
+    kw = dict(task="pusht", episodes=3, seed_start=100000, num_envs=1, progress=False, max_episode_steps=40)
+    plain = evaluate(policy, videos=0, **kw)
+    recorded = evaluate(policy, videos=3, out=tmp_path / "rec", **kw)
+    assert recorded["episodes"] == plain["episodes"]
+    assert (tmp_path / "rec" / "prediction.png").exists()
+
+
 def test_the_expert_through_eval_reproduces_its_own_episodes():
     seeds = list(range(4))
     r = evaluate("expert", task="pusht", episodes=4, seed_start=0, num_envs=3, videos=0, progress=False)
