@@ -44,6 +44,19 @@ HOME = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.057])
 CAMERAS = ("top", "left_wrist")
 
 
+def _finger_xml(side: str, sign: int, joint_attrs: str) -> str:
+    """A finger sliding along the gripper's +y (left, sign 1) or -y (right), its pad's inner face
+    ``FINGER_PAD`` behind its joint axis: the two faces meet when both joints are at 0.021."""
+    y = -sign * (FINGER_PAD - 0.004)  # the pad's centre, 4 mm (half its thickness) behind the face
+    lo, hi = GRIPPER_RANGE
+    return f"""<body name="{side}_finger" pos="0.07 0 0" gravcomp="1">
+                    <joint name="{side}_finger" type="slide" axis="0 {sign} 0" range="{lo} {hi}" {joint_attrs}/>
+                    <geom name="{side}_pad" type="box" size="0.025 0.004 0.014" pos="0.045 {y} 0" material="finger"
+                          friction="1.5 0.02 0.001" condim="4"/>
+                    <geom type="box" size="0.01 0.004 0.014" pos="0.01 {y} 0" material="gripper"/>
+                  </body>"""
+
+
 def _arm_xml() -> str:
     j = [f'damping="{d}" armature="0.01"' for d in DAMPING]
     r = JOINT_RANGES
@@ -70,20 +83,8 @@ def _arm_xml() -> str:
                   <geom name="palm" type="box" size="0.022 0.05 0.018" pos="0.03 0 0" material="gripper"/>
                   <camera name="left_wrist" pos="0.02 0 0.05" xyaxes="0 -1 0 0.45 0 1" fovy="75"/>
                   <site name="grip" pos="0.115 0 0" size="0.006" rgba="1 0 0 0" group="4"/>
-                  <body name="left_finger" pos="0.07 0 0" gravcomp="1">
-                    <joint name="left_finger" type="slide" axis="0 1 0" range="{GRIPPER_RANGE[0]} {GRIPPER_RANGE[1]}"
-                           {j[6]}/>
-                    <geom name="left_pad" type="box" size="0.025 0.004 0.014" pos="0.045 {-(FINGER_PAD - 0.004)} 0"
-                          material="finger" friction="1.5 0.02 0.001" condim="4"/>
-                    <geom type="box" size="0.01 0.004 0.014" pos="0.01 {-(FINGER_PAD - 0.004)} 0" material="gripper"/>
-                  </body>
-                  <body name="right_finger" pos="0.07 0 0" gravcomp="1">
-                    <joint name="right_finger" type="slide" axis="0 -1 0" range="{GRIPPER_RANGE[0]} {GRIPPER_RANGE[1]}"
-                           {j[6]}/>
-                    <geom name="right_pad" type="box" size="0.025 0.004 0.014" pos="0.045 {FINGER_PAD - 0.004} 0"
-                          material="finger" friction="1.5 0.02 0.001" condim="4"/>
-                    <geom type="box" size="0.01 0.004 0.014" pos="0.01 {FINGER_PAD - 0.004} 0" material="gripper"/>
-                  </body>
+                  {_finger_xml("left", 1, j[6])}
+                  {_finger_xml("right", -1, j[6])}
                 </body>
               </body>
             </body>
