@@ -73,7 +73,9 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
     demos, steps, ft_minutes, episodes, max_steps = BUDGETS[budget]
     out = Path(out) / task
     out.mkdir(parents=True, exist_ok=True)
-    print(f"hgar quickstart: {env_id}, budget {budget!r}: about {expected_minutes(budget):.0f} min on a 2-core CPU "
+    minutes = expected_minutes(budget)
+    expect = f"about {minutes:.0f} min" if minutes >= 1 else "under a minute"
+    print(f"hgar quickstart: {env_id}, budget {budget!r}: {expect} on a 2-core CPU "
           f"(more on PushT-M, whose episodes are longer); results in {out}", flush=True)
     start = time.perf_counter()
 

@@ -6,7 +6,7 @@ from hgar_cli import main as hgar
 def test_quickstart_smoke_budget_runs_and_resumes(tmp_path, capsys):
     assert hgar(["quickstart", "--budget", "smoke", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "about 1 min on a 2-core CPU" in out and "[6/6] write the report" in out
+    assert "under a minute on a 2-core CPU" in out and "[6/6] write the report" in out
     report = (tmp_path / "pusht" / "report.md").read_text()
     assert "| pretrained (imitation) |" in report and "| fine-tuned (DPPO) |" in report
     assert "![pretrain_loss](pretrain_loss.png)" in report and "eval_pretrained/prediction.png" in report
