@@ -62,10 +62,6 @@ class WaypointExpert:
         self._moves: deque | None = None
         self._current = None
 
-    @property
-    def done(self) -> bool:
-        return self._moves is not None and not self._moves and self._current is None
-
     def act(self, info: dict) -> np.ndarray:
         if self._moves is None:
             self._q = np.array(info["agent_pos"][:6], dtype=np.float64)
@@ -78,6 +74,7 @@ class WaypointExpert:
             move = self._moves.popleft()
             goal = move.target(info, self._pose)
             self._current = (move, self._pose, goal, self._grip, 0)
+        grip = self._grip
         if self._current is not None:
             move, start, goal, grip0, k = self._current
             k += 1
@@ -88,12 +85,11 @@ class WaypointExpert:
             pitch = start.pitch + s * (goal.pitch - start.pitch)
             self._q, _ = self.ik.solve(pos, pitched(yaw, pitch), self._q)
             grip = grip0 if move.gripper is None else grip0 + s * (move.gripper - grip0)
-            self._pose_now, self._grip_now = Pose(pos, yaw, pitch), grip
             if k >= move.steps:
                 self._pose, self._grip, self._current = goal, grip, None
             else:
                 self._current = (move, start, goal, grip0, k)
-        return np.append(self._q, self._grip if self._current is None else self._grip_now).astype(np.float32)
+        return np.append(self._q, grip).astype(np.float32)
 
 
 def _angle_diff(a: float, b: float) -> float:
