@@ -1,6 +1,6 @@
 """``hgar quickstart``: the whole pipeline on a small default, into one run directory.
 
-    hgar quickstart                      # PushT, 25 minutes on a 2-core CPU
+    hgar quickstart                      # PushT, about 25 minutes on a 2-core CPU
     hgar quickstart --task pusht-m --budget smoke
 
 Stages, each skipped when its output is already there (so an interrupted quickstart resumes):
@@ -17,24 +17,38 @@ import csv
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
-# name -> (demonstrations, pretraining steps, fine-tuning minutes, eval episodes, eval step limit)
+
+class Budget(NamedTuple):
+    """What each stage does. It counts steps, never minutes, so that a quickstart's figures do not depend
+    on the machine it ran on."""
+    demos: int
+    pretrain_steps: int
+    ft_iterations: int
+    ft_chunks: int  # chunks per fine-tuning iteration
+    eval_episodes: int
+    eval_max_steps: int | None  # None: the env's own limit
+
+
 BUDGETS = {
-    "default": (200, 3000, 6.0, 50, None),
-    "smoke": (3, 4, None, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
+    "default": Budget(200, 3000, 20, 256, 50, None),
+    "smoke": Budget(3, 4, 1, 8, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
 }
 # Rates measured on the 2-core CPU by the default quickstart, timed end to end (25.0 min): expert PushT
 # episodes 0.27 s each, tiny low-dim pretraining 0.29 s per step (3,000 in 14.7 min), 50 evaluation
 # episodes 90 s with 2 envs (a weak policy's episodes run to the time limit), about 20 s of set-up for the
-# fine-tuning stage (its envs load the checkpoint).
-SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S = 0.27, 0.29, 90 / 50, 20
+# fine-tuning stage (its envs load the checkpoint), then 16 s per DPPO iteration of 256 chunks (two runs of
+# that stage: 21 iterations in 376 s and 23 in 375 s).
+SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S, SEC_PER_FT_CHUNK = 0.27, 0.29, 90 / 50, 20, 16 / 256
 
 
 def expected_minutes(budget: str) -> float:
-    demos, steps, ft_minutes, episodes, max_steps = BUDGETS[budget]
-    short = 1.0 if max_steps is None else max_steps / 300  # evaluation time scales with the episode length
-    seconds = (demos * SEC_PER_DEMO + steps * SEC_PER_STEP + 2 * episodes * SEC_PER_EVAL_EPISODE * short
-               + FINETUNE_SETUP_S + 60 * (ft_minutes or 0))
+    b = BUDGETS[budget]
+    short = 1.0 if b.eval_max_steps is None else b.eval_max_steps / 300  # evaluation time scales with the episode length
+    seconds = (b.demos * SEC_PER_DEMO + b.pretrain_steps * SEC_PER_STEP
+               + 2 * b.eval_episodes * SEC_PER_EVAL_EPISODE * short
+               + FINETUNE_SETUP_S + b.ft_iterations * b.ft_chunks * SEC_PER_FT_CHUNK)
     return seconds / 60
 
 
@@ -70,7 +84,7 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
     if budget not in BUDGETS:
         raise ValueError(f"unknown budget {budget!r}; valid: {', '.join(BUDGETS)}")
     env_id = hgar_env.env_id(task)
-    demos, steps, ft_minutes, episodes, max_steps = BUDGETS[budget]
+    b = BUDGETS[budget]
     out = Path(out) / task
     out.mkdir(parents=True, exist_ok=True)
     minutes = expected_minutes(budget)
@@ -85,31 +99,30 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
         return not done
 
     data = out / "demos.zarr"
-    if stage(1, f"collect {demos} expert demonstrations", data.exists()):
-        collect(task, demos, data)
+    if stage(1, f"collect {b.demos} expert demonstrations", data.exists()):
+        collect(task, b.demos, data)
     pre = out / "pretrain"
-    if stage(2, f"pretrain H-GAR (tiny, low-dim, {steps} steps)", (pre / "checkpoint" / "config.json").exists()):
-        pretrain(TrainArgs(task=task, data=str(data), out=str(pre), obs_mode="lowdim", steps=steps,
-                           val_every=max(1, steps // 4)))
-    ev_kw = dict(episodes=episodes, num_envs=2, videos=1, max_episode_steps=max_steps)
+    if stage(2, f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)", (pre / "checkpoint" / "config.json").exists()):
+        pretrain(TrainArgs(task=task, data=str(data), out=str(pre), obs_mode="lowdim", steps=b.pretrain_steps,
+                           val_every=max(1, b.pretrain_steps // 4)))
+    ev_kw = dict(episodes=b.eval_episodes, num_envs=2, videos=1, max_episode_steps=b.eval_max_steps)
 
     def evaluated(run_dir: Path, checkpoint: Path, k: int, name: str) -> dict:
         if stage(k, name, (run_dir / "results.json").exists()):
             evaluate(checkpoint, task, out=run_dir, **ev_kw)
         return json.loads((run_dir / "results.json").read_text())
 
-    before = evaluated(out / "eval_pretrained", pre / "checkpoint", 3, f"evaluate the pretrained policy ({episodes} seeds)")
+    before = evaluated(out / "eval_pretrained", pre / "checkpoint", 3, f"evaluate the pretrained policy ({b.eval_episodes} seeds)")
     ft = out / "finetune"
-    iterations = 1000 if ft_minutes else 1
-    if stage(4, "fine-tune the refiner with DPPO" + (f" ({ft_minutes:g} min)" if ft_minutes else ""),
+    if stage(4, f"fine-tune the refiner with DPPO ({b.ft_iterations} iterations of {b.ft_chunks} chunks)",
              (ft / "checkpoint" / "finetune_state.pt").exists() and (ft / "done").exists()):
-        finetune(FinetuneArgs(checkpoint=str(pre / "checkpoint"), task=task, out=str(ft), minutes=ft_minutes,
-                              iterations=iterations, frames_per_batch=256 if ft_minutes else 8,
-                              num_envs=4 if ft_minutes else 2, eval_every=0, max_episode_steps=max_steps,
+        finetune(FinetuneArgs(checkpoint=str(pre / "checkpoint"), task=task, out=str(ft), iterations=b.ft_iterations,
+                              frames_per_batch=b.ft_chunks, num_envs=4 if b.ft_chunks >= 256 else 2, eval_every=0,
+                              max_episode_steps=b.eval_max_steps,
                               resume=(ft / "checkpoint" / "finetune_state.pt").exists(), actor_lr=1e-5, eta=0.0,
                               min_std=0.05))
         (ft / "done").write_text("")
-    after = evaluated(out / "eval_finetuned", ft / "checkpoint", 5, f"evaluate the fine-tuned policy ({episodes} seeds)")
+    after = evaluated(out / "eval_finetuned", ft / "checkpoint", 5, f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)")
     stage(6, "write the report", False)
     report = _report(out, env_id, before, after, summary_line)
     print(f"hgar quickstart: done in {(time.perf_counter() - start) / 60:.1f} min; open {report}")

@@ -175,6 +175,25 @@ def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
     assert result["iterations"] == 3
 
 
+def test_same_seed_gives_the_same_fine_tuned_weights(tmp_path):
+    from safetensors.torch import load_file
+
+    tiny_policy().save_pretrained(tmp_path / "pre")
+
+    def run(name, seed):
+        train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / name), iterations=2,
+                           frames_per_batch=8, num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0,
+                           max_episode_steps=24, progress=False, reward="dense", seed=seed))
+        weights = load_file(tmp_path / name / "checkpoint" / "model.safetensors")
+        steps = [row.split(",")[2:] for row in (tmp_path / name / "log.csv").read_text().splitlines()[1:]]
+        return weights, steps
+
+    (a, log_a), (b, log_b), (c, _) = run("a", 0), run("b", 0), run("c", 1)
+    assert log_a == log_b  # env steps, episodes, returns, KL, ... (the elapsed time aside)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+
+
 def test_non_finite_reward_stops_with_the_last_good_checkpoint(tmp_path, monkeypatch):
     from hgar_env.pusht import PushTEnv
 
