@@ -1,6 +1,6 @@
 """``hgar quickstart``: the whole pipeline on a small default, into one run directory.
 
-    hgar quickstart                      # PushT, about 25 minutes on a 2-core CPU
+    hgar quickstart                      # PushT, about 24 minutes on a 2-core CPU
     hgar quickstart --task pusht-m --budget smoke
 
 Stages, each skipped when its output is already there (so an interrupted quickstart resumes):
@@ -35,11 +35,10 @@ BUDGETS = {
     "default": Budget(200, 3000, 20, 256, 50, None),
     "smoke": Budget(3, 4, 1, 8, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
 }
-# Rates measured on the 2-core CPU by the default quickstart, timed end to end (25.0 min): expert PushT
-# episodes 0.27 s each, tiny low-dim pretraining 0.29 s per step (3,000 in 14.7 min), 50 evaluation
-# episodes 90 s with 2 envs (a weak policy's episodes run to the time limit), about 20 s of set-up for the
-# fine-tuning stage (its envs load the checkpoint), then 16 s per DPPO iteration of 256 chunks (two runs of
-# that stage: 21 iterations in 376 s and 23 in 375 s).
+# Rates measured on the 2-core CPU by the default quickstart (24.6 min in all): expert PushT episodes
+# 0.27 s each, tiny low-dim pretraining 0.29 s per step (3,000 in 14.7 min), 50 evaluation episodes 90 s
+# with 2 envs (a weak policy's episodes run to the time limit), about 20 s of set-up for the fine-tuning
+# stage (its envs load the checkpoint), then 16 s per DPPO iteration of 256 chunks (20 in 346 s).
 SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S, SEC_PER_FT_CHUNK = 0.27, 0.29, 90 / 50, 20, 16 / 256
 
 
