@@ -44,7 +44,7 @@ SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S, SEC_PER_FT_C
 
 def expected_minutes(budget: str) -> float:
     b = BUDGETS[budget]
-    short = 1.0 if b.eval_max_steps is None else b.eval_max_steps / 300  # evaluation time scales with the episode length
+    short = 1.0 if b.eval_max_steps is None else b.eval_max_steps / 300  # evaluation time scales with episode length
     seconds = (b.demos * SEC_PER_DEMO + b.pretrain_steps * SEC_PER_STEP
                + 2 * b.eval_episodes * SEC_PER_EVAL_EPISODE * short
                + FINETUNE_SETUP_S + b.ft_iterations * b.ft_chunks * SEC_PER_FT_CHUNK)
@@ -101,7 +101,8 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
     if stage(1, f"collect {b.demos} expert demonstrations", data.exists()):
         collect(task, b.demos, data)
     pre = out / "pretrain"
-    if stage(2, f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)", (pre / "checkpoint" / "config.json").exists()):
+    if stage(2, f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)",
+             (pre / "checkpoint" / "config.json").exists()):
         pretrain(TrainArgs(task=task, data=str(data), out=str(pre), obs_mode="lowdim", steps=b.pretrain_steps,
                            val_every=max(1, b.pretrain_steps // 4)))
     ev_kw = dict(episodes=b.eval_episodes, num_envs=2, videos=1, max_episode_steps=b.eval_max_steps)
@@ -111,7 +112,8 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
             evaluate(checkpoint, task, out=run_dir, **ev_kw)
         return json.loads((run_dir / "results.json").read_text())
 
-    before = evaluated(out / "eval_pretrained", pre / "checkpoint", 3, f"evaluate the pretrained policy ({b.eval_episodes} seeds)")
+    before = evaluated(out / "eval_pretrained", pre / "checkpoint", 3,
+                       f"evaluate the pretrained policy ({b.eval_episodes} seeds)")
     ft = out / "finetune"
     if stage(4, f"fine-tune the refiner with DPPO ({b.ft_iterations} iterations of {b.ft_chunks} chunks)",
              (ft / "checkpoint" / "finetune_state.pt").exists() and (ft / "done").exists()):
@@ -121,7 +123,8 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
                               resume=(ft / "checkpoint" / "finetune_state.pt").exists(), actor_lr=1e-5, eta=0.0,
                               min_std=0.05))
         (ft / "done").write_text("")
-    after = evaluated(out / "eval_finetuned", ft / "checkpoint", 5, f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)")
+    after = evaluated(out / "eval_finetuned", ft / "checkpoint", 5,
+                      f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)")
     stage(6, "write the report", False)
     report = _report(out, env_id, before, after, summary_line)
     print(f"hgar quickstart: done in {(time.perf_counter() - start) / 60:.1f} min; open {report}")
