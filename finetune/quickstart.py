@@ -27,13 +27,14 @@ class Budget(NamedTuple):
     pretrain_steps: int
     ft_iterations: int
     ft_chunks: int  # chunks per fine-tuning iteration
+    ft_envs: int  # envs that collect them
     eval_episodes: int
     eval_max_steps: int | None  # None: the env's own limit
 
 
 BUDGETS = {
-    "default": Budget(200, 3000, 20, 256, 50, None),
-    "smoke": Budget(3, 4, 1, 8, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
+    "default": Budget(200, 3000, 20, 256, 4, 50, None),
+    "smoke": Budget(3, 4, 1, 8, 2, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
 }
 # Rates measured on the 2-core CPU by the default quickstart (24.6 min in all): expert PushT episodes
 # 0.27 s each, tiny low-dim pretraining 0.29 s per step (3,000 in 14.7 min), 50 evaluation episodes 90 s
@@ -118,7 +119,7 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
     if stage(4, f"fine-tune the refiner with DPPO ({b.ft_iterations} iterations of {b.ft_chunks} chunks)",
              (ft / "checkpoint" / "finetune_state.pt").exists() and (ft / "done").exists()):
         finetune(FinetuneArgs(checkpoint=str(pre / "checkpoint"), task=task, out=str(ft), iterations=b.ft_iterations,
-                              frames_per_batch=b.ft_chunks, num_envs=4 if b.ft_chunks >= 256 else 2, eval_every=0,
+                              frames_per_batch=b.ft_chunks, num_envs=b.ft_envs, eval_every=0,
                               max_episode_steps=b.eval_max_steps,
                               resume=(ft / "checkpoint" / "finetune_state.pt").exists(), actor_lr=1e-5, eta=0.0,
                               min_std=0.05))

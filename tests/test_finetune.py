@@ -185,8 +185,8 @@ def test_same_seed_gives_the_same_fine_tuned_weights(tmp_path):
                            frames_per_batch=8, num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0,
                            max_episode_steps=24, progress=False, reward="dense", seed=seed))
         weights = load_file(tmp_path / name / "checkpoint" / "model.safetensors")
-        steps = [row.split(",")[2:] for row in (tmp_path / name / "log.csv").read_text().splitlines()[1:]]
-        return weights, steps
+        rows = [row.split(",")[2:] for row in (tmp_path / name / "log.csv").read_text().splitlines()[1:]]
+        return weights, rows
 
     (a, log_a), (b, log_b), (c, _) = run("a", 0), run("b", 0), run("c", 1)
     assert log_a == log_b  # env steps, episodes, returns, KL, ... (the elapsed time aside)
