@@ -10,10 +10,15 @@ Frozen: backbone, goal head, coarse head, GOS, chunk encoder (so the bank is par
 Trainable: IAAR and the fine head (``trainable`` chooses). In rollouts the actor stores the conditioning
 computed by the frozen parts (``cond_coarse`` (B, H, D), ``cond_context`` (B, M, N, D)) and the chain, so
 PPO epochs rerun only the trainable parts.
+
+With ``autocast`` (bf16), the networks run under autocast and everything Gaussian (step means, stds,
+log-likelihoods, the stored chain and conditioning) in float32; the trainer then recomputes each
+iteration's old log-probabilities on the update path, so that a ratio starts at exactly 1.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
@@ -32,8 +37,9 @@ LOGP_MIN, LOGP_MAX = -5.0, 2.0  # per element, as DPPO clamps denoising log-prob
 
 class ChainActor(nn.Module):
     def __init__(self, policy: HGARPolicy, ft_steps: int | None = None, eta: float = 1.0, min_std: float = 0.1,
-                 noise_clip: float = 3.0, trainable: tuple[str, ...] = TRAINABLE):
+                 noise_clip: float = 3.0, trainable: tuple[str, ...] = TRAINABLE, autocast: torch.dtype | None = None):
         super().__init__()
+        self.autocast = autocast
         cfg = policy.cfg
         if not cfg.use_iaar:
             raise ValueError("this checkpoint has no refiner (use_iaar is off): there is nothing to fine-tune")
@@ -51,16 +57,34 @@ class ChainActor(nn.Module):
         for name in trainable:
             for p in getattr(policy.net, name).parameters():
                 p.requires_grad_(True)
-        # the pretrained refiner, for the S - K early denoising steps
-        self.base_iaar = copy.deepcopy(policy.net.iaar).requires_grad_(False)
-        self.base_head = copy.deepcopy(policy.net.fine_head).requires_grad_(False)
+        # the pretrained refiner, for the S - K early denoising steps (a checkpoint fine-tuned so already
+        # carries it: resuming, or fine-tuning it again, keeps the pretrained one)
+        frozen = cfg.frozen_refiner_steps
+        if frozen and frozen != self.S - self.K:
+            raise ValueError(f"this checkpoint was fine-tuned on its last {self.S - frozen} denoising steps; "
+                             f"ft_steps must stay {self.S - frozen}, got {self.K}")
+        net = policy.net
+        self.base_iaar = copy.deepcopy(net.base_iaar if frozen else net.iaar).requires_grad_(False)
+        self.base_head = copy.deepcopy(net.base_fine_head if frozen else net.fine_head).requires_grad_(False)
         self.steps = policy.net.action_schedule.timesteps(self.S)
         self.pairs = list(zip(self.steps, self.steps[1:] + [-1]))
+
+    def _amp(self, device: torch.device):
+        """The networks' autocast context (a no-op without ``autocast``)."""
+        if self.autocast is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device.type, dtype=self.autocast)
 
     # -- the frozen conditioning ------------------------------------------------------------------------
     @torch.no_grad()
     def condition(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """Observation history -> (A_c (B, H, D), IAAR's context Z_inter (B, F-1, N, D) or Z)."""
+        """Observation history -> (A_c (B, H, D), IAAR's context Z_inter (B, F-1, N, D) or Z), float32."""
+        device = (td["observation"] if self.cfg.obs_mode == "lowdim" else td["pixels"]).device
+        with self._amp(device):
+            a_coarse, context = self._condition(td)
+        return a_coarse.float(), context.float()
+
+    def _condition(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         pol, cfg = self.policy, self.cfg
         if cfg.obs_mode == "lowdim":
             tokens = pol.normalizer.normalize("obs", td["observation"].float())[:, :, None, :]  # (B, To, 1, d)
@@ -88,7 +112,9 @@ class ChainActor(nn.Module):
     def _gaussian(self, head, a_fine, x, t, t_prev):
         """(mean, std) of one reverse step from x_t, std floored."""
         tt = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
-        mean, std = self.policy.net.action_schedule.step(head(x, tt, a_fine), x, t, t_prev, self.eta)
+        with self._amp(x.device):
+            eps = head(x, tt, a_fine)
+        mean, std = self.policy.net.action_schedule.step(eps.float(), x, t, t_prev, self.eta)
         return mean, std.clamp(min=self.min_std)
 
     # -- rollouts ---------------------------------------------------------------------------------------
@@ -102,8 +128,9 @@ class ChainActor(nn.Module):
         cfg, net = self.cfg, self.policy.net
         a_coarse, context = self.condition(td)
         bank = self._bank(td)
-        fine = net.iaar(a_coarse, context, bank)
-        base = self.base_iaar(a_coarse, context, bank) if self.K < self.S else None
+        with self._amp(a_coarse.device):
+            fine = net.iaar(a_coarse, context, bank)
+            base = self.base_iaar(a_coarse, context, bank) if self.K < self.S else None
         B = a_coarse.shape[0]
         x = torch.randn(B, cfg.horizon, cfg.action_dim, device=a_coarse.device)
         chain, logps = [x], []
@@ -133,7 +160,8 @@ class ChainActor(nn.Module):
         """Log-probabilities (B, K) of the stored chain's fine-tuned steps under the current weights,
         from the cached conditioning (no backbone)."""
         net = self.policy.net
-        fine = net.iaar(td["cond_coarse"], td["cond_context"], self._bank(td))
+        with self._amp(td["chain"].device):
+            fine = net.iaar(td["cond_coarse"], td["cond_context"], self._bank(td))
         chain = td["chain"]
         out = []
         for k in range(self.S - self.K, self.S):
@@ -141,6 +169,18 @@ class ChainActor(nn.Module):
             mean, std = self._gaussian(net.fine_head, fine, chain[:, k], t, t_prev)
             out.append(self._logp(chain[:, k + 1], mean, std))
         return torch.stack(out, dim=1)
+
+    def export(self, sampler: dict, extra: dict | None = None) -> HGARPolicy:
+        """A complete policy with the fine-tuned weights that samples as ``sampler`` (config fields) says,
+        with the frozen refiner for the first S - K steps as in training (``frozen_refiner_steps``)."""
+        cfg = self.cfg.replace(**sampler, frozen_refiner_steps=self.S - self.K, extra={**self.cfg.extra, **(extra or {})})
+        out = HGARPolicy(cfg, self.policy.normalizer)
+        state = {k: v for k, v in self.policy.state_dict().items() if not k.startswith(("net.base_iaar.", "net.base_fine_head."))}
+        if self.K < self.S:
+            state.update({f"net.base_iaar.{k}": v for k, v in self.base_iaar.state_dict().items()})
+            state.update({f"net.base_fine_head.{k}": v for k, v in self.base_head.state_dict().items()})
+        out.load_state_dict(state)
+        return out.eval()
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.policy.parameters() if p.requires_grad]

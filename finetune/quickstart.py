@@ -104,8 +104,9 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
     pre = out / "pretrain"
     if stage(2, f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)",
              (pre / "checkpoint" / "config.json").exists()):
+        # float32 (amp off): the README's quickstart figures were measured so, and a step budget reproduces them
         pretrain(TrainArgs(task=task, data=str(data), out=str(pre), obs_mode="lowdim", steps=b.pretrain_steps,
-                           val_every=max(1, b.pretrain_steps // 4)))
+                           val_every=max(1, b.pretrain_steps // 4), amp=False))
     ev_kw = dict(episodes=b.eval_episodes, num_envs=2, videos=1, max_episode_steps=b.eval_max_steps)
 
     def evaluated(run_dir: Path, checkpoint: Path, k: int, name: str) -> dict:
@@ -122,7 +123,7 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path = "runs/qu
                               frames_per_batch=b.ft_chunks, num_envs=b.ft_envs, eval_every=0,
                               max_episode_steps=b.eval_max_steps,
                               resume=(ft / "checkpoint" / "finetune_state.pt").exists(), actor_lr=1e-5, eta=0.0,
-                              min_std=0.05))
+                              min_std=0.05, amp=False))
         (ft / "done").write_text("")
     after = evaluated(out / "eval_finetuned", ft / "checkpoint", 5,
                       f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)")

@@ -64,6 +64,7 @@ class FinetuneArgs:
     eval_envs: int = 2
     max_episode_steps: int | None = None
     seed: int = 0
+    amp: bool = True  # the networks in bf16 autocast where it pays (hgar_policy.train.autocast_dtype)
     resume: bool = False
     progress: bool = True
 
@@ -100,6 +101,7 @@ def train(args: FinetuneArgs) -> dict:
     from hgar_policy.evaluate import evaluate
     from hgar_policy.policy import HGARPolicy, replace_dir
     from hgar_policy.provenance import git_revision
+    from hgar_policy.train import autocast_dtype
 
     start = time.perf_counter()
     if args.eval_sampler not in ("ddim", "mean", "train"):
@@ -117,7 +119,7 @@ def train(args: FinetuneArgs) -> dict:
     policy = HGARPolicy.from_pretrained(source, device=device)
     try:
         actor = ChainActor(policy, args.ft_steps, args.eta, args.min_std, args.noise_clip,
-                           tuple(s for s in args.trainable.split(",") if s)).to(device)
+                           tuple(s for s in args.trainable.split(",") if s), autocast_dtype(args.amp, device)).to(device)
     except ValueError as err:
         raise SystemExit(f"hgar finetune: {err}") from err
     env = make_env(str(source), args.task, args.reward, args.num_envs, args.seed, args.max_episode_steps)
@@ -173,10 +175,7 @@ def train(args: FinetuneArgs) -> dict:
                    "mean": {"sample_eta": actor.eta, "sample_min_std": 0.0, "sample_noise_clip": 0.0}}[args.eval_sampler]
         info = {"iterations": iteration, "env_steps": frames, "reward": args.reward, "chain": actor.sampler_config(),
                 "ft_steps": actor.K, "trainable": args.trainable}
-        cfg = policy.cfg.replace(**sampler, extra={**policy.cfg.extra, "finetune": info})
-        ft = HGARPolicy(cfg, policy.normalizer)
-        ft.load_state_dict(policy.state_dict())
-        return ft.eval()
+        return actor.export(sampler, {"finetune": info})
 
     def checkpoint():
         tmp = out / "checkpoint.tmp-finetune"
@@ -211,7 +210,11 @@ def train(args: FinetuneArgs) -> dict:
                 raise FloatingPointError("the env returned a non-finite reward")
             with torch.no_grad():
                 gae(batch)  # over (envs, time): advantages run along each env's chunks
-            batch = batch.reshape(-1)
+                batch = batch.reshape(-1)
+                if actor.autocast is not None:  # bf16 rounds the rollout's (small-batch) log-probs apart from
+                    # the epochs' by more than the clip ratio: take the old ones on the update path itself
+                    batch["sample_log_prob"] = torch.cat([actor.chain_log_prob(part)
+                                                          for part in batch.split(args.minibatch)])
             nxt = batch["next"]
             buffer.empty()
             buffer.extend(batch)

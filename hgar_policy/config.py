@@ -58,6 +58,9 @@ class HGARConfig:
     sample_eta: float = 0.0
     sample_min_std: float = 0.0
     sample_noise_clip: float | None = None
+    # RL fine-tuning of the last K of the sample_steps: the first sample_steps - K steps keep a frozen
+    # copy of the pretrained refiner (IAAR and fine head), saved with the fine-tuned one
+    frozen_refiner_steps: int = 0
     # instruction
     text_encoder: str = "learned"  # "learned" (an embedding per known instruction), "minilm", "clip:<path>"
     instructions: tuple[str, ...] = ()
@@ -88,6 +91,8 @@ class HGARConfig:
         need(0.0 < self.mask_ratio_min <= 1.0, "mask_ratio_min must lie in (0, 1]")
         need(1 <= self.sample_steps <= self.train_steps, "sample_steps must lie in [1, train_steps]")
         need(self.bank_size >= 2, "bank_size must be at least 2")
+        need(0 <= self.frozen_refiner_steps < self.sample_steps and (self.use_iaar or not self.frozen_refiner_steps),
+             "frozen_refiner_steps must lie in [0, sample_steps) and needs the refiner (use_iaar)")
         need(self.vae == "own" or self.vae.startswith("diffusers:"), f"vae {self.vae!r} is not 'own' or 'diffusers:<dir>'")
         need(0.0 <= self.sample_eta <= 1.0 and self.sample_min_std >= 0.0, "sample_eta must lie in [0, 1], sample_min_std >= 0")
         if self.obs_mode == "pixels":

@@ -45,6 +45,7 @@ class MemoryBank:
     def insert(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> None:
         """Add one entry ``x`` (B, D) to each bank where ``valid`` (B,) is True."""
         B, C, _ = self.entries.shape
+        x = x.to(self.entries.dtype)  # the bank stores float32, also under bf16 autocast
         valid = torch.ones(B, dtype=torch.bool, device=x.device) if valid is None else valid
         full = self.count >= C
         rows = torch.arange(B, device=x.device)

@@ -39,8 +39,27 @@ class Attention(nn.Module):
     def forward(self, x, kv=None, kv_pad=None):
         q = self.norm_q(x)
         kv = q if self.norm_kv is None else self.norm_kv(kv)
+        if torch.is_autocast_enabled(q.device.type):
+            return x + self._attend(q, kv, kv_pad)
         out, _ = self.attn(q, kv, kv, key_padding_mask=kv_pad, need_weights=False)
         return x + out
+
+    def _attend(self, q, kv, kv_pad):
+        """Under autocast: ``nn.MultiheadAttention``'s computation on its own parameters, with the
+        projections in the autocast dtype and the softmax core in float32. On the CPU, bf16 matmuls are
+        about 4x faster (AMX), but the bf16 attention kernel's backward is about 6x slower than float32's."""
+        a = self.attn
+        h = a.num_heads
+        w_q, w_k, w_v = a.in_proj_weight.chunk(3)
+        b_q, b_k, b_v = a.in_proj_bias.chunk(3)
+        B, L, D = q.shape
+        qh, kh, vh = (F.linear(t, w, b).unflatten(-1, (h, D // h)).transpose(1, 2)  # (B, h, n, D / h)
+                      for t, w, b in ((q, w_q, b_q), (kv, w_k, b_k), (kv, w_v, b_v)))
+        mask = None if kv_pad is None else ~kv_pad[:, None, None, :]  # True: attend
+        with torch.autocast(q.device.type, enabled=False):
+            out = F.scaled_dot_product_attention(qh.float(), kh.float(), vh.float(), attn_mask=mask,
+                                                 dropout_p=a.dropout if self.training else 0.0)
+        return a.out_proj(out.transpose(1, 2).reshape(B, L, D))  # back in the autocast dtype, if any
 
 
 class FeedForward(nn.Module):
@@ -203,6 +222,9 @@ class HGARModel(nn.Module):
         self.gos = GOS(cfg) if cfg.use_gos else None
         self.iaar = IAAR(cfg) if cfg.use_iaar else None
         self.fine_head = ChunkDenoiser(cfg.action_dim, D, cfg.head_width, cfg.head_depth) if cfg.use_iaar else None
+        # after RL fine-tuning of the last denoising steps only: the pretrained refiner for the first ones
+        self.base_iaar = IAAR(cfg) if cfg.frozen_refiner_steps else None
+        self.base_fine_head = ChunkDenoiser(cfg.action_dim, D, cfg.head_width, cfg.head_depth) if cfg.frozen_refiner_steps else None
         # the bank holds one latent per executed chunk (H_t = [A_1, ..., A_{t-1}]): an encoding of its Ta actions
         self.chunk_encoder = (
             nn.Sequential(nn.Linear(cfg.n_action_steps * cfg.action_dim, D), nn.SiLU(), nn.Linear(D, D))
@@ -351,9 +373,17 @@ class HGARModel(nn.Module):
         z, a_coarse = self.encode(obs_tokens, text, agent_pos)
         z_inter, a_fine = self.refine(z, a_coarse, bank, generator)
         head, cond = (self.fine_head, a_fine) if a_fine is not None else (self.coarse_head, a_coarse)
+        base, early = None, set()
+        if self.base_iaar is not None:  # the first steps from the frozen pretrained refiner
+            base = self.base_iaar(a_coarse, z_inter if z_inter is not None else z, bank if cfg.use_bank else None)
+            early = set(self.action_schedule.timesteps(n_steps)[: cfg.frozen_refiner_steps])
+
+        def eps_fn(x, t):
+            return self.base_fine_head(x, t, base) if early and int(t[0]) in early else head(x, t, cond)
+
         B = obs_tokens.shape[0]
         shape = (B, cfg.horizon, cfg.action_dim)
-        action = self.action_schedule.sample(lambda x, t: head(x, t, cond), shape, n_steps, cfg.sample_eta, generator,
+        action = self.action_schedule.sample(eps_fn, shape, n_steps, cfg.sample_eta, generator,
                                              obs_tokens.device, min_std=cfg.sample_min_std,
                                              noise_clip=cfg.sample_noise_clip).clamp(-1, 1)
         out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}

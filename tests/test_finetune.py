@@ -115,6 +115,46 @@ def test_chain_log_probs_are_exact_gaussians_and_recomputed_from_the_cache():
     torch.testing.assert_close(td["sample_log_prob"][:, -1], want, rtol=0, atol=1e-5)
 
 
+def test_bf16_chain_keeps_the_gaussians_in_float32():
+    policy = tiny_policy()
+    actor = ChainActor(policy, ft_steps=2, min_std=0.1, autocast=torch.bfloat16)
+    td = actor(obs_batch(ChunkEnv(policy), [0, 1, 2]))
+    for key in ("chain", "sample_log_prob", "cond_coarse", "cond_context", "action"):
+        assert td[key].dtype == torch.float32 and torch.isfinite(td[key]).all(), key
+    # the networks' bf16 rounding moves the recomputed log-probs a little, never the Gaussians' algebra
+    torch.testing.assert_close(actor.chain_log_prob(td), td["sample_log_prob"], rtol=0, atol=0.05)
+
+
+def test_a_partly_fine_tuned_chain_is_saved_as_it_was_trained(tmp_path):
+    # fine-tuning the last K of S steps trains a chain whose first S - K steps run the frozen pretrained
+    # refiner: the exported policy must sample that same chain, not the fine-tuned head at every step
+    policy = tiny_policy()
+    actor = ChainActor(policy, ft_steps=2, eta=0.0, min_std=0.0)  # no noise: the chain of step means
+    with torch.no_grad():
+        for p in policy.net.fine_head.parameters():
+            p.add_(0.2 * torch.randn_like(p))  # as if PPO had moved it
+    obs = obs_batch(ChunkEnv(policy), [0, 1, 2])
+    torch.manual_seed(5)  # the same x_T for both
+    td = actor(obs)
+    exported = actor.export({"sample_eta": 0.0, "sample_min_std": 0.0, "sample_noise_clip": 0.0})
+    assert exported.cfg.frozen_refiner_steps == 2 and exported.net.base_fine_head is not None
+    tokens = exported.normalizer.normalize("obs", td["observation"].float())[:, :, None, :]
+    torch.manual_seed(5)
+    out = exported.net.predict(tokens, exported.text(["push"] * 3), None, bank=actor._bank(td))
+    torch.testing.assert_close(out["action"], td["chain"][:, -1].clamp(-1, 1), rtol=0, atol=1e-5)
+    exported.save_pretrained(tmp_path / "ft")
+    loaded = HGARPolicy.from_pretrained(tmp_path / "ft")
+    torch.manual_seed(5)
+    again = loaded.net.predict(tokens, loaded.text(["push"] * 3), None, bank=actor._bank(td))
+    torch.testing.assert_close(again["action"], out["action"], rtol=0, atol=0)
+    # a checkpoint so fine-tuned keeps its frozen refiner when fine-tuned again (or resumed)
+    again = ChainActor(exported, ft_steps=2)
+    for a, b in zip(again.base_head.parameters(), actor.base_head.parameters()):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="ft_steps must stay 2"):
+        ChainActor(exported, ft_steps=3)
+
+
 def test_only_the_chosen_parameters_change():
     policy = tiny_policy()
     actor = ChainActor(policy, trainable=("fine_head",))
@@ -132,6 +172,39 @@ def test_only_the_chosen_parameters_change():
     after = policy.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed and all(k.startswith("net.fine_head.") for k in changed)
+
+
+def test_ppo_updates_move_the_chain_towards_actions_with_positive_advantage():
+    # a bandit on the chunk's actions: the advantage of a chunk is how far right its actions lie; a few
+    # rounds of sample-and-update must shift the sampled actions right (a sign or gradient-path bug in the
+    # chain's log-probabilities, the clipping or the frozen copy would leave them where they were)
+    policy = tiny_policy()
+    actor = ChainActor(policy, ft_steps=2, min_std=0.1)
+    env = ChunkEnv(policy)
+    critic = Critic(actor, env.observation_space["state"].shape[0])
+    loss_fn = DPPOLoss(actor, critic, clip_epsilon=0.1)
+    opt = torch.optim.Adam(actor.trainable_parameters(), lr=1e-3)
+    obs = obs_batch(env, list(range(64)))
+    obs["state"] = torch.zeros(64, env.observation_space["state"].shape[0])
+    obs["value_target"] = torch.zeros(64, 1)
+
+    def mean_x():  # over the same noise each time (common random numbers), so only the weights differ
+        rng = torch.get_rng_state()
+        torch.manual_seed(123)
+        x = float(actor(obs.clone())["action"][..., 0].mean())
+        torch.set_rng_state(rng)
+        return x
+
+    torch.manual_seed(1)
+    start = mean_x()
+    for _ in range(10):
+        td = actor(obs.clone())
+        td["advantage"] = td["action"][..., 0].mean(1, keepdim=True)
+        for _ in range(4):
+            opt.zero_grad()
+            loss_fn(td)["loss_objective"].backward()
+            opt.step()
+    assert mean_x() > start + 10.0  # pixels, in a 512-wide table
 
 
 def test_the_critic_values_a_state_with_no_time_left_at_zero():

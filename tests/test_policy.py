@@ -96,6 +96,46 @@ def test_forward_shapes_losses_and_gradients_reach_every_module(obs_mode):
     assert out["frames"].shape == (2, F, N, Dt)
 
 
+@pytest.mark.parametrize("cross", [False, True])
+def test_attention_is_torchs_multihead_attention_on_the_same_parameters(cross):
+    from hgar_policy.model import Attention
+
+    torch.manual_seed(0)
+    attn = Attention(64, 4, cross=cross).eval()
+    x, kv = torch.randn(3, 5, 64), torch.randn(3, 7, 64)
+    pad = torch.zeros(3, 7, dtype=torch.bool)
+    pad[0, 3:], pad[2, 1:] = True, True
+    q = attn.norm_q(x)
+    k = attn.norm_kv(kv) if cross else q
+    want, _ = attn.attn(q, k, k, key_padding_mask=pad if cross else None, need_weights=False)
+    # the float32 core that autocast runs, against torch's module
+    torch.testing.assert_close(attn._attend(q, k, pad if cross else None), want, rtol=0, atol=1e-6)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = attn(x, kv, pad) if cross else attn(x)
+    torch.testing.assert_close(got.float(), x + want, rtol=0, atol=0.05)
+
+
+def test_a_bf16_autocast_step_matches_float32():
+    # pretraining runs under bf16 autocast on CPUs with bf16 units: same losses and gradients, to bf16's precision
+    torch.manual_seed(0)
+    cfg = tiny_cfg(width=64, heads=4, head_width=64)
+    _, _, batch = batch_for(cfg, n=16)
+    model = HGARModel(cfg, text_dim=8)
+    batch = {**{k: v for k, v in batch.items() if k != "instruction"}, "text": torch.randn(16, 8)}
+    results = []
+    for enabled in (False, True):
+        torch.manual_seed(1)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled):
+            loss, info = model(batch)
+        model.zero_grad()
+        loss.backward()
+        grad = torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None])
+        results.append((loss.detach(), grad))
+    (l32, g32), (l16, g16) = results
+    assert l16.dtype == torch.float32 and abs(float(l16 - l32)) < 0.02 * float(l32)
+    assert float(torch.nn.functional.cosine_similarity(g32, g16, dim=0)) > 0.99
+
+
 @pytest.mark.parametrize("kw, losses", [
     (dict(use_gos=False), {"loss_goal", "loss_coarse", "loss_fine"}),
     (dict(use_iaar=False), {"loss_goal", "loss_coarse", "loss_inter"}),
