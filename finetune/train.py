@@ -89,7 +89,6 @@ def make_env(checkpoint: str, task: str | None, reward: str, num_envs: int, seed
 
 
 def train(args: FinetuneArgs) -> dict:
-    from tensordict import TensorDict
     from torch.utils.tensorboard import SummaryWriter
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer

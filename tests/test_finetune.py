@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from finetune.chunk_env import ChunkEnv
 from finetune.dppo import ChainActor, Critic, DPPOLoss
-from finetune.train import FinetuneArgs, make_env, train
+from finetune.train import FinetuneArgs, train
 from hgar_policy.config import preset
 from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import HGARPolicy

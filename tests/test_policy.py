@@ -1,7 +1,6 @@
 """H-GAR: shapes, losses and gradients, the memory bank, the samplers, checkpoints and resume."""
 
 import json
-import math
 
 import numpy as np
 import pytest
