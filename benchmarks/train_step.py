@@ -16,6 +16,7 @@ import torch
 
 from hgar_policy.config import preset
 from hgar_policy.model import HGARModel
+from hgar_policy.train import autocast
 
 
 def synthetic_batch(cfg, B: int, text_dim: int) -> dict:
@@ -34,7 +35,7 @@ def time_steps(model, batch, dtype, reps: int, device: str) -> float:
     times = []
     for k in range(reps + 3):
         start = time.perf_counter()
-        with torch.autocast(device, dtype=dtype or torch.bfloat16, enabled=dtype is not None):
+        with autocast(dtype, device):
             loss, _ = model(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -18,7 +18,6 @@ iteration's old log-probabilities on the update path, so that a ratio starts at 
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 
@@ -29,6 +28,7 @@ from torchrl.objectives import LossModule
 
 from hgar_policy.memory import MemoryBank
 from hgar_policy.policy import HGARPolicy
+from hgar_policy.train import autocast
 from hgar_policy.vae import images_to_tensor, patchify
 
 TRAINABLE = ("iaar", "fine_head")
@@ -71,9 +71,7 @@ class ChainActor(nn.Module):
 
     def _amp(self, device: torch.device):
         """The networks' autocast context (a no-op without ``autocast``)."""
-        if self.autocast is None:
-            return contextlib.nullcontext()
-        return torch.autocast(device.type, dtype=self.autocast)
+        return autocast(self.autocast, device)
 
     # -- the frozen conditioning ------------------------------------------------------------------------
     @torch.no_grad()

@@ -71,6 +71,12 @@ def autocast_dtype(amp: bool, device: str) -> torch.dtype | None:
     return torch.bfloat16 if fast else None
 
 
+def autocast(dtype: torch.dtype | None, device) -> torch.autocast:
+    """Autocast to ``dtype`` on ``device`` (a name or a ``torch.device``); a no-op for None."""
+    kind = device.type if isinstance(device, torch.device) else str(device).split(":")[0]
+    return torch.autocast(kind, dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+
+
 def _lr_lambda(args: TrainArgs):
     def f(step):
         if step < args.warmup:
@@ -234,7 +240,7 @@ def train(args: TrainArgs) -> dict:
     amp = autocast_dtype(args.amp, device)
     while step < args.steps:
         batch = train_data.batch(rng.integers(0, len(train_data), args.batch_size), device=device)
-        with torch.autocast(device.split(":")[0], dtype=amp or torch.bfloat16, enabled=amp is not None):
+        with autocast(amp, device):
             loss, info = model(batch)
         optim.zero_grad(set_to_none=True)
         loss.backward()
@@ -277,7 +283,7 @@ def _train_loop_worker(args, model, policy, ema, optim, sched, trainable, data, 
     """A non-zero rank under torchrun: the same updates as rank 0, without logging or checkpoints."""
     amp = autocast_dtype(args.amp, device)
     while step < args.steps:
-        with torch.autocast(device.split(":")[0], dtype=amp or torch.bfloat16, enabled=amp is not None):
+        with autocast(amp, device):
             loss, _ = model(data.batch(rng.integers(0, len(data), args.batch_size), device=device))
         optim.zero_grad(set_to_none=True)
         loss.backward()
