@@ -1,6 +1,6 @@
 """H-GAR pretraining step time, float32 against bf16 autocast, in one run.
 
-    python benchmarks/train_step.py [--preset tiny] [--obs-mode pixels|lowdim] [--batch-size 64]
+    python benchmarks/train_step.py [--preset tiny] [--obs-mode pixels|lowdim] [--batch-size 64] [--patch-size 3]
 
 Times one optimiser step (forward, the four losses, backward, AdamW) of a freshly initialised model on a
 batch of the preset's shapes, median over ``--reps`` steps after 3 warm-up steps, for both precisions;
@@ -53,15 +53,18 @@ def main():
     parser.add_argument("--obs-mode", default="pixels", choices=("pixels", "lowdim"))
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--reps", type=int, default=10)
+    parser.add_argument("--patch-size", type=int, default=0, help="pixels: latent patch per token (0: the preset's)")
     args = parser.parse_args()
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    cfg = preset(args.preset, obs_mode=args.obs_mode, instructions=("push",))
+    cfg = preset(args.preset, obs_mode=args.obs_mode, instructions=("push",),
+                 **({"patch_size": args.patch_size} if args.patch_size else {}))
     torch.manual_seed(0)
     model = HGARModel(cfg, text_dim=64).to(device).train()
     batch = {k: v.to(device) for k, v in synthetic_batch(cfg, args.batch_size, 64).items()}
     fp32 = time_steps(model, batch, None, args.reps, device)
     bf16 = time_steps(model, batch, torch.bfloat16, args.reps, device)
-    print(f"{args.preset} {args.obs_mode}, batch {args.batch_size}, {device}, {torch.get_num_threads()} threads")
+    tokens = f", {cfg.tokens_per_frame} tokens per frame" if args.obs_mode == "pixels" else ""
+    print(f"{args.preset} {args.obs_mode}{tokens}, batch {args.batch_size}, {device}, {torch.get_num_threads()} threads")
     print(f"float32: {1000 * fp32:.0f} ms/step")
     print(f"bf16 autocast: {1000 * bf16:.0f} ms/step")
     print(f"bf16 speed-up: {fp32 / bf16:.2f}x")

@@ -4,7 +4,9 @@ Inside one MDP step (one executed chunk) the fine head denoises x_T -> ... -> x_
 steps with a stochastic sampler (DDIM with eta > 0, each step's std floored at ``min_std``, noise clipped
 at ``noise_clip`` sigma). The last ``K`` steps are the "actions" PPO optimises: each has an exact Gaussian
 log-likelihood ``log N(x_{k-1}; mean_theta(x_k), std_k)``, averaged over the executed actions' elements
-and clamped. The S - K earlier steps come from a frozen copy of the pretrained refiner.
+and clamped. The S - K earlier steps come from a frozen copy of the pretrained refiner; with
+``explore_frozen`` off they keep the sampler's own std (none at eta = 0), so that exploration noise
+enters only where the policy gradient is taken.
 
 Frozen: backbone, goal head, coarse head, GOS, chunk encoder (so the bank is part of the env's state).
 Trainable: IAAR and the fine head (``trainable`` chooses). In rollouts the actor stores the conditioning
@@ -32,13 +34,19 @@ from hgar_policy.train import autocast
 from hgar_policy.vae import images_to_tensor, patchify
 
 TRAINABLE = ("iaar", "fine_head")
-LOGP_MIN, LOGP_MAX = -5.0, 2.0  # per element, as DPPO clamps denoising log-probs
+# per element, the log-density is clamped at LOGP_SPAN nats below the Gaussian's peak. DPPO clamps it to
+# [-5, 2], which at its std floor of 0.1 (peak 1.38) is about the same span and never binds above; a fixed
+# upper clamp at a smaller floor would flatten the density around the mean (at std 0.05 for |z| < 0.39,
+# 30 % of the samples, at 0.02 for 84 %) and take those samples' gradient away.
+LOGP_SPAN = 7.0
 
 
 class ChainActor(nn.Module):
     def __init__(self, policy: HGARPolicy, ft_steps: int | None = None, eta: float = 1.0, min_std: float = 0.1,
-                 noise_clip: float = 3.0, trainable: tuple[str, ...] = TRAINABLE, autocast: torch.dtype | None = None):
+                 noise_clip: float = 3.0, trainable: tuple[str, ...] = TRAINABLE, autocast: torch.dtype | None = None,
+                 explore_frozen: bool = True):
         super().__init__()
+        self.explore_frozen = explore_frozen
         self.autocast = autocast
         cfg = policy.cfg
         if not cfg.use_iaar:
@@ -107,13 +115,13 @@ class ChainActor(nn.Module):
         bank.load_state({"entries": entries.float(), "count": count.long()})
         return bank
 
-    def _gaussian(self, head, a_fine, x, t, t_prev):
-        """(mean, std) of one reverse step from x_t, std floored."""
+    def _gaussian(self, head, a_fine, x, t, t_prev, floor: bool = True):
+        """(mean, std) of one reverse step from x_t, std floored (with ``floor``)."""
         tt = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
         with self._amp(x.device):
             eps = head(x, tt, a_fine)
         mean, std = self.policy.net.action_schedule.step(eps.float(), x, t, t_prev, self.eta)
-        return mean, std.clamp(min=self.min_std)
+        return mean, (std.clamp(min=self.min_std) if floor else std)
 
     # -- rollouts ---------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -135,7 +143,7 @@ class ChainActor(nn.Module):
         for k, (t, t_prev) in enumerate(self.pairs):
             tuned = k >= self.S - self.K
             head, cond = (net.fine_head, fine) if tuned else (self.base_head, base)
-            mean, std = self._gaussian(head, cond, x, t, t_prev)
+            mean, std = self._gaussian(head, cond, x, t, t_prev, floor=tuned or self.explore_frozen)
             x = mean + std * torch.randn_like(mean).clamp(-self.noise_clip, self.noise_clip)
             chain.append(x)
             if tuned:
@@ -148,10 +156,12 @@ class ChainActor(nn.Module):
         return td
 
     def _logp(self, x, mean, std) -> torch.Tensor:
-        """Per-element log-density over the executed actions, clamped, averaged: (B,)."""
+        """Per-element log-density over the executed actions, clamped below, averaged: (B,)."""
         Ta = self.cfg.n_action_steps
-        lp = log_prob_elements(x[:, :Ta], mean[:, :Ta], std[:, :Ta]).clamp(LOGP_MIN, LOGP_MAX)
-        return lp.flatten(1).mean(1)
+        std = std[:, :Ta]
+        lp = log_prob_elements(x[:, :Ta], mean[:, :Ta], std)
+        peak = -std.log() - 0.5 * math.log(2 * math.pi)
+        return torch.maximum(lp, peak - LOGP_SPAN).flatten(1).mean(1)
 
     # -- PPO updates ------------------------------------------------------------------------------------
     def chain_log_prob(self, td: TensorDictBase) -> torch.Tensor:
@@ -185,7 +195,8 @@ class ChainActor(nn.Module):
 
     def sampler_config(self) -> dict:
         """The config fields that make ``HGARPolicy`` sample the chain this actor trains."""
-        return {"sample_eta": self.eta, "sample_min_std": self.min_std, "sample_noise_clip": self.noise_clip}
+        return {"sample_eta": self.eta, "sample_min_std": self.min_std, "sample_noise_clip": self.noise_clip,
+                "sample_floor_steps": None if self.explore_frozen else self.K}
 
 
 def log_prob_elements(x, mean, std) -> torch.Tensor:
@@ -252,5 +263,8 @@ class DPPOLoss(LossModule):
         with torch.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()
             clip_fraction = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
+            target = td["value_target"]  # explained variance: 1 is a perfect critic, 0 a constant one
+            explained = 1 - (target - value).var() / target.var().clamp(min=1e-8)
         return TensorDict({"loss_objective": -surrogate.mean(), "loss_critic": self.critic_coef * loss_critic,
-                           "kl_approx": kl, "clip_fraction": clip_fraction, "value_mse": loss_critic.detach()}, [])
+                           "kl_approx": kl, "clip_fraction": clip_fraction, "value_mse": loss_critic.detach(),
+                           "value_explained_variance": explained}, [])

@@ -47,6 +47,7 @@ class FinetuneArgs:
     eta: float = 1.0
     min_std: float = 0.1
     noise_clip: float = 3.0
+    explore_frozen: bool = True  # the std floor on the frozen early steps too (off: noise only where PPO learns)
     # the sampler of the saved (and evaluated) policy, always with the fine-tuned weights: "ddim", the
     # checkpoint's own deterministic DDIM; "mean", the trained chain's step means without noise (DPPO's
     # deterministic evaluation); "train", the stochastic chain itself
@@ -118,7 +119,8 @@ def train(args: FinetuneArgs) -> dict:
     policy = HGARPolicy.from_pretrained(source, device=device)
     try:
         actor = ChainActor(policy, args.ft_steps, args.eta, args.min_std, args.noise_clip,
-                           tuple(s for s in args.trainable.split(",") if s), autocast_dtype(args.amp, device)).to(device)
+                           tuple(s for s in args.trainable.split(",") if s), autocast_dtype(args.amp, device),
+                           args.explore_frozen).to(device)
     except ValueError as err:
         raise SystemExit(f"hgar finetune: {err}") from err
     env = make_env(str(source), args.task, args.reward, args.num_envs, args.seed, args.max_episode_steps)
@@ -166,7 +168,7 @@ def train(args: FinetuneArgs) -> dict:
     if iteration == 0:
         log.writerow(["iteration", "time/elapsed_s", "train/env_steps", "train/chunks", "train/episodes",
                       "train/success_rate", "train/return", "train/reward_per_chunk", "train/kl", "train/clip_fraction",
-                      "train/value_mse", "eval/success_rate", "eval/score"])
+                      "train/value_mse", "train/value_ev", "eval/success_rate", "eval/score"])
     writer = SummaryWriter(out / "tb")
 
     def finetuned_policy() -> HGARPolicy:
@@ -199,7 +201,7 @@ def train(args: FinetuneArgs) -> dict:
         if iteration == 0 and args.eval_every > 0:
             m = run_eval()
             writer.add_scalar("eval/success_rate", m["success_rate"], frames)
-            log.writerow([0, round(time.perf_counter() - start, 1), 0, 0, 0, "", "", "", "", "", "",
+            log.writerow([0, round(time.perf_counter() - start, 1), 0, 0, 0, "", "", "", "", "", "", "",
                           m["success_rate"], m.get("score", "")])
             log_file.flush()
         for batch in collector:
@@ -243,18 +245,19 @@ def train(args: FinetuneArgs) -> dict:
             success = float(nxt["is_success"].reshape(-1)[done].float().mean()) if episodes else float("nan")
             ret = float(nxt["episode_reward"].reshape(-1)[done].mean()) if episodes else float("nan")
             s = torch.stack(stats).mean() if stats else None
-            kl, clipfrac, vmse = (float(s[k]) for k in ("kl_approx", "clip_fraction", "value_mse")) if s is not None else ("",) * 3
+            kl, clipfrac, vmse, vev = ((float(s[k]) for k in ("kl_approx", "clip_fraction", "value_mse", "value_explained_variance"))
+                                       if s is not None else ("",) * 4)
             ev = {}
             if args.eval_every > 0 and (iteration % args.eval_every == 0 or iteration == args.iterations):
                 ev = run_eval()
                 writer.add_scalar("eval/success_rate", ev["success_rate"], frames)
                 log_file.flush()
             for key, value in (("train/success_rate", success), ("train/return", ret), ("train/kl", kl),
-                               ("train/clip_fraction", clipfrac), ("train/value_mse", vmse)):
+                               ("train/clip_fraction", clipfrac), ("train/value_mse", vmse), ("train/value_ev", vev)):
                 if value != "" and not math.isnan(value):
                     writer.add_scalar(key, value, frames)
             log.writerow([iteration, round(time.perf_counter() - start, 1), frames, len(batch), episodes, success, ret,
-                          float(nxt["reward"].mean()), kl, clipfrac, vmse, ev.get("success_rate", ""), ev.get("score", "")])
+                          float(nxt["reward"].mean()), kl, clipfrac, vmse, vev, ev.get("success_rate", ""), ev.get("score", "")])
             log_file.flush()
             if ev:
                 plot_curve(out / "log.csv", out / "curve.png")

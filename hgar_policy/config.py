@@ -58,6 +58,7 @@ class HGARConfig:
     sample_eta: float = 0.0
     sample_min_std: float = 0.0
     sample_noise_clip: float | None = None
+    sample_floor_steps: int | None = None  # the std floor applies to the last N steps only (None: all)
     # RL fine-tuning of the last K of the sample_steps: the first sample_steps - K steps keep a frozen
     # copy of the pretrained refiner (IAAR and fine head), saved with the fine-tuned one
     frozen_refiner_steps: int = 0
@@ -95,6 +96,8 @@ class HGARConfig:
              "frozen_refiner_steps must lie in [0, sample_steps) and needs the refiner (use_iaar)")
         need(self.vae == "own" or self.vae.startswith("diffusers:"), f"vae {self.vae!r} is not 'own' or 'diffusers:<dir>'")
         need(0.0 <= self.sample_eta <= 1.0 and self.sample_min_std >= 0.0, "sample_eta must lie in [0, 1], sample_min_std >= 0")
+        need(self.sample_floor_steps is None or 1 <= self.sample_floor_steps <= self.sample_steps,
+             "sample_floor_steps must be None or lie in [1, sample_steps]")
         if self.obs_mode == "pixels":
             need(self.image_size % self.vae_downsample == 0, "image_size must be a multiple of vae_downsample")
             need(self.latent_size % self.patch_size == 0, "the latent size must be a multiple of patch_size")
@@ -144,9 +147,10 @@ class HGARConfig:
 
 
 PRESETS = {
-    # trains on a 2-core CPU in under an hour
+    # trains on a 2-core CPU in under an hour; pixels: 4 tokens per 96 x 96 frame (6 x 6 latent patches),
+    # which halves the step time of 16 tokens (patch 3) at no higher held-out error per step
     "tiny": dict(width=128, depth=4, heads=4, head_width=256, head_depth=3, n_obs_steps=2, horizon=16,
-                 n_action_steps=8, n_future_frames=4, train_steps=100, sample_steps=10),
+                 n_action_steps=8, n_future_frames=4, train_steps=100, sample_steps=10, patch_size=6),
     "small": dict(width=256, depth=6, heads=8, head_width=512, head_depth=3, n_obs_steps=4, horizon=16,
                   n_action_steps=8, n_future_frames=4, train_steps=100, sample_steps=16),
     # the paper's sizes: 16 observation steps (4 frames used, as in UVA), 8 executed actions, horizon 32

@@ -58,23 +58,27 @@ class NoiseSchedule:
 
     @torch.no_grad()
     def sample(self, eps_fn, shape, n_steps: int, eta: float = 0.0, generator=None, device=None,
-               dtype=torch.float32, min_std: float = 0.0, noise_clip: float | None = None,
+               dtype=torch.float32, min_std: float | list[float] = 0.0, noise_clip: float | None = None,
                return_chain: bool = False):
         """x_0 from pure noise with ``n_steps`` respaced steps; ``eps_fn(x_t, t_tensor) -> eps``.
 
         ``generator``: None (torch's global RNG), one ``torch.Generator``, or one per batch row, so that a
         row's sample does not depend on the rows beside it (evaluation with any number of envs).
         ``min_std`` floors each step's std (DPPO's exploration floor; it makes the last step stochastic
-        too) and ``noise_clip`` clips the standard-normal noise (0: no noise, the chain of step means). With ``return_chain``, also the chain
-        (B, n_steps + 1, ...) from x_T to x_0, each step's Gaussian being exactly ``step``'s (mean, std
-        floored) evaluated at the previous chain entry."""
+        too; a list gives one floor per step) and ``noise_clip`` clips the standard-normal noise (0: no
+        noise, the chain of step means). With ``return_chain``, also the chain (B, n_steps + 1, ...) from
+        x_T to x_0, each step's Gaussian being exactly ``step``'s (mean, std floored) evaluated at the
+        previous chain entry."""
         x = randn(shape, generator, device, dtype)
         chain = [x]
         steps = self.timesteps(n_steps)
-        for t, t_prev in zip(steps, steps[1:] + [-1]):
+        floors = list(min_std) if isinstance(min_std, (list, tuple)) else [min_std] * n_steps
+        if len(floors) != n_steps:
+            raise ValueError(f"min_std gives {len(floors)} floors for {n_steps} steps")
+        for t, t_prev, floor in zip(steps, steps[1:] + [-1], floors):
             eps = eps_fn(x, torch.full((shape[0],), t, dtype=torch.long, device=x.device))
             mean, std = self.step(eps, x, t, t_prev, eta)
-            std = std.clamp(min=min_std)
+            std = std.clamp(min=floor)
             if float(std.max()) > 0 and noise_clip != 0:  # noise_clip 0: the chain of step means
                 noise = randn(shape, generator, device, dtype)
                 x = mean + std * (noise.clamp(-noise_clip, noise_clip) if noise_clip is not None else noise)

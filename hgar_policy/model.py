@@ -384,7 +384,7 @@ class HGARModel(nn.Module):
         B = obs_tokens.shape[0]
         shape = (B, cfg.horizon, cfg.action_dim)
         action = self.action_schedule.sample(eps_fn, shape, n_steps, cfg.sample_eta, generator,
-                                             obs_tokens.device, min_std=cfg.sample_min_std,
+                                             obs_tokens.device, min_std=self._floors(n_steps),
                                              noise_clip=cfg.sample_noise_clip).clamp(-1, 1)
         out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}
         if with_frames:
@@ -397,6 +397,11 @@ class HGARModel(nn.Module):
                 inter = self._sample_tokens(z_inter if z_inter is not None else z[:, :-1], n_steps, gen)
             out["frames"] = torch.cat([inter, goal], dim=1)  # (B, F, N, Dt)
         return out
+
+    def _floors(self, n_steps: int) -> list[float]:
+        """The sampler's std floor per step: ``sample_min_std`` on the last ``sample_floor_steps``."""
+        last = n_steps if self.cfg.sample_floor_steps is None else min(self.cfg.sample_floor_steps, n_steps)
+        return [0.0] * (n_steps - last) + [self.cfg.sample_min_std] * last
 
     def _sample_tokens(self, cond, n_steps, generator):
         """Tokens (B, F, N, Dt) denoised per token from their conditions (B, F, N, D)."""

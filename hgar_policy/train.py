@@ -50,6 +50,7 @@ class TrainArgs:
     warmup: int = 500
     ema_decay: float = 0.999
     grad_clip: float = 1.0
+    patch_size: int = 0  # pixels: latent patch per token (0: the preset's; tiny's 6 gives 4 tokens per 96 x 96 frame)
     vae_steps: int = 800  # pixels: steps of the image tokeniser's own training (stage 1)
     vae_batch_size: int = 32
     val_every: int = 500
@@ -112,9 +113,11 @@ def train_vae(vae, frames: np.ndarray, args: TrainArgs, device) -> dict:
     rng = np.random.default_rng(args.seed + 2)
     opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
     vae.train()
+    amp = autocast_dtype(args.amp, device)
     for _ in tqdm(range(args.vae_steps), desc="vae", disable=not args.progress, file=sys.stderr):
         x = images_to_tensor(frames[rng.integers(0, len(frames), args.vae_batch_size)]).to(device)
-        loss, info = vae.loss(x)
+        with autocast(amp, device):
+            loss, info = vae.loss(x)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -163,6 +166,7 @@ def train(args: TrainArgs) -> dict:
     seeds = demos.meta["episode_seeds"]
     cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
                  instructions=tuple(demos.attrs.get("instructions", ())), vae=args.vae, text_encoder=args.text_encoder,
+                 **({"patch_size": args.patch_size} if args.patch_size else {}),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
     pretrained_vae = None
     if cfg.obs_mode == "pixels" and cfg.vae != "own":  # its architecture goes into the config, its weights

@@ -58,9 +58,9 @@ class SmallKLVAE(nn.Module):
         return self.decoder(z / self.latent_scale)
 
     def loss(self, x: torch.Tensor, kl_weight: float = 1e-6) -> tuple[torch.Tensor, dict]:
-        mean, logvar = self.encode_dist(x)
+        mean, logvar = (v.float() for v in self.encode_dist(x))  # the loss in float32 under autocast too
         z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
-        recon = self.decoder(z)
+        recon = self.decoder(z).float()
         rec = F.mse_loss(recon, x)
         kl = 0.5 * (mean**2 + logvar.exp() - 1 - logvar).mean()
         return rec + kl_weight * kl, {"rec": rec.detach(), "kl": kl.detach()}

@@ -111,8 +111,15 @@ def test_chain_log_probs_are_exact_gaussians_and_recomputed_from_the_cache():
     abar = net.action_schedule.alphas_cumprod[t].float()
     x0 = ((x_t - (1 - abar).sqrt() * eps) / abar.sqrt()).clamp(-1, 1)  # t_prev = -1: the mean is x0
     normal = torch.distributions.Normal(x0[:, :8], torch.full_like(x0[:, :8], 0.1))  # std floored at 0.1
-    want = normal.log_prob(x_prev[:, :8]).clamp(-5, 2).flatten(1).mean(1)
+    peak = normal.log_prob(x0[:, :8])
+    want = torch.maximum(normal.log_prob(x_prev[:, :8]), peak - 7.0).flatten(1).mean(1)  # clamped 7 nats below
     torch.testing.assert_close(td["sample_log_prob"][:, -1], want, rtol=0, atol=1e-5)
+    # a small std floor keeps the density exact (and its gradient) near the mean, far out it is clamped
+    mean, std = torch.zeros(1, 8, 2), torch.full((1, 8, 2), 0.02)
+    exact = torch.distributions.Normal(mean, std)
+    near, far = torch.full((1, 8, 2), 0.002), torch.full((1, 8, 2), 0.2)  # 0.1 and 10 sigma
+    torch.testing.assert_close(actor._logp(near, mean, std), exact.log_prob(near).mean().reshape(1))
+    torch.testing.assert_close(actor._logp(far, mean, std), (exact.log_prob(mean) - 7.0).mean().reshape(1))
 
 
 def test_bf16_chain_keeps_the_gaussians_in_float32():
@@ -153,6 +160,52 @@ def test_a_partly_fine_tuned_chain_is_saved_as_it_was_trained(tmp_path):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="ft_steps must stay 2"):
         ChainActor(exported, ft_steps=3)
+
+
+def test_without_explore_frozen_the_noise_enters_only_the_fine_tuned_steps():
+    policy = tiny_policy()
+    actor = ChainActor(policy, ft_steps=2, eta=0.0, min_std=0.1, explore_frozen=False)
+    td = actor(obs_batch(ChunkEnv(policy), [0, 1]))
+    with torch.no_grad():
+        base = actor.base_iaar(td["cond_coarse"], td["cond_context"], actor._bank(td))
+        chain = td["chain"]
+        for k in range(4):  # S = 4: steps 0, 1 frozen and deterministic (eta 0), 2, 3 floored at 0.1
+            t, t_prev = actor.pairs[k]
+            head, cond = (actor.base_head, base) if k < 2 else (policy.net.fine_head, policy.net.iaar(
+                td["cond_coarse"], td["cond_context"], actor._bank(td)))
+            mean, std = actor._gaussian(head, cond, chain[:, k], t, t_prev, floor=k >= 2)
+            gap = (chain[:, k + 1] - mean).abs().max()
+            assert (gap < 1e-6) if k < 2 else (gap > 0.01 and float(std.min()) == pytest.approx(0.1)), k
+    exported = actor.export(actor.sampler_config())
+    assert exported.cfg.sample_floor_steps == 2 and exported.net._floors(4) == [0.0, 0.0, 0.1, 0.1]
+
+
+def test_the_noise_free_actor_in_the_chunk_env_is_the_policys_own_closed_loop():
+    # what PPO trains must be what `hgar eval` runs: same history, same memory bank, same chain
+    import gymnasium as gym
+
+    policy = tiny_policy()
+    actor = ChainActor(policy, eta=0.0, min_std=0.0)  # DDIM eta 0: deterministic given x_T
+    env = gym.make("HGAR-PushT-v0", obs_type="keypoints")
+    obs, _ = env.reset(seed=7)
+    policy.reset()
+    direct = []
+    for t in range(24):  # 3 chunks of 8
+        if t % 8 == 0:
+            torch.manual_seed(100 + t)  # the same x_T for both at each replanning
+        action = policy.select_action(obs, episode_start=t == 0)
+        direct.append(action)
+        obs = env.step(action)[0]
+    chunk_env = ChunkEnv(policy)
+    cobs, _ = chunk_env.reset(seed=7)
+    via_actor = []
+    for c in range(3):
+        torch.manual_seed(100 + 8 * c)
+        td = actor(TensorDict({k: torch.as_tensor(v) for k, v in cobs.items()}, []))
+        via_actor.append(td["action"].numpy())
+        cobs = chunk_env.step(td["action"].numpy())[0]
+    assert cobs["bank_count"][0] == 3
+    np.testing.assert_allclose(np.concatenate(via_actor), np.stack(direct), rtol=0, atol=1e-4)
 
 
 def test_only_the_chosen_parameters_change():
@@ -239,10 +292,13 @@ def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
     assert result["stopped"] == "done" and result["iterations"] == 2 and result["env_steps"] > 0
     loaded = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")
     assert (loaded.cfg.sample_eta, loaded.cfg.sample_min_std, loaded.cfg.sample_noise_clip) == (1.0, 0.0, 0.0)  # "mean"
-    assert loaded.cfg.extra["finetune"]["chain"] == {"sample_eta": 1.0, "sample_min_std": 0.1, "sample_noise_clip": 3.0}
+    assert loaded.cfg.extra["finetune"]["chain"] == {"sample_eta": 1.0, "sample_min_std": 0.1, "sample_noise_clip": 3.0,
+                                                     "sample_floor_steps": None}
     assert evaluate(loaded, "pusht", 1, videos=0, progress=False, max_episode_steps=8)["metrics"]["episodes"] == 1
     rows = (tmp_path / "ft" / "log.csv").read_text().splitlines()
     assert len(rows) == 4 and rows[-1].split(",")[-2] != ""  # header, the eval before, 2 iterations (evaluated)
+    last = dict(zip(rows[0].split(","), rows[-1].split(",")))
+    assert float(last["train/value_ev"]) <= 1.0 and float(last["train/value_mse"]) >= 0.0  # the critic's fit
     # --resume continues from the saved iteration
     result = train(FinetuneArgs(**{**vars(args), "iterations": 3, "resume": True}))
     assert result["iterations"] == 3
