@@ -62,7 +62,7 @@ class TrainArgs:
 
 
 def autocast_dtype(amp: bool, device: str) -> torch.dtype | None:
-    """bf16 where it pays: CUDA, or a CPU with bf16 matrix units (1.7x the training steps per minute on an
+    """bf16 where it pays: CUDA, or a CPU with bf16 matrix units (1.6x the training steps per minute on an
     AMX CPU); elsewhere float32, since emulated bf16 is slower."""
     if not amp:
         return None
