@@ -164,10 +164,13 @@ def train(args: TrainArgs) -> dict:
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
     first_step = {k: v[:1] for k, v in demos.data.items()}
     seeds = demos.meta["episode_seeds"]
-    cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
-                 instructions=tuple(demos.attrs.get("instructions", ())), vae=args.vae, text_encoder=args.text_encoder,
-                 **({"patch_size": args.patch_size} if args.patch_size else {}),
-                 extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
+    try:  # a bad override (a --patch-size that does not divide the latent) gets the config's own message
+        cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
+                     instructions=tuple(demos.attrs.get("instructions", ())), vae=args.vae, text_encoder=args.text_encoder,
+                     **({"patch_size": args.patch_size} if args.patch_size else {}),
+                     extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
+    except ValueError as err:
+        raise SystemExit(f"hgar pretrain: {err}") from err
     pretrained_vae = None
     if cfg.obs_mode == "pixels" and cfg.vae != "own":  # its architecture goes into the config, its weights
         pretrained_vae = DiffusersVAE(cfg.vae.partition(":")[2])  # into the checkpoint: self-contained
