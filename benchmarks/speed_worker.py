@@ -1,9 +1,11 @@
 """Times one PushT implementation; runs in our venv or in gym-pusht's (see pusht_speed.py).
 
-    python speed_worker.py ENV_ID OBS_TYPE NUM_ENVS STEPS
+    python speed_worker.py ENV_ID OBS_TYPE NUM_ENVS STEPS [VECTORIZATION]
 
 Prints steps/s as JSON. Actions: uniform random over the action space, from a fixed seed, the same
-sequence for every implementation. Vector runs use AsyncVectorEnv workers (one process per env).
+sequence for every implementation. Vector runs have one worker process per env: VECTORIZATION "async"
+(default) is Gymnasium's AsyncVectorEnv, "default" the id's own ``gym.make_vec`` default (for hgar's ids
+hgar_env.vector.ProcessVectorEnv).
 """
 
 import json
@@ -42,7 +44,7 @@ def _fresh(x):
 gym.register("NullPushT-v0", entry_point=NullPushT, max_episode_steps=300)
 
 
-def main(env_id: str, obs_type: str, num_envs: int, steps: int) -> None:
+def main(env_id: str, obs_type: str, num_envs: int, steps: int, vectorization: str = "async") -> None:
     __import__("gym_pusht" if env_id.startswith("gym_pusht") else "hgar_env")
     actions = np.random.default_rng(0).uniform(0, 512, (steps, max(num_envs, 1), 2)).astype(np.float32)
     if num_envs == 0:  # a single env, no vector wrapper
@@ -55,7 +57,8 @@ def main(env_id: str, obs_type: str, num_envs: int, steps: int) -> None:
                 env.reset()
         total = steps
     else:
-        env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="async", obs_type=obs_type)
+        mode = None if vectorization == "default" else vectorization
+        env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, obs_type=obs_type)
         env.reset(seed=0)
         start = time.perf_counter()
         for a in actions:
@@ -67,4 +70,4 @@ def main(env_id: str, obs_type: str, num_envs: int, steps: int) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    main(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), *sys.argv[5:])

@@ -1,5 +1,7 @@
 """hgar_env: Gymnasium tasks for H-GAR. Importing it registers the envs; no simulator is loaded."""
 
+import functools
+
 from gymnasium.envs.registration import register, registry
 
 # Short task names used on the command line -> registered ids.
@@ -35,9 +37,19 @@ _EXPERTS = {
     "HGAR-AlohaTowel-v0": "hgar_env.aloha.towel:TowelExpert",
 }
 
+
+
+def _make_vector(env_id: str, **kwargs):
+    """``gym.make_vec(env_id, num_envs)``'s default for these ids: ``hgar_env.vector.ProcessVectorEnv``."""
+    from hgar_env import vector
+
+    return vector.make(env_id, **kwargs)
+
+
 for _env_id, _entry in _ENTRY_POINTS.items():
     if _env_id not in registry:
-        register(id=_env_id, entry_point=_entry, max_episode_steps=_MAX_STEPS.get(_env_id, 300))
+        register(id=_env_id, entry_point=_entry, max_episode_steps=_MAX_STEPS.get(_env_id, 300),
+                 vector_entry_point=functools.partial(_make_vector, _env_id))
 
 
 def env_id(task: str) -> str:
