@@ -6,6 +6,8 @@ gym-aloha runs from its own venv (benchmarks/.venv-gym-aloha, created on first u
 mujoco < 3.9 and dm_control). Each row alternates ours and the peer ``--repeats`` times, each in a
 fresh process, and reports medians: ``default`` is each env at its defaults (ours renders both 96 x 96
 cameras every step; gym-aloha renders its 480 x 640 top camera), ``physics`` leaves the cameras out.
+Both drive the arm by a random walk that stays clear of the objects; last, ``handled`` (ours only)
+replays the scripted experts' episodes without cameras, so the objects are being moved.
 """
 
 import argparse
@@ -45,6 +47,9 @@ def main() -> None:
         for env_id, values in ours.items():
             a = statistics.median(values)
             print(f"{env_id:<26}{mode:<9}{a:>13,.0f}{b:>19,.1f}{a / b:>7.1f}x", flush=True)
+    for env_id in OURS:
+        a = statistics.median(run(sys.executable, env_id, "handled", STEPS["physics"]) for _ in range(args.repeats))
+        print(f"{env_id:<26}{'handled':<9}{a:>13,.0f}{'-':>19}", flush=True)
 
 
 if __name__ == "__main__":

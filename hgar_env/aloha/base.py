@@ -25,6 +25,7 @@ resetting the data, or velocities above 1e3) restores the last good state and tr
 
 from __future__ import annotations
 
+import copy
 import math
 
 import gymnasium as gym
@@ -49,6 +50,8 @@ class AlohaTask(gym.Env):
     state_joints: tuple[str, ...] = ()  # and scalar joints (a drawer's slide)
     randomizable = False
     integrator = "implicitfast"
+    timestep, substeps = scene.TIMESTEP, scene.SUBSTEPS  # a task may trade them; their product is 20 ms
+    sleep_tolerance: float | None = None  # MuJoCo's sleeping of resting bodies: off, or its tolerance
 
     def __init__(self, render_mode: str | None = None, image_size: int | tuple[int, int] = 96,
                  cameras: tuple[str, ...] = scene.CAMERAS, environment_state: bool = False, reward: str = "sparse",
@@ -91,7 +94,8 @@ class AlohaTask(gym.Env):
             obs["environment_state"] = spaces.Box(-np.inf, np.inf, (len(self.state_names),), np.float32)
         self.observation_space = spaces.Dict(obs)
         self._stages = [False] * len(self.stage_names)
-        self._task_state: dict = {}  # a task's own per-episode counters (pickled with the env)
+        self._task_state: dict = {}  # a task's own per-episode counters
+        self._episode = None  # what replays the episode exactly: see __getstate__
 
     # ---- the task's parts (subclasses) ----------------------------------------------------------------
 
@@ -131,8 +135,10 @@ class AlohaTask(gym.Env):
 
     def _build(self) -> None:
         objects, assets, extra = self._scene(self.layout)
-        self.model = mujoco.MjModel.from_xml_string(scene.scene_xml(objects, assets, extra, self.render_size,
-                                                                    self.integrator))
+        if not math.isclose(self.timestep * self.substeps, scene.TIMESTEP * scene.SUBSTEPS):
+            raise ValueError(f"{type(self).__name__}: timestep x substeps must be the 20 ms control period")
+        self.model = mujoco.MjModel.from_xml_string(scene.scene_xml(
+            objects, assets, extra, self.render_size, self.integrator, self.timestep, self.sleep_tolerance))
         self.data = mujoco.MjData(self.model)
         self._qadr = np.array([self.model.joint(n).qposadr[0] for n in (*scene.ARM_JOINTS, "left_finger")])
         self._close_renderers()
@@ -154,6 +160,13 @@ class AlohaTask(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        options = copy.deepcopy(options or {})
+        self._episode = {"rng": self.np_random.bit_generator.state, "options": options, "actions": []}
+        self._start(options)
+        return self._obs(), self._info(False, False)
+
+    def _start(self, options: dict) -> None:
+        """The start state of an episode, drawn from ``self.np_random``."""
         if self.randomize:
             self.layout = self._random_layout(self.np_random)
             self._build()
@@ -163,12 +176,11 @@ class AlohaTask(gym.Env):
         self.data.qpos[self.model.joint("right_finger").qposadr[0]] = scene.HOME[6]
         self.data.ctrl[:] = scene.HOME
         self._place(self.np_random)
-        self._apply_options(options or {})
+        self._apply_options(options)
         mujoco.mj_forward(self.model, self.data)
         self._stages = [False] * len(self.stage_names)
         self._good_state = self._physics_state()
         self._update_stages()
-        return self._obs(), self._info(False, False)
 
     def _apply_options(self, options: dict) -> None:
         """``reset(options=...)``: ``object_poses`` {body: (x, y, z, qw, qx, qy, qz)} and ``joints``
@@ -194,11 +206,23 @@ class AlohaTask(gym.Env):
             raise ValueError(f"an action has shape {self.action_space.shape}, got {action.shape}")
         if not np.isfinite(action).all():
             raise ValueError(f"the action has a non-finite entry: {action}")
+        clipped, unstable = self._advance(action)
+        success = self._success()
+        reward, terms = self._reward()
+        terminated = success and self.terminate_on_success
+        info = self._info(clipped, unstable)
+        info.update({f"reward_{k}": v for k, v in terms.items()})
+        return self._obs(), reward, terminated, unstable, info
+
+    def _advance(self, action: np.ndarray) -> tuple[bool, bool]:
+        """One control step of the physics and the stages; (action clipped?, physics blew up?)."""
+        if self._episode is not None:
+            self._episode["actions"].append(action.copy())
         target = np.clip(action, ACTION_LOW, ACTION_HIGH)
         clipped = bool((target != action).any())
         self.data.ctrl[:] = target
         bad = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
-        mujoco.mj_step(self.model, self.data, nstep=scene.SUBSTEPS)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         # MuJoCo answers a non-finite acceleration by resetting the data to the model's defaults (and
         # counting a warning); either that or a state gone wild is a blow-up
         unstable = bool(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > bad
@@ -209,12 +233,7 @@ class AlohaTask(gym.Env):
             self._good_state = self._physics_state()
         self._after_step()
         self._update_stages()
-        success = self._success()
-        reward, terms = self._reward()
-        terminated = success and self.terminate_on_success
-        info = self._info(clipped, unstable)
-        info.update({f"reward_{k}": v for k, v in terms.items()})
-        return self._obs(), reward, terminated, unstable, info
+        return clipped, unstable
 
     def render(self):
         if self.render_mode is None:
@@ -291,20 +310,22 @@ class AlohaTask(gym.Env):
         self._renderers = {}
 
     def __getstate__(self):
-        return {"kwargs": self._init_kwargs, "layout": self.layout, "physics": self._physics_state(),
-                "stages": list(self._stages), "task_state": dict(self._task_state), "np_random": self.np_random.bit_generator.state,
-                "good": getattr(self, "_good_state", None)}
+        """Pickle the episode's start (the RNG before its draws, the options) and its actions: replayed on
+        load, they give the same state exactly. A copy of MuJoCo's state would not: it leaves out which
+        bodies sleep, and restoring it wakes them all."""
+        return {"kwargs": self._init_kwargs, "episode": self._episode,
+                "np_random": self.np_random.bit_generator.state}
 
     def __setstate__(self, state):
         self.__init__(**state["kwargs"])
-        if state["layout"] != self.layout:
-            self.layout = state["layout"]
-            self._build()
-        self._set_physics_state(state["physics"])
-        self._stages = state["stages"]
-        self._task_state = state["task_state"]
+        episode = state["episode"]
+        if episode is not None:
+            self.np_random.bit_generator.state = episode["rng"]
+            self._episode = {**episode, "actions": []}
+            self._start(episode["options"])
+            for action in episode["actions"]:
+                self._advance(action)
         self.np_random.bit_generator.state = state["np_random"]
-        self._good_state = state["good"]
 
 
 def yaw_of(quat: np.ndarray) -> float:

@@ -20,7 +20,8 @@ fast). The arm's bodies are gravity-compensated (the real servos hold the arm's 
 which a position actuator lacks); objects are not.
 
 Physics: timestep 2 ms, 10 substeps per control step (50 Hz), implicit-fast integration, elliptic
-friction cones with impratio 10 (as gym-aloha, for grasps that hold). Cameras: ``top`` (looking straight
+friction cones with impratio 10 (as gym-aloha, for grasps that hold). A task may choose another
+timestep (the control period stays 20 ms) and MuJoCo's sleeping of resting bodies (the towel does both). Cameras: ``top`` (looking straight
 down at the workspace, image up = +x) and ``left_wrist`` (on the gripper, looking along the fingers).
 """
 
@@ -103,15 +104,20 @@ def _actuators_xml() -> str:
 
 
 def scene_xml(objects: str = "", assets: str = "", extra: str = "", render_size: tuple[int, int] = (480, 640),
-              integrator: str = "implicitfast") -> str:
+              integrator: str = "implicitfast", timestep: float = TIMESTEP,
+              sleep_tolerance: float | None = None) -> str:
     """The MJCF of the arm on its table with a task's ``objects`` (worldbody XML), ``assets`` and ``extra``
     (top-level sections such as ``<equality>`` or ``<contact>``). ``render_size`` (h, w) bounds the
     offscreen buffer. ``integrator``: implicit-fast, except for flex elasticity (the towel), which MuJoCo 4
-    integrates implicitly only under "discrete"."""
+    integrates implicitly only under "discrete". ``sleep_tolerance``: None, or MuJoCo's sleeping of
+    bodies at rest (their velocity below it; contact with a moving body wakes them)."""
     h, w = render_size
+    option = f'timestep="{timestep}" integrator="{integrator}" cone="elliptic" impratio="10"'
+    option = (f"<option {option}/>" if sleep_tolerance is None
+              else f'<option {option} sleep_tolerance="{sleep_tolerance}"><flag sleep="enable"/></option>')
     return f"""<mujoco model="hgar_aloha_single_arm">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="{integrator}" cone="elliptic" impratio="10"/>
+  {option}
   <visual>
     <global offwidth="{max(w, 96)}" offheight="{max(h, 96)}"/>
     <quality shadowsize="0" offsamples="0"/>

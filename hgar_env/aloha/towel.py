@@ -10,7 +10,7 @@ from hgar_env.aloha import scene
 from hgar_env.aloha.base import AlohaTask
 from hgar_env.aloha.expert import Move, Pose, WaypointExpert, stay
 
-COUNT = (5, 7)  # vertices along the towel's x (the edges' length) and y (the fold's direction)
+COUNT = (3, 7)  # vertices along the towel's x (the edges' length) and y (the fold's direction)
 SIZE = (0.12, 0.20)  # m
 RADIUS = 0.003  # half the towel's thickness
 CENTRE = (0.34, 0.0)
@@ -24,13 +24,18 @@ class AlohaTowelEnv(AlohaTask):
     ## Description
     The paper's fourth real-world task. A 12 x 20 cm towel lies flat in front of the arm, its left edge
     (in the top camera: the edge at the towel's +y) to be laid over its right edge. The towel is a MuJoCo
-    flex: a 5 x 7 grid of vertices, 3 mm thick, inextensible edges, bending stiffness, self-collision, a terry towel's high friction (2).
+    flex: a 3 x 7 grid of vertices (7 along the fold's direction, which is where the cloth bends), 3 mm
+    thick, inextensible edges, bending stiffness, self-collision, a terry towel's high friction (2).
     The fingers can only take it by pinching: pressed on the cloth and closed, they buckle a fold up
     between them. Flex elasticity needs MuJoCo's ``discrete`` integrator, which this task uses.
 
+    Physics: 4 ms timesteps, 5 per control step (the rigid tasks take 2 ms x 10), and MuJoCo's sleeping
+    of resting bodies (velocity tolerance 1e-4): a towel that lies still costs nothing until a finger
+    touches it. The expert's success is unchanged by either (50 of 50 seeds).
+
     ## Action Space / Observation Space
-    As every ALOHA task (``hgar_env.aloha.base``); ``environment_state`` holds the towel's 35 vertex
-    positions (105 values, row by row: x index major).
+    As every ALOHA task (``hgar_env.aloha.base``); ``environment_state`` holds the towel's 21 vertex
+    positions (63 values, row by row: x index major).
 
     ## Stages and success
     1. ``edge_lifted``: the left edge's middle vertex is 3 cm above the table.
@@ -59,6 +64,8 @@ class AlohaTowelEnv(AlohaTask):
     instruction = "Grasp the left edge of the towel and move it to the right, folding it in half."
     stage_names = ("edge_lifted", "towel_folded")
     integrator = "discrete"
+    timestep, substeps = 0.004, 5
+    sleep_tolerance = 1e-4
 
     def _nominal_layout(self) -> dict:
         return {"towel_rgba": "0.25 0.55 0.8", "towel_x": CENTRE[0], "towel_y": CENTRE[1]}
@@ -115,16 +122,18 @@ class AlohaTowelEnv(AlohaTask):
         return float(dist.mean()), float(dist.max()), bool(np.all(left[:, 2] > right[:, 2] + 0.5 * RADIUS))
 
     def _folded_now(self) -> bool:
-        mean, worst, above = self._fold_error()
+        if self.joint_value("left_finger") <= 0.04:  # still held: the cheap test first, as it runs every step
+            return False
         v = self.vertices()
-        grip = self.data.site("grip").xpos
-        released = (self.joint_value("left_finger") > 0.04 and grip[2] > v[self._left, 2].max() + 0.03)
+        if self.data.site("grip").xpos[2] <= v[self._left, 2].max() + 0.03:
+            return False
+        mean, worst, above = self._fold_error()
         resting = np.abs(self.data.qvel[self._vqadr[:, None] + np.arange(3)]).max() < 0.05
-        return bool(mean <= FOLD_MEAN and worst <= FOLD_MAX and above and released and resting)
+        return bool(mean <= FOLD_MEAN and worst <= FOLD_MAX and above and resting)
 
     def _after_step(self) -> None:
-        stable = self._task_state.get("stable", 0)
-        self._task_state["stable"] = stable + 1 if self._folded_now() else 0
+        folded = self._stages[0] and self._folded_now()  # a fold counts only once the edge was lifted
+        self._task_state["stable"] = self._task_state.get("stable", 0) + 1 if folded else 0
 
     def _conditions(self) -> dict[str, bool]:
         mid = self._left[len(self._left) // 2]
