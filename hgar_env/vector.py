@@ -4,9 +4,10 @@
     envs = ProcessVectorEnv([lambda: gym.make("HGAR-PushT-v0")] * 8)  # any env, wrappers included
 
 Gymnasium's ``AsyncVectorEnv`` sends every action and every step's result through a pipe. For PushT,
-whose physics step takes ~35 us, that messaging is most of the cost: two workers of an env that does
-nothing reach ~4,600 steps/s there. Here the actions, observations, rewards and end flags live in
-shared memory, the step's ``info`` is pickled into a per-worker shared buffer, and a step is signalled
+whose step takes ~25 us, that messaging is most of the cost: two workers of an env that does nothing
+reach 6,500-7,800 steps/s there (``benchmarks/pusht_speed.py``). Here the actions, observations,
+rewards and end flags live in shared memory; so do the numbers of a flat ``info`` (its other values are
+pickled into a per-worker shared buffer, and strings only when they change); and a step is signalled
 by one semaphore each way. Each side waits by polling its semaphore (``acquire(block=False)`` then
 ``os.sched_yield()``) for up to ``spin_s`` seconds before it sleeps on it, which skips the scheduler's
 wake-up latency between back-to-back steps; ``spin_s=0`` always sleeps (for a main process that does
