@@ -27,6 +27,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+VECTORIZATIONS = ("sync", "async", "process")
+
 import hgar_env
 from hgar_policy.policy import HGARPolicy
 
@@ -195,8 +197,8 @@ def run_episodes(agent: Agent, env_id: str, seeds: list[int], num_envs: int = 1,
     the agent predicts them, (step, predicted future observations) pairs."""
     from tqdm import tqdm
 
-    if vectorization not in ("sync", "async"):
-        raise ValueError(f"vectorization must be 'sync' or 'async', got {vectorization!r}")
+    if vectorization not in VECTORIZATIONS:
+        raise ValueError(f"vectorization must be one of {', '.join(VECTORIZATIONS)}, got {vectorization!r}")
     num_envs = max(1, min(num_envs, len(seeds)))
     record = set(seeds[:video_episodes])
     kwargs = {"obs_type": agent.obs_type, **(env_kwargs or {})}
@@ -205,8 +207,13 @@ def run_episodes(agent: Agent, env_id: str, seeds: list[int], num_envs: int = 1,
     spec = gym.spec(env_id)
     if max_episode_steps is not None:
         spec = dataclasses.replace(spec, max_episode_steps=max_episode_steps)
-    envs = gym.make_vec(spec, num_envs=num_envs, vectorization_mode=vectorization,
-                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED}, **kwargs)
+    if vectorization == "process":  # the id's own vector env: worker processes over shared memory
+        # The policy runs between steps, so idle workers sleep at once instead of polling (spin_s=0).
+        envs = gym.make_vec(spec, num_envs=num_envs, vectorization_mode="vector_entry_point",
+                            autoreset_mode=gym.vector.AutoresetMode.DISABLED, spin_s=0.0, **kwargs)
+    else:
+        envs = gym.make_vec(spec, num_envs=num_envs, vectorization_mode=vectorization,
+                            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED}, **kwargs)
     todo = list(seeds)
     slot = [todo.pop(0) for _ in range(num_envs)]
     active = np.ones(num_envs, dtype=bool)
@@ -422,7 +429,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=EPISODES)
     p.add_argument("--seed-start", type=int, default=SEED_START)
     p.add_argument("--num-envs", type=int, default=2)
-    p.add_argument("--vectorization", choices=("sync", "async"), default="sync")
+    p.add_argument("--vectorization", choices=VECTORIZATIONS, default="sync",
+                   help="sync: one process; async: Gymnasium's AsyncVectorEnv; process: the env's own "
+                        "worker-process vector env (hgar_env.vector.ProcessVectorEnv)")
     p.add_argument("--out", help="run directory (default runs/eval/<policy>-<task>)")
     p.add_argument("--max-steps", type=int, help="episode step limit (default: the env's)")
     p.add_argument("--randomize", action="store_true",

@@ -31,11 +31,12 @@ def test_wilson_interval_matches_the_textbook_values():
     np.testing.assert_allclose(wilson(10, 10), (0.7225, 1.0), atol=1e-4)
 
 
-def test_same_metrics_with_1_or_4_envs_sync_or_async():
+def test_same_metrics_with_1_or_4_envs_sync_async_or_process():
     policy = untrained_policy()
     kw = dict(task="pusht", episodes=5, seed_start=100000, videos=0, progress=False, max_episode_steps=40)
     runs = [evaluate(policy, num_envs=1, **kw), evaluate(policy, num_envs=1, **kw),
-            evaluate(policy, num_envs=4, vectorization="async", **kw), evaluate(policy, num_envs=2, **kw)]
+            evaluate(policy, num_envs=4, vectorization="async", **kw), evaluate(policy, num_envs=2, **kw),
+            evaluate(policy, num_envs=3, vectorization="process", **kw)]
     for r in runs[1:]:
         assert r["metrics"] == runs[0]["metrics"]
         assert r["episodes"] == runs[0]["episodes"]
