@@ -38,7 +38,6 @@ _EXPERTS = {
 }
 
 
-
 def _make_vector(env_id: str, **kwargs):
     """``gym.make_vec(env_id, num_envs)``'s default for these ids: ``hgar_env.vector.ProcessVectorEnv``."""
     from hgar_env import vector
