@@ -79,7 +79,7 @@ class TrainArgs:
     warmup: int | None = None
     """learning-rate warm-up steps (default: the preset's: 500 for tiny and small, 1000 for paper)"""
     ema_decay: float = 0.999
-    """decay of the weights' exponential moving average (the checkpoint holds the average)"""
+    """largest decay of the weights' exponential moving average (the checkpoint holds the average); step s uses min(this, 1 - (1 + s) ** -0.75), so the random initialisation is forgotten from the first step"""
     grad_clip: float = 1.0
     """gradient norm clip"""
     patch_size: int = 0
@@ -228,6 +228,14 @@ def train(args: TrainArgs) -> dict:
     return {"steps": t.step, "minutes": round((time.perf_counter() - start) / 60, 1), **t.stage1, **last_val}
 
 
+def ema_decay(step: int, largest: float) -> float:
+    """The EMA's decay after optimiser step ``step`` (0-based): diffusion_policy's warm-up, 1 - (1 + step) ** -3/4,
+    capped at ``largest``. It is 0 at the first step (the average starts at the trained weights, not at the
+    initialisation), 0.99 at step 463 and reaches 0.999 at step 9,999; a fixed 0.999 would leave 5 % of the
+    random initialisation in the average after 3,000 steps."""
+    return min(largest, 1.0 - (1.0 + step) ** -0.75)
+
+
 class _Trainer:
     """What the set-up builds, and one optimiser step over it (the same on every rank)."""
 
@@ -254,10 +262,11 @@ class _Trainer:
         self.optim.step()
         self.sched.step()
         if self.ema is not None:
+            decay = ema_decay(self.step, args.ema_decay)
             with torch.no_grad():
                 for pe, p in zip(self.ema.parameters(), self.policy.parameters()):
                     if p.requires_grad:
-                        pe.lerp_(p, 1 - args.ema_decay)
+                        pe.lerp_(p, 1 - decay)
         self.step += 1
         return loss, info
 

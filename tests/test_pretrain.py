@@ -150,3 +150,16 @@ def test_each_preset_brings_its_optimiser_settings_and_flags_override_them():
     assert (tiny.lr, tiny.weight_decay, tiny.warmup) == (3e-4, 1e-6, 500)
     assert (paper.lr, paper.weight_decay, paper.warmup) == (1e-4, 0.02, 1000)  # UVA's, which H-GAR's code extends
     assert TrainArgs(data="d.zarr", preset="paper", lr=5e-5).lr == 5e-5
+
+
+def test_the_ema_starts_at_the_trained_weights_and_warms_up_to_its_decay(demo_path, tmp_path):
+    from safetensors.torch import load_file
+
+    from hgar_policy.train import ema_decay
+    assert ema_decay(0, 0.999) == 0.0 and 0.98 < ema_decay(463, 0.999) < 0.99
+    assert ema_decay(9_998, 0.999) < 0.999 == ema_decay(9_999, 0.999) == ema_decay(50_000, 0.999)
+    train(TrainArgs(data=str(demo_path), out=str(tmp_path / "run"), steps=1, **SMALL))
+    trained = torch.load(tmp_path / "run" / "checkpoint" / "train_state.pt", weights_only=True)["policy"]
+    ema = load_file(tmp_path / "run" / "checkpoint" / "model.safetensors")
+    for name, weight in ema.items():  # after one step the average is the trained weights, nothing of the initialisation
+        torch.testing.assert_close(weight, trained[name], rtol=0, atol=0, msg=name)
