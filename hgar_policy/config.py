@@ -36,6 +36,11 @@ class HGARConfig:
     lowdim_dim: int = 20  # keypoints (9 x 2) + agent (2) for PushT
     agent_pos_dim: int = 2
     action_dim: int = 2
+    # the observation's keys: lowdim reads one array (PushT's keypoints) or, with state_keys, these keys of
+    # a dict concatenated (ALOHA's agent_pos and environment_state); pixels reads each camera's image
+    # (PushT's one "pixels", ALOHA's "pixels_top" and "pixels_left_wrist"), their tokens side by side
+    state_keys: tuple[str, ...] = ()
+    cameras: tuple[str, ...] = ("pixels",)
     # timeline
     n_obs_steps: int = 2
     obs_stride: int = 1
@@ -105,6 +110,8 @@ class HGARConfig:
         need(0.0 <= self.sample_eta <= 1.0 and self.sample_min_std >= 0.0, "sample_eta must lie in [0, 1], sample_min_std >= 0")
         need(self.sample_floor_steps is None or 1 <= self.sample_floor_steps <= self.sample_steps,
              "sample_floor_steps must be None or lie in [1, sample_steps]")
+        need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),
+             f"cameras must name one or more distinct image keys, got {self.cameras!r}")
         if self.obs_mode == "pixels":
             need(self.image_size % self.vae_downsample == 0, "image_size must be a multiple of vae_downsample")
             need(self.latent_size % self.patch_size == 0, "the latent size must be a multiple of patch_size")
@@ -116,7 +123,11 @@ class HGARConfig:
 
     @property
     def tokens_per_frame(self) -> int:  # N
-        return (self.latent_size // self.patch_size) ** 2 if self.obs_mode == "pixels" else 1
+        return self.tokens_per_image * len(self.cameras) if self.obs_mode == "pixels" else 1
+
+    @property
+    def tokens_per_image(self) -> int:  # one camera's share of N
+        return (self.latent_size // self.patch_size) ** 2
 
     @property
     def token_dim(self) -> int:  # what one observation token encodes
@@ -146,7 +157,9 @@ class HGARConfig:
         unknown = set(raw) - known
         if unknown:
             raise ValueError(f"unknown H-GAR config keys: {sorted(unknown)}")
-        raw["instructions"] = tuple(raw.get("instructions", ()))
+        for key in ("instructions", "state_keys", "cameras"):  # JSON lists back to the frozen config's tuples
+            if key in raw:
+                raw[key] = tuple(raw[key])
         return cls(**raw)
 
     def replace(self, **changes) -> "HGARConfig":

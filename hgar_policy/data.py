@@ -17,9 +17,23 @@ from hgar_policy.config import HGARConfig
 from hgar_policy.normalize import Normalizer
 
 
+# where each camera's frames are in a dataset (hgar_env.collect): PushT's one image and ALOHA's top camera
+# are "img", another camera c is "img_<c>"
+def image_key(camera: str) -> str:
+    return "img" if camera in ("pixels", "pixels_top") else "img_" + camera.removeprefix("pixels_")
+
+
+def is_aloha_layout(data: dict) -> bool:
+    """ALOHA datasets store the joints as ``agent_pos`` and ``state`` = agent_pos + environment_state."""
+    return "agent_pos" in data
+
+
 def lowdim_obs(data: dict[str, np.ndarray]) -> np.ndarray:
-    """The low-dim observation of the PushT family, as the env's ``keypoints`` obs_type: 9 T keypoints,
-    the agent, and for PushT-M the goal T's 9 keypoints: (T, 20) or (T, 38)."""
+    """The low-dim observation per step, as the env gives it: for the PushT family its ``keypoints``
+    obs_type (9 T keypoints, the agent, and for PushT-M the goal T's 9 keypoints: (T, 20) or (T, 38)); for
+    ALOHA its ``state`` obs_type, agent_pos and environment_state concatenated (``state_keys``)."""
+    if is_aloha_layout(data):
+        return np.asarray(data["state"], dtype=np.float64)
     parts = [data["keypoint"].reshape(len(data["keypoint"]), -1), data["state"][:, :2]]
     if "goal_state" in data:
         x, y, a = (data["goal_state"][:, i : i + 1] for i in range(3))
@@ -29,8 +43,31 @@ def lowdim_obs(data: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
+def agent_pos(data: dict[str, np.ndarray]) -> np.ndarray:
+    """The agent's own state per step, as the env's ``agent_pos``: PushT's (x, y), ALOHA's 7 joints."""
+    return data["agent_pos"] if is_aloha_layout(data) else data["state"][:, :2]
+
+
+def observation_spec(data: dict[str, np.ndarray], obs_mode: str) -> dict:
+    """The config fields that say what a policy trained on ``data`` observes and outputs (HGARConfig)."""
+    aloha = is_aloha_layout(data)
+    cameras = ("pixels_top", "pixels_left_wrist") if aloha else ("pixels",)
+    pixels = {"image_size": data["img"].shape[1]} if obs_mode == "pixels" else {}
+    return {**pixels, "lowdim_dim": lowdim_obs({k: v[:1] for k, v in data.items()}).shape[1],
+            "agent_pos_dim": agent_pos(data).shape[1], "action_dim": data["action"].shape[1],
+            "state_keys": ("agent_pos", "environment_state") if aloha else (),
+            "cameras": tuple(c for c in cameras if image_key(c) in data) if obs_mode == "pixels" else ("pixels",)}
+
+
+def required_arrays(obs_mode: str, aloha: bool, goal: bool) -> list[str]:
+    """The dataset arrays that training with ``obs_mode`` reads (``Demos.require`` names any missing)."""
+    if aloha:
+        return ["action", "agent_pos", "state"] + (["img", "img_left_wrist"] if obs_mode == "pixels" else [])
+    return ["action", "state", "keypoint" if obs_mode == "lowdim" else "img"] + (["goal_state"] if goal else [])
+
+
 def fit_normalizer(demos: Demos, cfg: HGARConfig) -> Normalizer:
-    arrays = {"action": demos.data["action"], "agent_pos": demos.data["state"][:, :2]}
+    arrays = {"action": demos.data["action"], "agent_pos": agent_pos(demos.data)}
     if cfg.obs_mode == "lowdim":
         arrays["obs"] = lowdim_obs(demos.data)
     return Normalizer.fit(arrays)
@@ -46,10 +83,10 @@ class TrainingData:
         if obs_tokens is None:
             if cfg.obs_mode != "lowdim":
                 raise ValueError("pixel training needs the frames' latent tokens")
-            obs_tokens = norm("obs", lowdim_obs(demos.data))[:, None, :]  # (T, 1, 20)
+            obs_tokens = norm("obs", lowdim_obs(demos.data))[:, None, :]  # (T, 1, lowdim_dim)
         action = norm("action", demos.data["action"])
         data = {"tokens": obs_tokens.astype(np.float32), "action": action, "past_action": action,
-                "agent_pos": norm("agent_pos", demos.data["state"][:, :2])}
+                "agent_pos": norm("agent_pos", agent_pos(demos.data))}
         steps = Demos(data=data, episode_ends=demos.episode_ends, meta=demos.meta, attrs=demos.attrs)
         Ta = cfg.n_action_steps
         offsets = {

@@ -304,8 +304,10 @@ def metrics(episodes: list[Episode]) -> dict:
     if all(e.score is not None for e in episodes):
         out["score"] = float(np.mean([e.score for e in episodes]))
     names = list(dict.fromkeys(name for e in episodes for name in e.stages))
-    if names:
-        out["stage_rates"] = {name: float(np.mean([e.stages.get(name, False) for e in episodes])) for name in names}
+    if names:  # stage-wise completion, as the paper's Table 2 gives it for the ALOHA tasks
+        done = {name: sum(bool(e.stages.get(name, False)) for e in episodes) for name in names}
+        out["stage_rates"] = {name: k / n for name, k in done.items()}
+        out["stage_ci95"] = {name: list(wilson(k, n)) for name, k in done.items()}
     return out
 
 

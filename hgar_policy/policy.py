@@ -118,45 +118,61 @@ class HGARPolicy(nn.Module):
         self._bank.reset(torch.arange(self._envs, device=self._bank.count.device) == i)
 
     def _check_obs(self, obs):
-        """One env's observation, checked against what this policy was trained on."""
+        """One env's observation, checked against what this policy was trained on: the low-dim vector, or
+        the camera images (cameras, H, W, 3) and agent_pos."""
         cfg = self.cfg
         if cfg.obs_mode == "lowdim":
             want = self.normalizer.dim("obs")
-            if isinstance(obs, dict):
+            if cfg.state_keys:  # a dict of arrays, concatenated in the config's order
+                if not isinstance(obs, dict) or any(k not in obs for k in cfg.state_keys):
+                    got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
+                    raise ValueError(f"this policy takes obs_type 'state' observations of {cfg.env_id} (a dict with "
+                                     f"{', '.join(cfg.state_keys)}), got {got}")
+                vec = np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in cfg.state_keys])
+            elif isinstance(obs, dict):
                 raise ValueError(f"this policy takes obs_type 'keypoints' observations of {cfg.env_id} (an array of "
                                  f"{want} numbers), got a dict with keys {sorted(obs)}")
-            vec = np.asarray(obs, dtype=np.float32).reshape(-1)
+            else:
+                vec = np.asarray(obs, dtype=np.float32).reshape(-1)
             if vec.shape != (want,):
                 raise ValueError(f"observation has {vec.size} numbers; this policy takes {want} "
-                                 f"(obs_type 'keypoints' of {cfg.env_id})")
+                                 f"(obs_type '{self.obs_type}' of {cfg.env_id})")
             return vec
-        if not isinstance(obs, dict) or "pixels" not in obs or "agent_pos" not in obs:
-            raise ValueError(f"this policy takes obs_type 'pixels_agent_pos' observations (a dict with "
-                             f"'pixels' and 'agent_pos'), got {type(obs).__name__}")
-        pixels, agent = np.asarray(obs["pixels"]), np.asarray(obs["agent_pos"], dtype=np.float32)
-        size = cfg.image_size
-        if pixels.shape != (size, size, 3) or agent.shape != (cfg.agent_pos_dim,):
-            raise ValueError(f"observation pixels {pixels.shape} and agent_pos {agent.shape} do not match this "
-                             f"policy's ({size}, {size}, 3) and ({cfg.agent_pos_dim},)")
-        return pixels, agent
+        keys = (*cfg.cameras, "agent_pos")
+        if not isinstance(obs, dict) or any(k not in obs for k in keys):
+            got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
+            raise ValueError(f"this policy takes obs_type 'pixels_agent_pos' observations of {cfg.env_id} (a dict "
+                             f"with {', '.join(keys)}), got {got}")
+        images = [np.asarray(obs[c]) for c in cfg.cameras]
+        agent, size = np.asarray(obs["agent_pos"], dtype=np.float32), cfg.image_size
+        if any(im.shape != (size, size, 3) for im in images) or agent.shape != (cfg.agent_pos_dim,):
+            raise ValueError(f"observation images {[im.shape for im in images]} and agent_pos {agent.shape} do not "
+                             f"match this policy's ({size}, {size}, 3) per camera and ({cfg.agent_pos_dim},)")
+        return np.stack(images), agent
 
     def model_inputs(self, frames: list) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Per-env lists of To checked frames -> obs tokens (B, To, N, Dt) and agent_pos (B, To, Dp)."""
         device = next(self.parameters()).device
         if self.cfg.obs_mode == "lowdim":
             return self.observation_inputs(torch.as_tensor(np.stack([np.stack(f) for f in frames]), device=device))
-        images = torch.as_tensor(np.stack([np.stack([p for p, _ in f]) for f in frames]), device=device)  # (B, To, H, W, 3)
+        images = torch.as_tensor(np.stack([np.stack([p for p, _ in f]) for f in frames]), device=device)  # (B, To, C, H, W, 3)
         agent = torch.as_tensor(np.stack([np.stack([a for _, a in f]) for f in frames]), device=device)
         return self.observation_inputs(images, agent)
 
     def observation_inputs(self, obs: torch.Tensor, agent_pos: torch.Tensor | None = None):
         """Observation histories -> the network's inputs: low-dim ``obs`` (B, To, d) -> tokens (B, To, 1, d)
-        and None; pixel ``obs`` (B, To, H, W, 3) uint8 with ``agent_pos`` (B, To, Dp) -> VAE tokens
-        (B, To, N, Dt) and the normalised agent_pos."""
+        and None; pixel ``obs`` (B, To, cameras, H, W, 3) uint8 (or (B, To, H, W, 3) for a one-camera
+        policy) with ``agent_pos`` (B, To, Dp) -> VAE tokens (B, To, N, Dt), each camera's side by side,
+        and the normalised agent_pos."""
         if self.cfg.obs_mode == "lowdim":
             return self.normalizer.normalize("obs", obs.float())[:, :, None, :], None
-        B, To = obs.shape[:2]
-        latents = self.vae.encode(images_to_tensor(obs.flatten(0, 1)))  # (B To, C, h, w)
+        if obs.dim() == 5:
+            obs = obs[:, :, None]
+        B, To, n_cameras = obs.shape[:3]
+        if n_cameras != len(self.cfg.cameras):
+            raise ValueError(f"{n_cameras} camera images per frame; this policy reads {len(self.cfg.cameras)} "
+                             f"({', '.join(self.cfg.cameras)})")
+        latents = self.vae.encode(images_to_tensor(obs.flatten(0, 2)))  # (B To C, c, h, w)
         tokens = patchify(latents, self.cfg.patch_size).view(B, To, self.cfg.tokens_per_frame, -1)
         return tokens, self.normalizer.normalize("agent_pos", agent_pos.float())
 
@@ -237,19 +253,25 @@ class HGARPolicy(nn.Module):
         return actions
 
     def decode_frames(self, tokens: torch.Tensor) -> np.ndarray:
-        """Predicted frame tokens (B, F, N, Dt) -> images (B, F, H, W, 3) uint8 through the VAE decoder, or
-        for a low-dim policy the observation vectors (B, F, obs_dim) in env units."""
+        """Predicted frame tokens (B, F, N, Dt) -> images (B, F, H, cameras x W, 3) uint8 through the VAE
+        decoder, the cameras side by side, or for a low-dim policy the observation vectors (B, F, obs_dim)
+        in env units."""
         B, n_frames = tokens.shape[:2]
         if self.cfg.obs_mode == "lowdim":
             return self.normalizer.unnormalize("obs", tokens[:, :, 0]).cpu().numpy()
-        latents = unpatchify(tokens.flatten(0, 1), self.cfg.patch_size, self.cfg.latent_channels)
-        images = tensor_to_images(self.vae.decode(latents))
-        return images.view(B, n_frames, *images.shape[1:]).cpu().numpy()
+        n_cameras = len(self.cfg.cameras)
+        per_image = tokens.reshape(B * n_frames * n_cameras, self.cfg.tokens_per_image, tokens.shape[-1])
+        latents = unpatchify(per_image, self.cfg.patch_size, self.cfg.latent_channels)
+        images = tensor_to_images(self.vae.decode(latents))  # (B F C, H, W, 3)
+        images = images.view(B, n_frames, n_cameras, *images.shape[1:])
+        return torch.cat(images.unbind(2), dim=3).cpu().numpy()
 
     @property
     def obs_type(self) -> str:
         """The env ``obs_type`` this policy reads."""
-        return "keypoints" if self.cfg.obs_mode == "lowdim" else "pixels_agent_pos"
+        if self.cfg.obs_mode == "lowdim":
+            return "state" if self.cfg.state_keys else "keypoints"
+        return "pixels_agent_pos"
 
     @torch.no_grad()
     def predict_action_chunk(self, obs) -> np.ndarray:

@@ -73,7 +73,8 @@ def summary_line(results: dict) -> str:
         parts.append(f"score {m['score']:.3f}")
     parts.append(f"mean length {m['mean_length']:.0f}")
     for name, rate in m.get("stage_rates", {}).items():
-        parts.append(f"{name} {rate:.0%}")
+        lo, hi = m.get("stage_ci95", {}).get(name, (0.0, 1.0))
+        parts.append(f"{name} {rate:.0%} ({lo:.0%}-{hi:.0%})")
     t = results.get("timing", {})
     if "latency_ms_per_chunk_median" in t:
         parts.append(f"{t['latency_ms_per_chunk_median']:.1f} ms/chunk")
@@ -92,8 +93,11 @@ def summary_markdown(results: dict) -> str:
     lines.append(f"| success rate (is_success at any step) | {m['success_rate']:.1%} (95% Wilson CI {lo:.1%} to {hi:.1%}) |")
     if "score" in m:
         lines.append(f"| score (mean per-episode max clip(coverage / threshold)) | {m['score']:.3f} |")
-    for name, rate in m.get("stage_rates", {}).items():
-        lines.append(f"| stage {name} reached | {rate:.1%} |")
+    n = m["episodes"]
+    for i, (name, rate) in enumerate(m.get("stage_rates", {}).items(), 1):
+        lo, hi = m.get("stage_ci95", {}).get(name, (0.0, 1.0))
+        lines.append(f"| stage {i}, {name}: completed (with every earlier stage) | {round(rate * n)}/{n}, "
+                     f"{rate:.1%} (95% Wilson CI {lo:.1%} to {hi:.1%}) |")
     lines += [f"| mean return | {m['mean_return']:.2f} |",
               f"| episode length, mean / median | {m['mean_length']:.1f} / {m['median_length']:.0f} |",
               f"| ended by termination / by time limit | {m['terminated']} / {m['truncated']} |"]

@@ -27,7 +27,7 @@ import torch
 import hgar_env
 from hgar_env import dataset
 from hgar_policy.config import AblationName, PresetName, preset
-from hgar_policy.data import TrainingData, fit_normalizer, lowdim_obs
+from hgar_policy.data import TrainingData, fit_normalizer, image_key, observation_spec, required_arrays
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, HGARPolicy
 from hgar_policy.precision import autocast, autocast_dtype
 from hgar_policy.provenance import git_revision
@@ -43,7 +43,7 @@ RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "steps", "val_ever
 OPTIMIZERS = {"tiny": dict(lr=3e-4, weight_decay=1e-6, warmup=500), "small": dict(lr=3e-4, weight_decay=1e-6, warmup=500),
               "paper": dict(lr=1e-4, weight_decay=0.02, warmup=1000)}
 LOG_COLUMNS = ["step", "time/elapsed_s", "train/loss", "train/loss_goal", "train/loss_coarse", "train/loss_inter",
-               "train/loss_fine", "train/lr", "val/action_l2_px"]
+               "train/loss_fine", "train/lr", "val/action_l2"]
 
 
 @dataclass
@@ -138,7 +138,8 @@ def _lr_lambda(args: TrainArgs):
 
 @torch.no_grad()
 def validate(policy: HGARPolicy, data: TrainingData, n: int = 256, seed: int = 0) -> float:
-    """Mean L2 (px) between the first Ta sampled actions and the demonstrated ones, held-out windows."""
+    """Mean L2 between the first Ta sampled actions and the demonstrated ones, in the action's units
+    (``action_units``), over held-out windows."""
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(data), size=min(n, len(data)), replace=False)
     batch = data.batch(idx, device=next(policy.parameters()).device)
@@ -153,34 +154,43 @@ def validate(policy: HGARPolicy, data: TrainingData, n: int = 256, seed: int = 0
     return float(((pred - true).norm(dim=-1) * valid).sum() / valid.sum())
 
 
-def train_vae(vae, frames: np.ndarray, args: TrainArgs, device) -> dict:
-    """Stage 1 for pixels: fit the KL-VAE to the training frames, then its latent scale; freeze it."""
+def action_units(env_id: str) -> str:
+    """What the action error is measured in: PushT's target positions, ALOHA's joint targets."""
+    return "(rad and gripper m, joint space)" if env_id in hgar_env.ALOHA_IDS else "px"
+
+
+def train_vae(vae, images: list[np.ndarray], frames: np.ndarray, args: TrainArgs, device) -> dict:
+    """Stage 1 for pixels: fit the KL-VAE to the training ``frames`` (step indices) of every camera's
+    ``images`` (T, H, W, 3), then its latent scale; freeze it."""
     from tqdm import tqdm
 
     from hgar_policy.vae import images_to_tensor
 
     rng = np.random.default_rng(args.seed + 2)
+
+    def draw(n: int, replace: bool = True) -> torch.Tensor:  # n images, each of a random camera and frame
+        pick = rng.choice(len(frames) * len(images), size=n, replace=replace)
+        cam, idx = np.divmod(pick, len(frames))
+        return images_to_tensor(np.stack([images[c][frames[i]] for c, i in zip(cam, idx)])).to(device)
+
     opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
     vae.train()
     amp = autocast_dtype(args.amp, device)
     for _ in tqdm(range(args.vae_steps), desc="vae", disable=not args.progress, file=sys.stderr):
-        x = images_to_tensor(frames[rng.integers(0, len(frames), args.vae_batch_size)]).to(device)
         with autocast(amp, device):
-            loss, info = vae.loss(x)
+            loss, info = vae.loss(draw(args.vae_batch_size))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     vae.eval()
     with torch.no_grad():
-        sample = images_to_tensor(frames[rng.choice(len(frames), min(1024, len(frames)), replace=False)]).to(device)
-        std = vae.encode_dist(sample)[0].std()
+        std = vae.encode_dist(draw(min(1024, len(frames) * len(images)), replace=False))[0].std()
         vae.latent_scale.fill_(1.0 / float(std))
     for p in vae.parameters():
         p.requires_grad_(False)
     return {"vae/rec_mse": float(info["rec"])}
 
 
-@torch.no_grad()
 def encode_frames(vae, frames: np.ndarray, patch: int, device, batch: int = 256) -> np.ndarray:
     """All frames -> observation tokens (T, N, Dt), once, so that H-GAR training never runs the VAE."""
     from hgar_policy.vae import images_to_tensor, patchify
@@ -317,15 +327,13 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     demos = dataset.load(args.data)
     if demos.attrs.get("env_id") != env_id:
         raise ValueError(f"{args.data} holds {demos.attrs.get('env_id')} demonstrations, not {env_id} (--task)")
-    needs = ["action", "state", "keypoint" if args.obs_mode == "lowdim" else "img"]
-    demos.require(needs + (["goal_state"] if env_id == hgar_env.TASKS["pusht-m"] else []),
-                  f"--obs-mode {args.obs_mode} training on {env_id}")
+    demos.require(required_arrays(args.obs_mode, aloha=env_id in hgar_env.ALOHA_IDS,
+                                  goal=env_id == hgar_env.TASKS["pusht-m"]), f"--obs-mode {args.obs_mode} training on {env_id}")
     split = np.random.default_rng(args.seed).permutation(demos.n_episodes)
     n_val = max(1, int(round(args.val_episodes * demos.n_episodes)))
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
-    first_step = {k: v[:1] for k, v in demos.data.items()}
     seeds = demos.meta["episode_seeds"]
-    cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, lowdim_dim=lowdim_obs(first_step).shape[1],
+    cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, **observation_spec(demos.data, args.obs_mode),
                  instructions=(hgar_env.task_instruction(env_id),), vae=args.vae, text_encoder=args.text_encoder,
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
@@ -347,12 +355,14 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     if cfg.obs_mode == "pixels":
         ends = demos.episode_ends
         train_frames = np.concatenate([np.arange(ends[e - 1] if e else 0, ends[e]) for e in train_eps])
-        if state is None and cfg.vae == "own":
-            stage1 = train_vae(policy.vae, demos.data["img"][train_frames], args, device)
+        images = [demos.data[image_key(camera)] for camera in cfg.cameras]
+        if state is None and cfg.vae == "own":  # one tokeniser for every camera
+            stage1 = train_vae(policy.vae, images, train_frames, args, device)
         for p in policy.vae.parameters():
             p.requires_grad_(False)
         policy.vae.eval()
-        tokens = encode_frames(policy.vae, demos.data["img"], cfg.patch_size, device)
+        # each step's tokens: each camera's, side by side (T, cameras x tokens_per_image, Dt)
+        tokens = np.concatenate([encode_frames(policy.vae, im, cfg.patch_size, device) for im in images], axis=1)
     train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
     val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
     ema = copy.deepcopy(policy).eval()
@@ -389,8 +399,8 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
                 val = ""
                 if t.step % args.val_every == 0 or t.step == args.steps:
                     val = validate(t.ema, t.val_data, seed=args.seed)
-                    writer.add_scalar("val/action_l2_px", val, t.step)
-                    last_val = {"step": t.step, "val/action_l2_px": val}
+                    writer.add_scalar("val/action_l2", val, t.step)
+                    last_val = {"step": t.step, "val/action_l2": val}
                     t.validated(out, val)
                 if t.step % 50 == 0 or val != "":
                     losses = [info.get(f"loss_{k}", torch.tensor(float("nan"))).item()
@@ -399,7 +409,7 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
                                   t.sched.get_last_lr()[0], val])
                     log_file.flush()
                     writer.add_scalar("train/loss", loss.item(), t.step)
-                    bar.set_postfix(loss=f"{loss.item():.3f}", **({"val_l2": f"{val:.1f}px"} if val != "" else {}))
+                    bar.set_postfix(loss=f"{loss.item():.3f}", **({"val_l2": f"{val:.3g}"} if val != "" else {}))
                 out_of_time = args.minutes is not None and time.perf_counter() - start > 60 * args.minutes
                 if stop.requested or out_of_time:
                     if val == "":
@@ -424,9 +434,10 @@ def cli(args: TrainArgs) -> int:
     if int(os.environ.get("RANK", 0)) != 0:  # torchrun: rank 0 speaks for all
         return 0
     ckpt = Path(args.out) / "checkpoint"
-    val = result.get("val/action_l2_px")
+    val = result.get("val/action_l2")
     print(f"hgar pretrain: {result['steps']} steps in {result['minutes']} min"
-          + (f", held-out action error {val:.1f} px" if val is not None else "") + f"; wrote {ckpt}")
+          + (f", held-out action error {val:.3g} {action_units(hgar_env.env_id(args.task))}" if val is not None else "")
+          + f"; wrote {ckpt}")
     print(f"next: hgar eval --policy {ckpt}")
     return 0
 

@@ -37,7 +37,7 @@ def demo_path(tmp_path_factory):
 
 def test_short_run_writes_a_loadable_checkpoint(demo_path, tmp_path):
     result = train(TrainArgs(data=str(demo_path), out=str(tmp_path / "run"), steps=4, **SMALL))
-    assert result["steps"] == 4 and np.isfinite(result["val/action_l2_px"])
+    assert result["steps"] == 4 and np.isfinite(result["val/action_l2"])
     best = HGARPolicy.from_pretrained(tmp_path / "run" / "best")  # the best validation's policy, beside the last
     assert best.cfg == HGARPolicy.from_pretrained(tmp_path / "run" / "checkpoint").cfg
     # while the best is the last, best/ shares the checkpoint's files: no space

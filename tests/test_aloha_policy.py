@@ -1,0 +1,85 @@
+"""H-GAR on the ALOHA tasks: both observation modes train from a collected dataset, read the env's own
+observations (keys and shapes as the dataset has them), and name a mismatch in one clear error."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from hgar_env import dataset
+from hgar_env.collect import collect
+from hgar_policy.data import lowdim_obs
+from hgar_policy.policy import HGARPolicy
+from hgar_policy.train import TrainArgs, train
+
+SMALL = dict(batch_size=4, warmup=1, val_every=2, steps=2, val_episodes=0.5, progress=False)
+
+
+@pytest.fixture(scope="module")
+def mouse(tmp_path_factory):
+    out = tmp_path_factory.mktemp("aloha") / "mouse.zarr"
+    collect("aloha-mouse", 2, out, obs_size=32, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def lowdim(mouse, tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "lowdim"
+    train(TrainArgs(data=str(mouse), task="aloha-mouse", obs_mode="lowdim", out=str(run), **SMALL))
+    return HGARPolicy.from_pretrained(run / "checkpoint", env_id="HGAR-AlohaMouse-v0")
+
+
+def test_lowdim_policy_reads_the_envs_state_observation_as_its_dataset_stores_it(mouse, lowdim):
+    demos = dataset.load(mouse)
+    cfg = lowdim.cfg
+    assert (cfg.action_dim, cfg.agent_pos_dim, cfg.state_keys) == (7, 7, ("agent_pos", "environment_state"))
+    assert lowdim.obs_type == "state" and cfg.lowdim_dim == demos.data["state"].shape[1] == lowdim_obs(demos.data).shape[1]
+    env = gym.make("HGAR-AlohaMouse-v0", obs_type=lowdim.obs_type)
+    obs, _ = env.reset(seed=int(demos.meta["episode_seeds"][0]))
+    # the policy's vector is the dataset's "state" row for the same step
+    np.testing.assert_array_equal(lowdim._check_obs(obs), demos.episode(0)["state"][0].astype(np.float32))
+    action = lowdim.select_action(obs, episode_start=True)
+    assert action.shape == (7,) and np.all(np.isfinite(action))
+    obs, *_ = env.step(action)
+    with pytest.raises(ValueError, match="obs_type 'state'.*agent_pos, environment_state"):
+        lowdim.select_action({"agent_pos": obs["agent_pos"]})
+    with pytest.raises(ValueError, match="observation has 10 numbers"):
+        lowdim.select_action({"agent_pos": np.zeros(7), "environment_state": np.zeros(3)})
+
+
+def test_pixel_policy_reads_both_cameras_and_the_joints(mouse, tmp_path):
+    run = tmp_path / "pixels"
+    train(TrainArgs(data=str(mouse), task="aloha-mouse", obs_mode="pixels", out=str(run), vae_steps=2, vae_batch_size=4, patch_size=2,
+                    **SMALL))
+    policy = HGARPolicy.from_pretrained(run / "checkpoint", env_id="HGAR-AlohaMouse-v0")
+    cfg = policy.cfg
+    assert cfg.cameras == ("pixels_top", "pixels_left_wrist") and cfg.image_size == 32 and cfg.agent_pos_dim == 7
+    assert cfg.tokens_per_frame == 2 * cfg.tokens_per_image
+    env = gym.make("HGAR-AlohaMouse-v0", image_size=32)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"pixels_top", "pixels_left_wrist", "agent_pos"}
+    policy.keep_frames = True
+    assert policy.select_action(obs, episode_start=True).shape == (7,)
+    frames = policy.predicted_frames[0]  # the predicted frames show both cameras side by side
+    assert frames.shape == (cfg.n_future_frames, 32, 64, 3) and frames.dtype == np.uint8
+    with pytest.raises(ValueError, match="pixels_top, pixels_left_wrist, agent_pos"):
+        policy.select_action({"pixels_top": obs["pixels_top"], "agent_pos": obs["agent_pos"]})
+    with pytest.raises(ValueError, match=r"\(32, 32, 3\) per camera"):
+        policy.select_action({**obs, "pixels_top": np.zeros((96, 96, 3), np.uint8)})
+
+
+def test_a_pushT_dataset_is_refused_for_an_aloha_task(mouse, tmp_path):
+    with pytest.raises(ValueError, match="holds HGAR-AlohaMouse-v0 demonstrations, not HGAR-AlohaDrawer-v0"):
+        train(TrainArgs(data=str(mouse), task="aloha-drawer", obs_mode="lowdim", out=str(tmp_path / "x"), **SMALL))
+
+
+def test_eval_reports_stage_wise_completion_with_intervals(lowdim, tmp_path):
+    from hgar_policy.evaluate import evaluate, wilson
+
+    expert = evaluate("expert", task="aloha-mouse", episodes=2, seed_start=100_000, videos=0, progress=False)
+    m = expert["metrics"]
+    assert m["stage_rates"] == {"mouse_on_pad": 1.0} and m["stage_ci95"]["mouse_on_pad"] == list(wilson(2, 2))
+    out = tmp_path / "eval"
+    res = evaluate(lowdim, episodes=2, seed_start=100_000, videos=0, progress=False, max_episode_steps=16, out=out)
+    k = sum(e["stages"]["mouse_on_pad"] for e in res["episodes"])
+    assert res["metrics"]["stage_ci95"]["mouse_on_pad"] == list(wilson(k, 2))
+    assert f"| stage 1, mouse_on_pad: completed (with every earlier stage) | {k}/2" in (out / "summary.md").read_text()
