@@ -6,11 +6,17 @@
 policy conditions on, so a policy call is a pure function of it:
 
     observation   (To, d) float32          low-dim: the last To observations at the policy's stride
-    pixels        (To, H, W, 3) uint8      pixel policies, with agent_pos (To, Dp) float32
+    pixels        (To, C, H, W, 3) uint8   pixel policies (C cameras), with agent_pos (To, Dp) float32
     bank_entries  (C, D) float32           the memory bank of this episode's executed chunks, encoded by
     bank_count    (1,) int64               the checkpoint's frozen chunk encoder; emptied at reset
-    state         (k,) float32             privileged state for the critic, where the task exposes it,
-                                           and the share of the time limit left
+    state         (k,) float32             privileged state for the critic, where the task exposes it
+                                           (PushT: agent, block, goal; ALOHA: joints, objects, stages
+                                           done), and the share of the time limit left
+
+Episode seeds: with ``seeds=(first, stride)`` the env plays seeds first, first + stride, ... (a reset
+without a seed takes the next; one before any step replays the current), and ``info["episode_seed"]``
+names each; so a fine-tuning run's envs never share an episode, and a resumed run starts each env at
+the episode it stopped in.
 
 Rewards: ``"success"`` (default) gives 1 for the chunk in which the task succeeds (the episode then
 terminates), else 0. PushT's dense reward pays clip(coverage / 0.95) per step, so an episode that ends
@@ -40,23 +46,63 @@ import torch
 from gymnasium import spaces
 
 import hgar_env
+from hgar_policy.config import HGARConfig
 from hgar_policy.memory import MemoryBank
-from hgar_policy.policy import HGARPolicy, history_frames
+from hgar_policy.model import chunk_encoder
+from hgar_policy.normalize import Normalizer
+from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, check_observation, encode_executed, history_frames, obs_type_of
 
 REWARDS = ("success", "dense", "progress")
 POTENTIAL = "reward_coverage"  # the info key of the progress potential
 
 
-def privileged_state(info: dict) -> np.ndarray | None:
-    """The critic's view of the simulator, from ``info``: PushT's agent, block and goal, scaled to ~[-1, 1]."""
-    if "block_pose" not in info:
-        return None
-    ax, ay = info["agent_pos"]
-    bx, by, ba = info["block_pose"]
-    gx, gy, ga = info["goal_pose"]
-    s = 1 / 256.0
-    return np.array([ax * s - 1, ay * s - 1, bx * s - 1, by * s - 1, math.cos(ba), math.sin(ba),
-                     gx * s - 1, gy * s - 1, math.cos(ga), math.sin(ga)], dtype=np.float32)
+def privileged_state(obs, info: dict) -> np.ndarray | None:
+    """The critic's view of the simulator: PushT's agent, block and goal from ``info``, scaled to ~[-1, 1];
+    an ALOHA task's joints and object state (metres, radians, quaternions) and the share of stages done;
+    None for a task with neither."""
+    if "block_pose" in info:
+        ax, ay = info["agent_pos"]
+        bx, by, ba = info["block_pose"]
+        gx, gy, ga = info["goal_pose"]
+        s = 1 / 256.0
+        return np.array([ax * s - 1, ay * s - 1, bx * s - 1, by * s - 1, math.cos(ba), math.sin(ba),
+                         gx * s - 1, gy * s - 1, math.cos(ga), math.sin(ga)], dtype=np.float32)
+    if isinstance(obs, dict) and "environment_state" in obs and "stages" in info:
+        done = info["stage"] / max(1, len(info["stages"]))
+        return np.concatenate([obs["agent_pos"], obs["environment_state"], [done]]).astype(np.float32)
+    return None
+
+
+class BankEncoder(torch.nn.Module):
+    """What a chunk env needs of a checkpoint: its config, normaliser and frozen chunk encoder, read
+    without building the rest of the policy. ``HGARPolicy`` has the same interface."""
+
+    def __init__(self, cfg: HGARConfig, normalizer: Normalizer, encoder: torch.nn.Module | None):
+        super().__init__()
+        self.cfg, self.normalizer, self.chunk_encoder = cfg, normalizer, encoder
+
+    @classmethod
+    def from_pretrained(cls, directory) -> "BankEncoder":
+        from pathlib import Path
+
+        from safetensors import safe_open
+
+        directory = Path(directory)
+        cfg = HGARConfig.from_json((directory / CONFIG).read_text())
+        encoder = None
+        if cfg.use_iaar and cfg.use_bank:
+            encoder = chunk_encoder(cfg)
+            prefix = "net.chunk_encoder."
+            with safe_open(str(directory / WEIGHTS), framework="pt") as f:
+                encoder.load_state_dict({k[len(prefix):]: f.get_tensor(k) for k in f.keys() if k.startswith(prefix)})
+        return cls(cfg, Normalizer.load(directory / NORMALIZER), encoder).eval()
+
+    @property
+    def obs_type(self) -> str:
+        return obs_type_of(self.cfg)
+
+    def bank_entries(self, chunks: torch.Tensor) -> torch.Tensor:
+        return encode_executed(self.normalizer, self.chunk_encoder, chunks)
 
 
 class ChunkEnv(gym.Env):
@@ -65,16 +111,21 @@ class ChunkEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, policy: HGARPolicy, task: str | None = None, reward: str = "success",
-                 max_episode_steps: int | None = None):
+    def __init__(self, policy, task: str | None = None, reward: str = "success", max_episode_steps: int | None = None,
+                 seeds: tuple[int, int] | None = None):
+        """``policy``: an ``HGARPolicy`` or a ``BankEncoder`` (only the config, normaliser and frozen chunk
+        encoder are used); ``seeds``: (first, stride) of the episode seeds (the module docstring)."""
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
         cfg = policy.cfg
         self.cfg, self.reward_mode = cfg, reward
-        self.policy = policy  # only its normaliser and frozen chunk encoder are used here
+        self.policy = policy
         env_id = hgar_env.env_id(task) if task else cfg.env_id
         kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+        if env_id in hgar_env.ALOHA_IDS and cfg.obs_mode == "pixels":
+            kwargs["environment_state"] = True  # for the critic's state; the policy reads its own keys only
         self.env = gym.make(env_id, obs_type=policy.obs_type, **kwargs)
+        self._seeds, self._seed, self._stepped = seeds, None, False
         inner = self.env.action_space
         Ta = cfg.n_action_steps
         self.action_space = spaces.Box(np.tile(inner.low, (Ta, 1)), np.tile(inner.high, (Ta, 1)), dtype=np.float32)
@@ -84,17 +135,17 @@ class ChunkEnv(gym.Env):
             obs_spaces["observation"] = spaces.Box(-np.inf, np.inf, (To, cfg.lowdim_dim), np.float32)
         else:
             size = cfg.image_size
-            obs_spaces["pixels"] = spaces.Box(0, 255, (To, size, size, 3), np.uint8)
+            obs_spaces["pixels"] = spaces.Box(0, 255, (To, len(cfg.cameras), size, size, 3), np.uint8)
             obs_spaces["agent_pos"] = spaces.Box(-np.inf, np.inf, (To, cfg.agent_pos_dim), np.float32)
         obs_spaces["bank_entries"] = spaces.Box(-np.inf, np.inf, (cfg.bank_size, cfg.width), np.float32)
         obs_spaces["bank_count"] = spaces.Box(0, cfg.bank_size, (1,), np.int64)
         self._limit = self.env.spec.max_episode_steps if self.env.spec is not None else None
         self._t = 0
-        _, info = self.env.reset(seed=0)
+        obs, info = self.env.reset(seed=0)
         if reward == "progress" and POTENTIAL not in info:
             raise ValueError(f"reward 'progress' needs info[{POTENTIAL!r}], which {env_id} does not give")
         self._phi = 0.0
-        state = self._state(info)
+        state = self._state(obs, info)
         if state is not None:
             obs_spaces["state"] = spaces.Box(-np.inf, np.inf, state.shape, np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
@@ -102,11 +153,9 @@ class ChunkEnv(gym.Env):
         self._bank = MemoryBank(1, cfg.bank_size, cfg.width, cfg.bank_strategy)
 
     def _frame(self, obs):
-        if self.cfg.obs_mode == "lowdim":
-            return np.asarray(obs, dtype=np.float32).reshape(-1)
-        return np.asarray(obs["pixels"]), np.asarray(obs["agent_pos"], dtype=np.float32)
+        return check_observation(self.cfg, obs)
 
-    def _obs(self, info: dict) -> dict:
+    def _obs(self, obs, info: dict) -> dict:
         frames = history_frames(self._history, self.cfg.n_obs_steps, self.cfg.obs_stride)
         out = {}
         if self.cfg.obs_mode == "lowdim":
@@ -116,19 +165,26 @@ class ChunkEnv(gym.Env):
             out["agent_pos"] = np.stack([a for _, a in frames])
         out["bank_entries"] = self._bank.entries[0].numpy().copy()
         out["bank_count"] = self._bank.count.numpy().copy()
-        state = self._state(info)
+        state = self._state(obs, info)
         if state is not None:
             out["state"] = state
         return out
 
-    def _state(self, info: dict) -> np.ndarray | None:
-        state = privileged_state(info)
+    def _state(self, obs, info: dict) -> np.ndarray | None:
+        state = privileged_state(obs, info)
         if state is None:
             return None
         left = 1.0 - self._t / self._limit if self._limit else 1.0  # always last; 1 without a time limit
         return np.append(state, np.float32(left))
 
     def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self._seed = int(seed)
+        elif self._seeds is not None:  # the next of this env's episodes; the same one if it never stepped
+            first, stride = self._seeds
+            self._seed = first if self._seed is None else self._seed + (stride if self._stepped else 0)
+        self._stepped = False
+        seed = self._seed if seed is None and self._seeds is not None else seed
         super().reset(seed=seed)
         obs, info = self.env.reset(seed=seed, options=options)
         self._t = 0
@@ -136,13 +192,14 @@ class ChunkEnv(gym.Env):
         self._history.append(self._frame(obs))
         self._bank.reset()
         self._phi = float(info.get(POTENTIAL, 0.0))
-        return self._obs(info), self._info(info, bool(info.get("is_success")), 0, 0.0)
+        return self._obs(obs, info), self._info(info, bool(info.get("is_success")), 0, 0.0)
 
     def step(self, chunk):
         chunk = np.asarray(chunk, dtype=np.float32)
         if chunk.shape != self.action_space.shape:
             raise ValueError(f"a chunk has shape {self.action_space.shape}, got {chunk.shape}")
         total, success, executed = 0.0, False, 0
+        self._stepped = True
         for action in chunk:
             obs, reward, terminated, truncated, info = self.env.step(action)  # a NaN is passed on: the learner stops
             self._history.append(self._frame(obs))
@@ -150,7 +207,7 @@ class ChunkEnv(gym.Env):
             success = success or bool(info.get("is_success"))
             if terminated or truncated:
                 break
-        if executed == len(chunk) and self.policy.net.chunk_encoder is not None:
+        if executed == len(chunk) and self.cfg.use_iaar and self.cfg.use_bank:
             with torch.no_grad():  # the executed chunk enters the bank, as in HGARPolicy
                 self._bank.insert(self.policy.bank_entries(torch.as_tensor(chunk)[None]))
         if self.reward_mode == "success":
@@ -160,13 +217,12 @@ class ChunkEnv(gym.Env):
         else:
             phi = float(info[POTENTIAL])
             reward, self._phi = phi - self._phi + float(success), phi
-        return self._obs(info), reward, terminated, truncated, self._info(info, success, executed, total)
+        return self._obs(obs, info), reward, terminated, truncated, self._info(info, success, executed, total)
 
-    @staticmethod
-    def _info(info: dict, success: bool, executed: int, total: float) -> dict:
+    def _info(self, info: dict, success: bool, executed: int, total: float) -> dict:
         """The inner env's info, with the chunk's own entries as NumPy scalars (torchrl reads them)."""
         return {**info, "is_success": np.bool_(success), "executed_steps": np.int64(executed),
-                "env_reward": np.float64(total)}
+                "env_reward": np.float64(total), "episode_seed": np.int64(-1 if self._seed is None else self._seed)}
 
     def close(self):
         self.env.close()

@@ -220,7 +220,8 @@ class Critic(nn.Module):
             x = inputs[0]
             return self.net(x.float()) * x[..., -1:].float()  # (..., 1), 0 with no time left
         else:
-            lead = inputs[0].shape[: -3 if self.in_keys[0] == "pixels" else -2]  # GAE may pass (B, T, ...)
+            # GAE may pass (B, T, ...) before each env's (To, C, H, W, 3) pixels or (To, d) observations
+            lead = inputs[0].shape[: -5 if self.in_keys[0] == "pixels" else -2]
             flat = TensorDict({k: v.reshape(-1, *v.shape[len(lead):]) for k, v in zip(self.in_keys, inputs)}, [])
             _, context = self._actor[0].condition(flat)
             x = context.flatten(1, 2).mean(1).reshape(*lead, -1)
@@ -237,11 +238,12 @@ class DPPOLoss(LossModule):
     """PPO's clipped surrogate applied to each fine-tuned denoising step with the chunk's advantage, and
     the critic's squared error. Reads ``advantage`` and ``value_target`` (from torchrl's GAE)."""
 
-    def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, critic_coef: float = 0.5,
-                 normalize_advantage: bool = True):
+    def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, normalize_advantage: bool = True):
+        """The critic's loss is its plain squared error: actor and critic have their own optimisers (and
+        learning rates), so a weight on it would only rescale the critic's gradient before AdamW."""
         super().__init__()
         self.actor, self.critic = actor, critic
-        self.clip_epsilon, self.critic_coef, self.normalize_advantage = clip_epsilon, critic_coef, normalize_advantage
+        self.clip_epsilon, self.normalize_advantage = clip_epsilon, normalize_advantage
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         adv = td["advantage"].reshape(-1, 1)  # (B, 1): one per chunk, shared by its denoising steps
@@ -258,6 +260,6 @@ class DPPOLoss(LossModule):
             clip_fraction = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
             target = td["value_target"]  # explained variance: 1 is a perfect critic, 0 a constant one
             explained = 1 - (target - value).var() / target.var().clamp(min=1e-8)
-        return TensorDict({"loss_objective": -surrogate.mean(), "loss_critic": self.critic_coef * loss_critic,
+        return TensorDict({"loss_objective": -surrogate.mean(), "loss_critic": loss_critic,
                            "kl_approx": kl, "clip_fraction": clip_fraction, "value_mse": loss_critic.detach(),
                            "value_explained_variance": explained}, [])

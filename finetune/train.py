@@ -57,8 +57,6 @@ class FinetuneArgs:
     """chunk envs per collector process"""
     num_collectors: int = 1
     """collector processes (torchrl Collector workers when more than 1)"""
-    backend: Literal["process", "ray"] = "process"
-    """how several collectors run: worker processes, or Ray (pip install ray)"""
     epochs: int = 5
     """PPO epochs over each iteration's chunks"""
     minibatch: int = 128
@@ -135,23 +133,28 @@ class FinetuneArgs:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
 
 
-def make_env(checkpoint: str, task: str | None, reward: str, num_envs: int, seed: int, max_episode_steps=None):
-    """A torchrl env of ``num_envs`` chunk envs (serial), seeded; ``success`` read from ``info``."""
+# the episode seeds of fine-tuning's env slots: slot i plays SEED_BASE * (seed + 1) + i, then + the slot
+# count each episode; far from the evaluation seeds (100000 on) and the demonstrations' (0 on)
+SEED_BASE = 1_000_000
+
+
+def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[int], stride: int,
+             max_episode_steps=None):
+    """A torchrl env of chunk envs (serial), one per first seed; env j plays first_seeds[j], then + stride
+    each episode; ``success``, ``episode_seed`` and the chunk's own entries read from ``info``."""
     from torchrl.envs import GymWrapper, RewardSum, SerialEnv, TransformedEnv
     from torchrl.envs.gym_like import default_info_dict_reader
 
-    from finetune.chunk_env import ChunkEnv
-    from hgar_policy.policy import HGARPolicy
+    from finetune.chunk_env import BankEncoder, ChunkEnv
 
-    def one():
-        policy = HGARPolicy.from_pretrained(checkpoint)
-        env = GymWrapper(ChunkEnv(policy, task, reward, max_episode_steps))
-        env.set_info_dict_reader(default_info_dict_reader(["is_success", "executed_steps", "env_reward"]))
+    encoder = BankEncoder.from_pretrained(checkpoint)  # config, normaliser, chunk encoder: not the policy
+
+    def one(first: int):
+        env = GymWrapper(ChunkEnv(encoder, task, reward, max_episode_steps, seeds=(first, stride)))
+        env.set_info_dict_reader(default_info_dict_reader(["is_success", "executed_steps", "env_reward", "episode_seed"]))
         return env
 
-    env = TransformedEnv(SerialEnv(num_envs, one), RewardSum())
-    env.set_seed(seed)
-    return env
+    return TransformedEnv(SerialEnv(len(first_seeds), [lambda f=f: one(f) for f in first_seeds]), RewardSum())
 
 
 class _Run:
@@ -163,6 +166,15 @@ class _Run:
         self.actor_optim = torch.optim.AdamW(actor.trainable_parameters(), lr=args.actor_lr, weight_decay=0.0)
         self.critic_optim = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=0.0)
         self.iteration, self.frames = 0, 0
+        slots = args.num_collectors * args.num_envs
+        # each env slot's next episode seed (the one it is playing, if unfinished): a resumed run starts there
+        self.seeds = SEED_BASE * (args.seed + 1) + np.arange(slots)
+
+    def note_seeds(self, batch) -> None:
+        """After collecting ``batch`` (slots, T): each slot's episode at its end, or the next if it ended."""
+        seed = batch["next", "episode_seed"].reshape(len(self.seeds), -1)[:, -1].cpu().numpy().astype(np.int64)
+        ended = batch["next", "done"].reshape(len(self.seeds), -1)[:, -1].cpu().numpy().astype(np.int64)
+        self.seeds = seed + ended * len(self.seeds)
 
     def finetuned_policy(self):
         args, actor = self.args, self.actor
@@ -180,7 +192,8 @@ class _Run:
         torch.save({"critic": self.critic.state_dict(), "base_iaar": self.actor.base_iaar.state_dict(),
                     "base_head": self.actor.base_head.state_dict(), "actor_optim": self.actor_optim.state_dict(),
                     "critic_optim": self.critic_optim.state_dict(), "torch_rng": torch.get_rng_state(),
-                    "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames)}, tmp / STATE)
+                    "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames),
+                    "episode_seeds": torch.as_tensor(self.seeds)}, tmp / STATE)
         replace_dir(tmp, self.out / "checkpoint")
 
     def load(self, state: dict) -> None:
@@ -191,6 +204,14 @@ class _Run:
         self.critic_optim.load_state_dict(state["critic_optim"])
         torch.set_rng_state(state["torch_rng"])
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
+
+    def resume_seeds(self, state: dict) -> None:
+        """The episode seeds each env slot of the resumed run stopped at (before its collector is made)."""
+        seeds = state["episode_seeds"].numpy().astype(np.int64)
+        if len(seeds) != len(self.seeds):
+            raise ValueError(f"the run collected on {len(seeds)} envs; --num-envs x --num-collectors must stay "
+                             f"{len(seeds)} to resume it")
+        self.seeds = seeds
 
     def evaluate(self) -> dict:
         from hgar_policy.evaluate import evaluate
@@ -212,10 +233,12 @@ def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
     actor = ChainActor(policy, args.ft_steps, args.eta, args.min_std, args.noise_clip,
                        tuple(s for s in args.trainable.split(",") if s), autocast_dtype(args.amp, device),
                        args.explore_frozen).to(device)
-    env = make_env(str(source), args.task, args.reward, args.num_envs, args.seed, args.max_episode_steps)
-    state_spec = env.observation_spec.get("state", None)
-    critic = Critic(actor, state_spec.shape[-1] if state_spec is not None else None).to(device)
-    env.close()
+    from finetune.chunk_env import ChunkEnv
+
+    probe = ChunkEnv(policy, args.task, args.reward, args.max_episode_steps)  # one env, for the state's size
+    state_space = probe.observation_space.get("state")
+    probe.close()
+    critic = Critic(actor, state_space.shape[-1] if state_space is not None else None).to(device)
     env_id = policy.cfg.env_id if args.task is None else __import__("hgar_env").env_id(args.task)
     return _Run(args, out, source, policy, actor, critic, env_id, device)
 
@@ -223,8 +246,9 @@ def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
 def _collector(args: FinetuneArgs, run: _Run):
     from torchrl.collectors import Collector
 
-    source, device = str(run.source), run.device
-    env_fns = [lambda i=i: make_env(source, args.task, args.reward, args.num_envs, args.seed + 1000 * (i + 1),
+    source, device, n = str(run.source), run.device, args.num_envs
+    seeds = [int(s) for s in run.seeds]
+    env_fns = [lambda i=i: make_env(source, args.task, args.reward, seeds[i * n : (i + 1) * n], len(seeds),
                                     args.max_episode_steps) for i in range(args.num_collectors)]
     kw = dict(frames_per_batch=args.frames_per_batch, total_frames=args.iterations * args.frames_per_batch,
               policy_device=device, env_device="cpu", storing_device=device, auto_register_policy_transforms=False)
@@ -232,12 +256,11 @@ def _collector(args: FinetuneArgs, run: _Run):
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
         # workers act with the weights of the last update_policy_weights_(), never a half-updated mix
-        collector = Collector(env_fns, run.actor, num_collectors=args.num_collectors, sync=True, backend=args.backend,
+        collector = Collector(env_fns, run.actor, num_collectors=args.num_collectors, sync=True,
                               weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kw)
     else:
         collector = Collector(env_fns[0](), run.actor, **kw)
-    collector.set_seed(args.seed)
-    return collector
+    return collector  # not collector.set_seed: each env plays its own episode seeds (make_env)
 
 
 def _update(args: FinetuneArgs, run: _Run, batch, gae, buffer, loss_fn):
@@ -364,9 +387,12 @@ def train(args: FinetuneArgs) -> dict:
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     run = _setup(args, out, source, device)
+    state = torch.load(out / "checkpoint" / STATE, weights_only=True) if args.resume else None
+    if state is not None:
+        run.resume_seeds(state)  # the collector's envs start where the run stopped
     collector = _collector(args, run)  # its envs draw from torch's RNG: restore a resumed run's after them
-    if args.resume:
-        run.load(torch.load(out / "checkpoint" / STATE, weights_only=True))
+    if state is not None:
+        run.load(state)
     gae, buffer, loss_fn = _learner(args, run, device)
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": asdict(args), "source": str(source), "env_id": run.env_id,
@@ -381,6 +407,7 @@ def train(args: FinetuneArgs) -> dict:
         for batch in collector:
             if run.iteration >= args.iterations:
                 break
+            run.note_seeds(batch)
             batch, stats = _update(args, run, batch, gae, buffer, loss_fn)
             collector.update_policy_weights_()
             run.iteration += 1

@@ -192,6 +192,12 @@ class IAAR(nn.Module):
         return self.ff(self.cross_attn(a, z_inter.flatten(1, 2)))
 
 
+def chunk_encoder(cfg: HGARConfig) -> nn.Module:
+    """The memory bank's encoder of one executed chunk: its Ta x Da normalised actions, flat -> (D,)."""
+    D = cfg.width
+    return nn.Sequential(nn.Linear(cfg.n_action_steps * cfg.action_dim, D), nn.SiLU(), nn.Linear(D, D))
+
+
 class HGARModel(nn.Module):
     """Backbone, goal head, coarse head, GOS, IAAR and fine head; ``forward(batch) -> (loss, info)``.
 
@@ -226,10 +232,7 @@ class HGARModel(nn.Module):
         self.base_iaar = IAAR(cfg) if cfg.frozen_refiner_steps else None
         self.base_fine_head = ChunkDenoiser(cfg.action_dim, D, cfg.head_width, cfg.head_depth) if cfg.frozen_refiner_steps else None
         # the bank holds one latent per executed chunk (H_t = [A_1, ..., A_{t-1}]): an encoding of its Ta actions
-        self.chunk_encoder = (
-            nn.Sequential(nn.Linear(cfg.n_action_steps * cfg.action_dim, D), nn.SiLU(), nn.Linear(D, D))
-            if cfg.use_iaar and cfg.use_bank else None
-        )
+        self.chunk_encoder = chunk_encoder(cfg) if cfg.use_iaar and cfg.use_bank else None
         # The cosine schedule's last alpha-bar is ~2e-7, so the first x0 estimate divides the noise error
         # by ~5e-4: clip it to the tokens' range, or the sample blows up. Low-dim tokens are min-max
         # normalised to [-1, 1]; VAE latents have unit variance (|z| < 4 on PushT frames).

@@ -118,37 +118,7 @@ class HGARPolicy(nn.Module):
         self._bank.reset(torch.arange(self._envs, device=self._bank.count.device) == i)
 
     def _check_obs(self, obs):
-        """One env's observation, checked against what this policy was trained on: the low-dim vector, or
-        the camera images (cameras, H, W, 3) and agent_pos."""
-        cfg = self.cfg
-        if cfg.obs_mode == "lowdim":
-            want = self.normalizer.dim("obs")
-            if cfg.state_keys:  # a dict of arrays, concatenated in the config's order
-                if not isinstance(obs, dict) or any(k not in obs for k in cfg.state_keys):
-                    got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
-                    raise ValueError(f"this policy takes obs_type 'state' observations of {cfg.env_id} (a dict with "
-                                     f"{', '.join(cfg.state_keys)}), got {got}")
-                vec = np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in cfg.state_keys])
-            elif isinstance(obs, dict):
-                raise ValueError(f"this policy takes obs_type 'keypoints' observations of {cfg.env_id} (an array of "
-                                 f"{want} numbers), got a dict with keys {sorted(obs)}")
-            else:
-                vec = np.asarray(obs, dtype=np.float32).reshape(-1)
-            if vec.shape != (want,):
-                raise ValueError(f"observation has {vec.size} numbers; this policy takes {want} "
-                                 f"(obs_type '{self.obs_type}' of {cfg.env_id})")
-            return vec
-        keys = (*cfg.cameras, "agent_pos")
-        if not isinstance(obs, dict) or any(k not in obs for k in keys):
-            got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
-            raise ValueError(f"this policy takes obs_type 'pixels_agent_pos' observations of {cfg.env_id} (a dict "
-                             f"with {', '.join(keys)}), got {got}")
-        images = [np.asarray(obs[c]) for c in cfg.cameras]
-        agent, size = np.asarray(obs["agent_pos"], dtype=np.float32), cfg.image_size
-        if any(im.shape != (size, size, 3) for im in images) or agent.shape != (cfg.agent_pos_dim,):
-            raise ValueError(f"observation images {[im.shape for im in images]} and agent_pos {agent.shape} do not "
-                             f"match this policy's ({size}, {size}, 3) per camera and ({cfg.agent_pos_dim},)")
-        return np.stack(images), agent
+        return check_observation(self.cfg, obs)
 
     def model_inputs(self, frames: list) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Per-env lists of To checked frames -> obs tokens (B, To, N, Dt) and agent_pos (B, To, Dp)."""
@@ -185,8 +155,7 @@ class HGARPolicy(nn.Module):
     def bank_entries(self, chunks: torch.Tensor) -> torch.Tensor:
         """Executed chunks (B, Ta, Da), absolute actions -> their memory-bank entries (B, D), through the
         (frozen in fine-tuning) chunk encoder."""
-        norm = self.normalizer.normalize("action", chunks.float())
-        return self.net.encode_chunks(norm[:, None])[:, 0]
+        return encode_executed(self.normalizer, self.net.chunk_encoder, chunks)
 
     @torch.no_grad()
     def select_action(self, obs, episode_start=None) -> np.ndarray:
@@ -269,9 +238,7 @@ class HGARPolicy(nn.Module):
     @property
     def obs_type(self) -> str:
         """The env ``obs_type`` this policy reads."""
-        if self.cfg.obs_mode == "lowdim":
-            return "state" if self.cfg.state_keys else "keypoints"
-        return "pixels_agent_pos"
+        return obs_type_of(self.cfg)
 
     @torch.no_grad()
     def predict_action_chunk(self, obs) -> np.ndarray:
@@ -330,6 +297,54 @@ class HGARPolicy(nn.Module):
             raise ValueError(f"{directory / WEIGHTS}: weights do not fit the config "
                              f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
         return policy.to(device).eval()
+
+
+def check_observation(cfg: HGARConfig, obs):
+    """One env's observation, checked against what a policy of ``cfg`` was trained on: the low-dim
+    vector (lowdim_dim,) float32, or (the camera images (cameras, H, W, 3), agent_pos (Dp,) float32)."""
+    if cfg.obs_mode == "lowdim":
+        want = cfg.lowdim_dim
+        if cfg.state_keys:  # a dict of arrays, concatenated in the config's order
+            if not isinstance(obs, dict) or any(k not in obs for k in cfg.state_keys):
+                got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
+                raise ValueError(f"this policy takes obs_type 'state' observations of {cfg.env_id} (a dict with "
+                                 f"{', '.join(cfg.state_keys)}), got {got}")
+            vec = np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in cfg.state_keys])
+        elif isinstance(obs, dict):
+            raise ValueError(f"this policy takes obs_type 'keypoints' observations of {cfg.env_id} (an array of "
+                             f"{want} numbers), got a dict with keys {sorted(obs)}")
+        else:
+            vec = np.asarray(obs, dtype=np.float32).reshape(-1)
+        if vec.shape != (want,):
+            raise ValueError(f"observation has {vec.size} numbers; this policy takes {want} "
+                             f"(obs_type '{obs_type_of(cfg)}' of {cfg.env_id})")
+        return vec
+    keys = (*cfg.cameras, "agent_pos")
+    if not isinstance(obs, dict) or any(k not in obs for k in keys):
+        got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
+        raise ValueError(f"this policy takes obs_type 'pixels_agent_pos' observations of {cfg.env_id} (a dict "
+                         f"with {', '.join(keys)}), got {got}")
+    images = [np.asarray(obs[c]) for c in cfg.cameras]
+    agent, size = np.asarray(obs["agent_pos"], dtype=np.float32), cfg.image_size
+    if any(im.shape != (size, size, 3) for im in images) or agent.shape != (cfg.agent_pos_dim,):
+        raise ValueError(f"observation images {[im.shape for im in images]} and agent_pos {agent.shape} do not "
+                         f"match this policy's ({size}, {size}, 3) per camera and ({cfg.agent_pos_dim},)")
+    return np.stack(images), agent
+
+
+def obs_type_of(cfg: HGARConfig) -> str:
+    """The env ``obs_type`` a policy of ``cfg`` reads."""
+    if cfg.obs_mode == "lowdim":
+        return "state" if cfg.state_keys else "keypoints"
+    return "pixels_agent_pos"
+
+
+def encode_executed(normalizer: Normalizer, chunk_encoder: nn.Module, chunks: torch.Tensor) -> torch.Tensor:
+    """Executed chunks (B, Ta, Da), absolute actions -> their memory-bank entries (B, D): normalised, then
+    through the (frozen in fine-tuning) chunk encoder. The one path into the bank, for the closed loop
+    (``HGARPolicy.bank_entries``) and the fine-tuning chunk env."""
+    norm = normalizer.normalize("action", chunks.float())
+    return chunk_encoder(norm.flatten(-2))
 
 
 def history_frames(history, n_obs_steps: int, stride: int) -> list:

@@ -395,3 +395,47 @@ def test_ctrl_c_keeps_the_last_iteration_and_the_command_says_what_to_run_next(t
     assert "done after 3 iterations" in out and f"next: hgar eval --policy {tmp_path / 'ft' / 'checkpoint'}" in out
     rows = (tmp_path / "ft" / "log.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows] == ["iteration", "1", "2", "3"]
+
+
+def test_chunk_env_plays_its_own_episode_seeds():
+    env = ChunkEnv(tiny_policy(), max_episode_steps=24, seeds=(5, 3))
+    played = []
+    for step in (True, True, False, True):
+        _, info = env.reset()
+        played.append(int(info["episode_seed"]))
+        if step:
+            _, _, _, _, info = env.step(np.full(env.action_space.shape, 256.0, np.float32))
+            assert int(info["episode_seed"]) == played[-1]
+    assert played == [5, 8, 11, 11]  # a reset before any step replays the episode it skipped
+    assert int(env.reset(seed=20)[1]["episode_seed"]) == 20 and int(env.reset()[1]["episode_seed"]) == 20
+    first, _ = ChunkEnv(tiny_policy(), max_episode_steps=24, seeds=(5, 3)).reset()
+    again, _ = env.reset(seed=5)
+    np.testing.assert_array_equal(first["observation"], again["observation"])  # a seed is its episode
+
+
+def test_resume_continues_the_episode_seeds_where_the_run_stopped(tmp_path, monkeypatch):
+    played = []
+    reset = ChunkEnv.reset
+
+    def recording(self, **kw):
+        out = reset(self, **kw)
+        played.append(int(out[1]["episode_seed"]))
+        return out
+
+    monkeypatch.setattr(ChunkEnv, "reset", recording)
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=16,
+                        num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0, max_episode_steps=16,
+                        progress=False, reward="dense")
+    train(args)
+    first = [s for s in played if s >= 0]
+    stopped_at = torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True)["episode_seeds"].tolist()
+    # slot i plays 1,000,000 + i, then + 2 each episode: the two slots never meet
+    assert {s % 2 for s in first} == {0, 1} and min(first) == 1_000_000 and len(set(first)) > 2
+    played.clear()
+    train(FinetuneArgs(**{**vars(args), "iterations": 4, "resume": True}))
+    second = [s for s in played if s >= 0]
+    finished = set(first) - set(stopped_at)
+    assert set(second[:2]) == set(stopped_at)  # each env starts at the episode it stopped in ...
+    assert not finished & set(second)  # ... and no finished episode is played again
+    assert max(second) > max(first)
