@@ -22,8 +22,8 @@ Rewards: ``"success"`` (default) gives 1 for the chunk in which the task succeed
 terminates), else 0. PushT's dense reward pays clip(coverage / 0.95) per step, so an episode that ends
 in success earns less than one hovering just under the threshold: fine-tuning on it teaches hovering.
 ``"dense"`` sums the env's rewards anyway. ``"progress"`` pays the chunk's change of the task's progress
-potential Phi (PushT: ``info["reward_coverage"]`` = clip(coverage / 0.95)) plus 1 in the chunk that
-succeeds: over an episode it sums to Phi(end) - Phi(start) + success, so it is the success reward with
+potential Phi (``potential``: PushT's ``info["reward_coverage"]`` = clip(coverage / 0.95), an ALOHA
+task's share of stages done) plus 1 in the chunk that succeeds: over an episode it sums to Phi(end) - Phi(start) + success, so it is the success reward with
 potential-based shaping (Ng et al., 1999) that also credits ending closer. It gives a checkpoint that
 seldom succeeds a signal in every chunk, and never pays for hovering.
 
@@ -53,7 +53,17 @@ from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, check_observation, encode_executed, history_frames, obs_type_of
 
 REWARDS = ("success", "dense", "progress")
-POTENTIAL = "reward_coverage"  # the info key of the progress potential
+
+
+def potential(info: dict) -> float | None:
+    """The task's progress Phi in [0, 1] for the ``progress`` reward: PushT's clip(coverage / 0.95)
+    (``info["reward_coverage"]``), an ALOHA task's share of stages done; None for a task with neither."""
+    if "reward_coverage" in info:
+        return float(info["reward_coverage"])
+    if "stages" in info:
+        return info["stage"] / max(1, len(info["stages"]))
+    return None
+
 
 
 def privileged_state(obs, info: dict) -> np.ndarray | None:
@@ -142,8 +152,9 @@ class ChunkEnv(gym.Env):
         self._limit = self.env.spec.max_episode_steps if self.env.spec is not None else None
         self._t = 0
         obs, info = self.env.reset(seed=0)
-        if reward == "progress" and POTENTIAL not in info:
-            raise ValueError(f"reward 'progress' needs info[{POTENTIAL!r}], which {env_id} does not give")
+        if reward == "progress" and potential(info) is None:
+            raise ValueError(f"reward 'progress' needs the task's progress (PushT's coverage, ALOHA's stages), "
+                             f"which {env_id} does not give")
         self._phi = 0.0
         state = self._state(obs, info)
         if state is not None:
@@ -191,7 +202,7 @@ class ChunkEnv(gym.Env):
         self._history.clear()
         self._history.append(self._frame(obs))
         self._bank.reset()
-        self._phi = float(info.get(POTENTIAL, 0.0))
+        self._phi = potential(info) or 0.0
         return self._obs(obs, info), self._info(info, bool(info.get("is_success")), 0, 0.0)
 
     def step(self, chunk):
@@ -215,7 +226,7 @@ class ChunkEnv(gym.Env):
         elif self.reward_mode == "dense":
             reward = total
         else:
-            phi = float(info[POTENTIAL])
+            phi = potential(info)
             reward, self._phi = phi - self._phi + float(success), phi
         return self._obs(obs, info), reward, terminated, truncated, self._info(info, success, executed, total)
 

@@ -20,7 +20,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -45,52 +45,52 @@ class FinetuneArgs:
     """task name or env id (default: the checkpoint's)"""
     out: str | None = None
     """run directory (default: runs/finetune/<the checkpoint's run>)"""
-    reward: Literal["success", "dense", "progress"] = "success"
-    """success: 1 in the chunk that succeeds; dense: the env's reward summed; progress: the change of the task's progress plus 1 on success (finetune.chunk_env)"""
+    reward: Literal["success", "dense", "progress"] | None = None
+    """success: 1 in the chunk that succeeds; dense: the env's reward summed; progress: the change of the task's progress (PushT's coverage, ALOHA's stages done) plus 1 on success (finetune.chunk_env) (default: the recipe's)"""
     iterations: int = 100
     """PPO iterations (collect, then update)"""
     minutes: float | None = None
     """stop early, with a checkpoint, after this many minutes of wall time"""
-    frames_per_batch: int = 256
-    """chunks collected per iteration, over all envs"""
-    num_envs: int = 4
-    """chunk envs per collector process"""
+    frames_per_batch: int | None = None
+    """chunks collected per iteration, over all envs (default: the recipe's)"""
+    num_envs: int | None = None
+    """chunk envs per collector process (default: the recipe's)"""
     num_collectors: int = 1
     """collector processes (torchrl Collector workers when more than 1)"""
-    epochs: int = 5
-    """PPO epochs over each iteration's chunks"""
-    minibatch: int = 128
-    """chunks per PPO minibatch"""
+    epochs: int | None = None
+    """PPO epochs over each iteration's chunks (default: the recipe's)"""
+    minibatch: int | None = None
+    """chunks per PPO minibatch (default: the recipe's)"""
     ft_steps: int | None = None
-    """denoising steps fine-tuned, the last K of the chain (default: all); the first ones run a frozen copy"""
-    eta: float = 1.0
-    """DDIM eta of the stochastic chain (0: noise only from the std floor)"""
-    min_std: float = 0.1
-    """floor of each denoising step's std, in the normalised action range"""
+    """denoising steps fine-tuned, the last K of the chain (the checkpoint's sample steps: all); the first ones run a frozen copy (default: the recipe's)"""
+    eta: float | None = None
+    """DDIM eta of the stochastic chain (0: noise only from the std floor) (default: the recipe's)"""
+    min_std: float | None = None
+    """floor of each denoising step's std, in the normalised action range (default: the recipe's)"""
     noise_clip: float = 3.0
     """each step's noise clipped at this many sigma"""
-    explore_frozen: bool = True
-    """the std floor on the frozen early steps too (off: noise only where PPO learns)"""
+    explore_frozen: bool | None = None
+    """the std floor on the frozen early steps too (off: noise only where PPO learns) (default: the recipe's)"""
     eval_sampler: Literal["ddim", "mean", "train"] = "mean"
     """the sampler of the saved (and evaluated) policy: ddim, the checkpoint's own DDIM; mean, the trained chain's step means without noise (DPPO's deterministic evaluation); train, the stochastic chain itself"""
     trainable: str = "iaar,fine_head"
     """comma-separated parts trained: iaar, fine_head"""
-    actor_lr: float = 1e-5
-    """actor learning rate (AdamW)"""
+    actor_lr: float | None = None
+    """actor learning rate (AdamW) (default: the recipe's)"""
     critic_lr: float = 1e-3
     """critic learning rate (AdamW)"""
-    gamma: float = 0.999
-    """discount per chunk"""
-    lmbda: float = 0.95
-    """GAE lambda"""
-    clip_epsilon: float = 0.01
-    """PPO ratio clip"""
+    gamma: float | None = None
+    """discount per chunk (default: the recipe's)"""
+    lmbda: float | None = None
+    """GAE lambda (default: the recipe's)"""
+    clip_epsilon: float | None = None
+    """PPO ratio clip (default: the recipe's)"""
     grad_clip: float = 1.0
     """gradient norm clip of actor and critic"""
-    critic_warmup: int = 2
-    """first iterations that train only the critic"""
-    eval_every: int = 10
-    """iterations between closed-loop evaluations (0: none)"""
+    critic_warmup: int | None = None
+    """first iterations that train only the critic (default: the recipe's)"""
+    eval_every: int | None = None
+    """iterations between closed-loop evaluations (0: none) (default: the recipe's)"""
     eval_episodes: int = 50
     """episodes per evaluation (seeds from 100000)"""
     eval_envs: int = 2
@@ -115,22 +115,32 @@ class FinetuneArgs:
             __import__("hgar_env").env_id(self.task)  # ValueError naming the valid tasks
         if self.out is None:
             self.out = f"runs/finetune/{run_name(self.checkpoint)}"
-        for name, ok, valid in (
-            ("iterations", self.iterations >= 1, "at least 1"), ("frames_per_batch", self.frames_per_batch >= 1, "at least 1"),
-            ("num_envs", self.num_envs >= 1, "at least 1"), ("num_collectors", self.num_collectors >= 1, "at least 1"),
-            ("epochs", self.epochs >= 1, "at least 1"), ("minibatch", self.minibatch >= 1, "at least 1"),
-            ("ft_steps", self.ft_steps is None or self.ft_steps >= 1, "at least 1"), ("eta", self.eta >= 0, "0 or more"),
-            ("min_std", self.min_std >= 0, "0 or more"), ("noise_clip", self.noise_clip > 0, "positive"),
-            ("actor_lr", self.actor_lr > 0, "positive"), ("critic_lr", self.critic_lr > 0, "positive"),
-            ("gamma", 0 < self.gamma <= 1, "in (0, 1]"), ("lmbda", 0 <= self.lmbda <= 1, "in [0, 1]"),
-            ("clip_epsilon", self.clip_epsilon > 0, "positive"), ("critic_warmup", self.critic_warmup >= 0, "0 or more"),
-            ("eval_every", self.eval_every >= 0, "0 or more"), ("eval_episodes", self.eval_episodes >= 1, "at least 1"),
-            ("eval_envs", self.eval_envs >= 1, "at least 1"),
-            ("max_episode_steps", self.max_episode_steps is None or self.max_episode_steps >= 1, "at least 1"),
-            ("minutes", self.minutes is None or self.minutes > 0, "positive"),
-        ):
-            if not ok:
-                raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
+        self.check()
+
+    def check(self) -> None:
+        """Each setting in its range (those left to the recipe, None, once it has filled them in)."""
+        at_least_1, positive = (lambda v: v >= 1, "at least 1"), (lambda v: v > 0, "positive")
+        zero_or_more, unit = (lambda v: v >= 0, "0 or more"), (lambda v: 0 <= v <= 1, "in [0, 1]")
+        rules = {"iterations": at_least_1, "frames_per_batch": at_least_1, "num_envs": at_least_1,
+                 "num_collectors": at_least_1, "epochs": at_least_1, "minibatch": at_least_1, "ft_steps": at_least_1,
+                 "eta": zero_or_more, "min_std": zero_or_more, "noise_clip": positive, "actor_lr": positive,
+                 "critic_lr": positive, "gamma": (lambda v: 0 < v <= 1, "in (0, 1]"), "lmbda": unit,
+                 "clip_epsilon": positive, "critic_warmup": zero_or_more, "eval_every": zero_or_more,
+                 "eval_episodes": at_least_1, "eval_envs": at_least_1, "max_episode_steps": at_least_1,
+                 "minutes": positive}
+        for name, (ok, valid) in rules.items():
+            value = getattr(self, name)
+            if value is not None and not ok(value):
+                raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {value}")
+
+    def with_recipe(self, env_id: str):
+        """These settings with those left to the recipe (None) taken from ``env_id``'s; and the recipe."""
+        from finetune.recipes import recipe_for
+
+        recipe = recipe_for(env_id)
+        filled = replace(self, **{k: v for k, v in recipe.settings.items() if getattr(self, k) is None})
+        filled.check()
+        return filled, recipe
 
 
 # the episode seeds of fine-tuning's env slots: slot i plays SEED_BASE * (seed + 1) + i, then + the slot
@@ -365,6 +375,26 @@ def _learner(args: FinetuneArgs, run: _Run, device: str):
     return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon)
 
 
+def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
+    """The settings left to the recipe filled from the task's (``finetune.recipes``), said in one line."""
+    from hgar_policy.config import HGARConfig
+
+    cfg = HGARConfig.from_json((source / "config.json").read_text())
+    env_id = cfg.env_id if args.task is None else __import__("hgar_env").env_id(args.task)
+    if args.ft_steps is None and cfg.frozen_refiner_steps:  # fine-tuned before: the same last steps again
+        args = replace(args, ft_steps=cfg.sample_steps - cfg.frozen_refiner_steps)
+    if args.ft_steps is not None and args.ft_steps > cfg.sample_steps:
+        raise ValueError(f"--ft-steps {args.ft_steps} exceeds the checkpoint's {cfg.sample_steps} denoising steps")
+    filled, recipe = args.with_recipe(env_id)
+    if recipe.settings.get("ft_steps", 0) > cfg.sample_steps and args.ft_steps is None:
+        filled = replace(filled, ft_steps=cfg.sample_steps)
+    taken = {k: getattr(filled, k) for k in recipe.settings if getattr(args, k) is None}
+    print(f"hgar finetune: recipe {recipe.name} for {env_id} ({recipe.evidence}); from it: "
+          + ", ".join(f"{k}={v}" for k, v in taken.items()) if taken else
+          f"hgar finetune: every recipe setting given by flags (recipe {recipe.name} for {env_id})", flush=True)
+    return filled
+
+
 def train(args: FinetuneArgs) -> dict:
     """Fine-tune as ``args`` says; returns how the run stopped, its iterations, env steps and minutes.
 
@@ -379,10 +409,11 @@ def train(args: FinetuneArgs) -> dict:
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines (colour codes) would fill every log
     start = time.perf_counter()
     out = Path(args.out)
-    start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES)
     source = out / "checkpoint" if args.resume else Path(args.checkpoint)
     if not (source / "config.json").exists():
         raise FileNotFoundError(f"no H-GAR checkpoint at {source} (--checkpoint)")
+    args = _with_recipe(args, source)
+    start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)

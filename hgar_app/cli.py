@@ -83,9 +83,9 @@ def build_parser(cls: type, prog: str, description: str = "") -> argparse.Argume
             raise TypeError(f"{cls.__name__}.{f.name} has no docstring: every option needs a help text")
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         default = None if required else (f.default if f.default is not dataclasses.MISSING else f.default_factory())
-        if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
-                                help=f"{help_} (default: {'on' if default else 'off'})")
+        if kind is bool:  # a None default (decided later, e.g. by a recipe) says so in its help
+            shown = "" if default is None and "default" in help_ else f" (default: {'on' if default else 'off'})"
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_ + shown)
             continue
         if typing.get_origin(kind) in (list, tuple):  # several values, e.g. run directories
             kind = typing.get_args(kind)[0]

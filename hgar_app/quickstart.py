@@ -83,6 +83,8 @@ def expected_minutes(budget: str) -> float:
 
 def stage_args(task: str, budget: str, out: Path):
     """The arguments of the pretraining and fine-tuning stages, and the evaluations' keywords."""
+    import hgar_env
+    from finetune.recipes import recipe_for
     from finetune.train import FinetuneArgs
     from hgar_policy.train import TrainArgs
 
@@ -90,9 +92,14 @@ def stage_args(task: str, budget: str, out: Path):
     # float32 (amp off): the README's quickstart figures were measured so, and a step budget reproduces them
     pre = TrainArgs(task=task, data=str(out / "demos.zarr"), out=str(out / "pretrain"), obs_mode="lowdim",
                     steps=b.pretrain_steps, val_every=max(1, b.pretrain_steps // 4), amp=False)
+    # the task's fine-tuning recipe (finetune.recipes), sized to the budget: its iterations, chunks and envs,
+    # and no more critic-only iterations than a quarter of them
+    recipe = recipe_for(hgar_env.env_id(task)).settings
     ft = FinetuneArgs(checkpoint=str(out / "pretrain" / "checkpoint"), task=task, out=str(out / "finetune"),
                       iterations=b.ft_iterations, frames_per_batch=b.ft_chunks, num_envs=b.ft_envs, eval_every=0,
-                      max_episode_steps=b.eval_max_steps, actor_lr=1e-5, eta=0.0, min_std=0.05, amp=False)
+                      minibatch=min(b.ft_chunks, recipe["minibatch"]),
+                      critic_warmup=min(recipe["critic_warmup"], b.ft_iterations // 4),
+                      max_episode_steps=b.eval_max_steps, amp=False)
     ev = dict(episodes=b.eval_episodes, num_envs=2, videos=1, max_episode_steps=b.eval_max_steps)
     return pre, ft, ev
 

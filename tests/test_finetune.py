@@ -291,9 +291,11 @@ def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
     result = train(args)
     assert result["stopped"] == "done" and result["iterations"] == 2 and result["env_steps"] > 0
     loaded = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")
-    assert (loaded.cfg.sample_eta, loaded.cfg.sample_min_std, loaded.cfg.sample_noise_clip) == (1.0, 0.0, 0.0)  # "mean"
-    assert loaded.cfg.extra["finetune"]["chain"] == {"sample_eta": 1.0, "sample_min_std": 0.1, "sample_noise_clip": 3.0,
-                                                     "sample_floor_steps": None}
+    # the recipe's chain (eta 0, floor 0.02 on the last 3 steps) is trained; "mean" saves its step means
+    assert (loaded.cfg.sample_eta, loaded.cfg.sample_min_std, loaded.cfg.sample_noise_clip) == (0.0, 0.0, 0.0)
+    assert loaded.cfg.extra["finetune"]["chain"] == {"sample_eta": 0.0, "sample_min_std": 0.02, "sample_noise_clip": 3.0,
+                                                     "sample_floor_steps": 3}
+    assert loaded.cfg.frozen_refiner_steps == 1  # 4 denoising steps, the last 3 fine-tuned
     assert evaluate(loaded, "pusht", 1, videos=0, progress=False, max_episode_steps=8)["metrics"]["episodes"] == 1
     rows = (tmp_path / "ft" / "log.csv").read_text().splitlines()
     assert len(rows) == 4 and rows[-1].split(",")[-2] != ""  # header, the eval before, 2 iterations (evaluated)
@@ -439,3 +441,31 @@ def test_resume_continues_the_episode_seeds_where_the_run_stopped(tmp_path, monk
     assert set(second[:2]) == set(stopped_at)  # each env starts at the episode it stopped in ...
     assert not finished & set(second)  # ... and no finished episode is played again
     assert max(second) > max(first)
+
+
+def test_each_task_gets_its_recipe_and_a_task_without_one_the_generic_recipe_which_says_so():
+    from finetune.recipes import GENERIC, PUSHT, recipe_for
+
+    assert recipe_for("HGAR-PushT-v0") is PUSHT
+    generic = recipe_for("HGAR-AlohaMouse-v0")
+    assert generic is GENERIC and "not measured" in generic.name and generic.evidence.startswith("none on this task")
+    filled, recipe = FinetuneArgs(checkpoint="c", out="o").with_recipe("HGAR-PushT-v0")
+    assert recipe is PUSHT and all(getattr(filled, k) == v for k, v in PUSHT.settings.items())
+    # a flag wins over the recipe; the rest still comes from it
+    filled, _ = FinetuneArgs(checkpoint="c", out="o", eta=0.5, reward="success").with_recipe("HGAR-PushT-v0")
+    assert (filled.eta, filled.reward, filled.min_std) == (0.5, "success", PUSHT.settings["min_std"])
+    with pytest.raises(ValueError, match="--gamma must be in"):
+        FinetuneArgs(checkpoint="c", out="o", gamma=2.0)
+
+
+def test_a_run_prints_its_recipe_and_saves_the_settings_it_used(tmp_path, capsys):
+    import json
+
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
+                       num_envs=2, minibatch=4, epochs=1, eval_every=0, max_episode_steps=16, progress=False))
+    line = capsys.readouterr().out.splitlines()[0]
+    assert line.startswith("hgar finetune: recipe pusht-k3-floor0.02 for HGAR-PushT-v0 (PushT, low-dim tiny checkpoint")
+    assert "reward=progress" in line and "min_std=0.02" in line and "frames_per_batch" not in line  # given by flag
+    saved = json.loads((tmp_path / "ft" / "run.json").read_text())["args"]
+    assert (saved["reward"], saved["ft_steps"], saved["frames_per_batch"]) == ("progress", 3, 8)

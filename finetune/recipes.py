@@ -1,0 +1,48 @@
+"""Fine-tuning recipes: the settings ``hgar finetune`` uses for a task unless a flag says otherwise.
+
+A recipe is named, stored here with the evidence that chose it, picked from the checkpoint's task (or
+``--task``) and printed when a run starts. Every setting it holds is an ``hgar finetune`` option whose
+default is ``None`` ("the recipe's"); a flag given on the command line wins. A task without a measured
+recipe gets ``GENERIC`` and the run says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    settings: dict
+    evidence: str
+    tasks: tuple[str, ...] = field(default=())  # env ids it was measured on; () for the generic one
+
+
+# The README's fifth PushT run (low-dim tiny checkpoint of 1,000 demonstrations, 70 % before): the only
+# one of six recipes whose training rollouts improved. Its pieces, each measured there: a std floor of
+# 0.02 on the last 3 denoising steps only (the rollouts start near the deterministic policy's success,
+# 63 % against 52 % at floor 0.05 on all 10), eta 0, the progress reward (potential-based shaping of
+# success), GAE lambda 0.9, 1,024 chunks per iteration over 16 envs.
+PUSHT = Recipe(
+    name="pusht-k3-floor0.02",
+    settings=dict(reward="progress", gamma=0.99, lmbda=0.9, frames_per_batch=1024, num_envs=16, minibatch=256,
+                  epochs=4, actor_lr=2e-5, clip_epsilon=0.01, eta=0.0, min_std=0.02, ft_steps=3, explore_frozen=False,
+                  critic_warmup=5, eval_every=20),
+    evidence=("PushT, low-dim tiny checkpoint (1,000 demos, 70 % on seeds 100000-100049): 78 % after 2.42M env steps "
+              "(68.6 min), 86 % (74-93) after 3.06M (86.1 min); on a rebuilt checkpoint, 62 % -> 68 % in 30 min "
+              "(README, RL fine-tuning; issue 17)"),
+    tasks=("HGAR-PushT-v0",),
+)
+
+# What a task without its own measured recipe gets: PushT's, since it is the only one measured to improve
+# a policy; its progress reward reads each task's progress (PushT's coverage, ALOHA's stages done).
+GENERIC = Recipe(name="generic (PushT's, not measured on this task)", settings=dict(PUSHT.settings),
+                 evidence="none on this task: PushT's recipe, " + PUSHT.evidence)
+
+RECIPES = {task: recipe for recipe in (PUSHT,) for task in recipe.tasks}
+
+
+def recipe_for(env_id: str) -> Recipe:
+    """The recipe of ``env_id``, or ``GENERIC``."""
+    return RECIPES.get(env_id, GENERIC)
