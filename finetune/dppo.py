@@ -30,6 +30,7 @@ from torchrl.objectives import LossModule
 
 from hgar_policy.diffusion import log_prob_elements
 from hgar_policy.memory import MemoryBank
+from hgar_policy.model import refiner_eps_fn, step_floors
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.precision import autocast
 
@@ -135,19 +136,20 @@ class ChainActor(nn.Module):
         with self._amp(a_coarse.device):
             fine = net.iaar(a_coarse, context, bank)
             base = self.base_iaar(a_coarse, context, bank) if self.ft_steps < self.n_steps else None
-        B = a_coarse.shape[0]
-        x = torch.randn(B, cfg.horizon, cfg.action_dim, device=a_coarse.device)
-        chain, logps = [x], []
-        for k, (t, t_prev) in enumerate(self.pairs):
-            tuned = k >= self.n_steps - self.ft_steps
-            head, cond = (net.fine_head, fine) if tuned else (self.base_head, base)
-            mean, std = self._gaussian(head, cond, x, t, t_prev, floor=tuned or self.explore_frozen)
-            x = mean + std * torch.randn_like(mean).clamp(-self.noise_clip, self.noise_clip)
-            chain.append(x)
-            if tuned:
-                logps.append(self._logp(x, mean, std))
+        n, k = self.n_steps, self.ft_steps  # the first n - k steps run the frozen copy of the refiner
+        eps = refiner_eps_fn(net.fine_head, fine, self.base_head, base, self.steps[: n - k])
+
+        def eps_fn(x, t):  # the network under autocast, the Gaussian algebra in float32
+            with self._amp(x.device):
+                return eps(x, t).float()
+
+        floors = step_floors(n, self.min_std, None if self.explore_frozen else k)
+        x, chain, gaussians = net.action_schedule.sample(
+            eps_fn, (a_coarse.shape[0], cfg.horizon, cfg.action_dim), n, self.eta, device=a_coarse.device,
+            min_std=floors, noise_clip=self.noise_clip, return_chain=True)
+        logps = [self._logp(chain[:, i + 1], *gaussians[i]) for i in range(n - k, n)]
         td["cond_coarse"], td["cond_context"] = a_coarse, context
-        td["chain"] = torch.stack(chain, dim=1)  # (B, S + 1, H, Da)
+        td["chain"] = chain  # (B, S + 1, H, Da)
         td["sample_log_prob"] = torch.stack(logps, dim=1)  # (B, K)
         action = self.policy.normalizer.unnormalize("action", x.clamp(-1, 1))[:, : cfg.n_action_steps]
         td["action"] = action  # (B, Ta, Da), absolute

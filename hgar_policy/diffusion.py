@@ -66,11 +66,12 @@ class NoiseSchedule:
         row's sample does not depend on the rows beside it (evaluation with any number of envs).
         ``min_std`` floors each step's std (DPPO's exploration floor; it makes the last step stochastic
         too; a list gives one floor per step) and ``noise_clip`` clips the standard-normal noise (0: no
-        noise, the chain of step means). With ``return_chain``, also the chain (B, n_steps + 1, ...) from
-        x_T to x_0, each step's Gaussian being exactly ``step``'s (mean, std floored) evaluated at the
-        previous chain entry."""
+        noise, the chain of step means). A step whose std is 0 everywhere draws no noise. With
+        ``return_chain``, returns (x_0, the chain (B, n_steps + 1, ...) from x_T to x_0, each step's
+        Gaussian (mean, std floored)): each chain entry was drawn from the Gaussian of the step before it,
+        which is what RL fine-tuning scores (``finetune.dppo``)."""
         x = randn(shape, generator, device, dtype)
-        chain = [x]
+        chain, gaussians = [x], []
         steps = self.timesteps(n_steps)
         floors = list(min_std) if isinstance(min_std, (list, tuple)) else [min_std] * n_steps
         if len(floors) != n_steps:
@@ -85,7 +86,8 @@ class NoiseSchedule:
             else:
                 x = mean
             chain.append(x)
-        return (x, torch.stack(chain, dim=1)) if return_chain else x
+            gaussians.append((mean, std))
+        return (x, torch.stack(chain, dim=1), gaussians) if return_chain else x
 
 
 def randn(shape, generator=None, device=None, dtype=torch.float32) -> torch.Tensor:

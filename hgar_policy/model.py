@@ -192,6 +192,25 @@ class IAAR(nn.Module):
         return self.ff(self.cross_attn(a, z_inter.flatten(1, 2)))
 
 
+def refiner_eps_fn(head, cond, base_head=None, base_cond=None, early_timesteps=()):
+    """The action chain's noise predictor for the sampler: ``head`` on ``cond``, except at the chain's
+    first timesteps (``early_timesteps``), which run the frozen pretrained refiner (``base_head`` on
+    ``base_cond``) of a checkpoint whose last steps were RL fine-tuned. ``HGARModel.predict`` and DPPO's
+    actor both sample through it."""
+    early = {int(t) for t in early_timesteps}
+
+    def eps_fn(x, t):
+        return base_head(x, t, base_cond) if early and int(t[0]) in early else head(x, t, cond)
+
+    return eps_fn
+
+
+def step_floors(n_steps: int, min_std: float, floor_steps: int | None) -> list[float]:
+    """Each denoising step's std floor: ``min_std`` on the last ``floor_steps`` (None: all), 0 before."""
+    last = n_steps if floor_steps is None else min(floor_steps, n_steps)
+    return [0.0] * (n_steps - last) + [min_std] * last
+
+
 def chunk_encoder(cfg: HGARConfig) -> nn.Module:
     """The memory bank's encoder of one executed chunk: its Ta x Da normalised actions, flat -> (D,)."""
     D = cfg.width
@@ -376,19 +395,16 @@ class HGARModel(nn.Module):
         z, a_coarse = self.encode(obs_tokens, text, agent_pos)
         z_inter, a_fine = self.refine(z, a_coarse, bank, generator)
         head, cond = (self.fine_head, a_fine) if a_fine is not None else (self.coarse_head, a_coarse)
-        base, early = None, set()
+        base = None
         if self.base_iaar is not None:  # the first steps from the frozen pretrained refiner
             base = self.base_iaar(a_coarse, z_inter if z_inter is not None else z, bank if cfg.use_bank else None)
-            early = set(self.action_schedule.timesteps(n_steps)[: cfg.frozen_refiner_steps])
-
-        def eps_fn(x, t):
-            return self.base_fine_head(x, t, base) if early and int(t[0]) in early else head(x, t, cond)
-
+        early = self.action_schedule.timesteps(n_steps)[: cfg.frozen_refiner_steps]
+        eps_fn = refiner_eps_fn(head, cond, self.base_fine_head, base, early)
         B = obs_tokens.shape[0]
         shape = (B, cfg.horizon, cfg.action_dim)
-        action = self.action_schedule.sample(eps_fn, shape, n_steps, cfg.sample_eta, generator,
-                                             obs_tokens.device, min_std=self._floors(n_steps),
-                                             noise_clip=cfg.sample_noise_clip).clamp(-1, 1)
+        floors = step_floors(n_steps, cfg.sample_min_std, cfg.sample_floor_steps)
+        action = self.action_schedule.sample(eps_fn, shape, n_steps, cfg.sample_eta, generator, obs_tokens.device,
+                                             min_std=floors, noise_clip=cfg.sample_noise_clip).clamp(-1, 1)
         out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}
         if with_frames:
             # from copies of the random streams: looking at the predicted frames (videos, the prediction
@@ -400,11 +416,6 @@ class HGARModel(nn.Module):
                 inter = self._sample_tokens(z_inter if z_inter is not None else z[:, :-1], n_steps, gen)
             out["frames"] = torch.cat([inter, goal], dim=1)  # (B, F, N, Dt)
         return out
-
-    def _floors(self, n_steps: int) -> list[float]:
-        """The sampler's std floor per step: ``sample_min_std`` on the last ``sample_floor_steps``."""
-        last = n_steps if self.cfg.sample_floor_steps is None else min(self.cfg.sample_floor_steps, n_steps)
-        return [0.0] * (n_steps - last) + [self.cfg.sample_min_std] * last
 
     def _sample_tokens(self, cond, n_steps, generator):
         """Tokens (B, F, N, Dt) denoised per token from their conditions (B, F, N, D)."""

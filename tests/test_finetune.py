@@ -11,6 +11,7 @@ from finetune.chunk_env import ChunkEnv
 from finetune.dppo import ChainActor, Critic, DPPOLoss
 from finetune.train import FinetuneArgs, train
 from hgar_policy.config import preset
+from hgar_policy.model import step_floors
 from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import HGARPolicy
 
@@ -177,7 +178,7 @@ def test_without_explore_frozen_the_noise_enters_only_the_fine_tuned_steps():
             gap = (chain[:, k + 1] - mean).abs().max()
             assert (gap < 1e-6) if k < 2 else (gap > 0.01 and float(std.min()) == pytest.approx(0.1)), k
     exported = actor.export(actor.sampler_config())
-    assert exported.cfg.sample_floor_steps == 2 and exported.net._floors(4) == [0.0, 0.0, 0.1, 0.1]
+    assert exported.cfg.sample_floor_steps == 2 and step_floors(4, exported.cfg.sample_min_std, 2) == [0.0, 0.0, 0.1, 0.1]
 
 
 def test_the_noise_free_actor_in_the_chunk_env_is_the_policys_own_closed_loop():
