@@ -24,8 +24,8 @@ class HGARConfig:
     """Everything that shapes an H-GAR model and how it samples: the task's spec, the timeline (the module
     docstring), the tokens, the network's sizes, the diffusion, the sampler, the paper's ablation
     switches. Validated on construction; derived sizes are properties; saved as ``config.json`` beside
-    the weights. ``train_steps`` counts the diffusion's noise levels (not optimiser steps, which are
-    ``hgar pretrain --steps``)."""
+    the weights. ``diffusion_steps`` counts the diffusion's noise levels (not optimiser steps, which are
+    ``hgar pretrain --steps``; checkpoints written before the rename call it ``train_steps``)."""
 
     type: str = "hgar"
     version: int = 1
@@ -62,7 +62,7 @@ class HGARConfig:
     head_depth: int = 3
     mask_ratio_min: float = 0.7  # share of future tokens masked in training, drawn in [min, 1]
     # diffusion
-    train_steps: int = 100
+    diffusion_steps: int = 100  # noise levels of training; sampling respaces them to sample_steps
     sample_steps: int = 10
     # the action sampler: DDIM (eta 0, deterministic given the noise) after imitation; RL fine-tuning
     # trains a stochastic chain (eta > 0, a std floor, clipped noise) and saves it here, so that
@@ -102,7 +102,7 @@ class HGARConfig:
         need(self.width % self.heads == 0, "width must be a multiple of heads")
         need(self.n_obs_steps >= 1 and self.obs_stride >= 1, "n_obs_steps and obs_stride must be positive")
         need(0.0 < self.mask_ratio_min <= 1.0, "mask_ratio_min must lie in (0, 1]")
-        need(1 <= self.sample_steps <= self.train_steps, "sample_steps must lie in [1, train_steps]")
+        need(1 <= self.sample_steps <= self.diffusion_steps, "sample_steps must lie in [1, diffusion_steps]")
         need(self.bank_size >= 2, "bank_size must be at least 2")
         need(0 <= self.frozen_refiner_steps < self.sample_steps and (self.use_iaar or not self.frozen_refiner_steps),
              "frozen_refiner_steps must lie in [0, sample_steps) and needs the refiner (use_iaar)")
@@ -153,6 +153,8 @@ class HGARConfig:
             raise ValueError(f"not an H-GAR config (type {raw.get('type')!r})")
         if raw.get("version") != 1:
             raise ValueError(f"H-GAR config version {raw.get('version')} is not supported (expected 1)")
+        if "train_steps" in raw:  # its name before version 1's rename; the same number
+            raw["diffusion_steps"] = raw.pop("train_steps")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(raw) - known
         if unknown:
@@ -170,12 +172,12 @@ PRESETS = {
     # trains on a 2-core CPU in under an hour; pixels: 4 tokens per 96 x 96 frame (6 x 6 latent patches),
     # which halves the step time of 16 tokens (patch 3) at no higher held-out error per step
     "tiny": dict(width=128, depth=4, heads=4, head_width=256, head_depth=3, n_obs_steps=2, horizon=16,
-                 n_action_steps=8, n_future_frames=4, train_steps=100, sample_steps=10, patch_size=6),
+                 n_action_steps=8, n_future_frames=4, diffusion_steps=100, sample_steps=10, patch_size=6),
     "small": dict(width=256, depth=6, heads=8, head_width=512, head_depth=3, n_obs_steps=4, horizon=16,
-                  n_action_steps=8, n_future_frames=4, train_steps=100, sample_steps=16),
+                  n_action_steps=8, n_future_frames=4, diffusion_steps=100, sample_steps=16),
     # the paper's sizes: 16 observation steps (4 frames used, as in UVA), 8 executed actions, horizon 32
     "paper": dict(width=768, depth=12, heads=12, head_width=1024, head_depth=3, n_obs_steps=4, obs_stride=4,
-                  horizon=32, n_action_steps=8, n_future_frames=4, train_steps=1000, sample_steps=100,
+                  horizon=32, n_action_steps=8, n_future_frames=4, diffusion_steps=1000, sample_steps=100,
                   patch_size=1),
 }
 

@@ -255,8 +255,8 @@ class HGARModel(nn.Module):
         # The cosine schedule's last alpha-bar is ~2e-7, so the first x0 estimate divides the noise error
         # by ~5e-4: clip it to the tokens' range, or the sample blows up. Low-dim tokens are min-max
         # normalised to [-1, 1]; VAE latents have unit variance (|z| < 4 on PushT frames).
-        self.obs_schedule = NoiseSchedule(cfg.train_steps, clip_sample=1.0 if cfg.obs_mode == "lowdim" else 5.0)
-        self.action_schedule = NoiseSchedule(cfg.train_steps, clip_sample=1.0)  # actions live in [-1, 1]
+        self.obs_schedule = NoiseSchedule(cfg.diffusion_steps, clip_sample=1.0 if cfg.obs_mode == "lowdim" else 5.0)
+        self.action_schedule = NoiseSchedule(cfg.diffusion_steps, clip_sample=1.0)  # actions live in [-1, 1]
         self.apply(self._init_weights)
         # zero-init: each diffusion head starts by predicting zero noise, each AdaLN block as identity
         for head in (self.obs_head, self.coarse_head, self.fine_head):
@@ -369,7 +369,7 @@ class HGARModel(nn.Module):
     def _obs_loss(self, target, cond, future_mask):
         """Denoising loss of observation tokens, on the hidden positions. target (B, ..., N, Dt)."""
         B = target.shape[0]
-        t = torch.randint(0, self.cfg.train_steps, (B,), device=target.device)
+        t = torch.randint(0, self.cfg.diffusion_steps, (B,), device=target.device)
         t_tok = t.view(B, *([1] * (target.dim() - 2))).expand(target.shape[:-1])  # per token
         noise = torch.randn_like(target)
         noisy = self.obs_schedule.add_noise(target.flatten(0, -2), noise.flatten(0, -2), t_tok.flatten()).view_as(target)
@@ -378,7 +378,7 @@ class HGARModel(nn.Module):
         return (err * w).sum() / w.sum()
 
     def _action_loss(self, head, action, cond, weight):
-        t = torch.randint(0, self.cfg.train_steps, (action.shape[0],), device=action.device)
+        t = torch.randint(0, self.cfg.diffusion_steps, (action.shape[0],), device=action.device)
         noise = torch.randn_like(action)
         noisy = self.action_schedule.add_noise(action, noise, t)
         err = (head(noisy, t, cond) - noise) ** 2  # (B, H, Da)

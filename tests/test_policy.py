@@ -293,3 +293,14 @@ def test_checkpoint_files_get_the_usual_permissions(tmp_path):
     os.umask(umask)
     for name in ("config.json", "model.safetensors", "normalizer.safetensors"):
         assert (tmp_path / "ckpt" / name).stat().st_mode & 0o777 == 0o666 & ~umask, name
+
+
+def test_a_config_written_before_the_rename_of_train_steps_still_loads():
+    import json
+
+    from hgar_policy.config import HGARConfig
+
+    cfg = HGARConfig(obs_mode="lowdim", diffusion_steps=50, sample_steps=5)
+    old = json.loads(cfg.to_json())
+    old["train_steps"] = old.pop("diffusion_steps")
+    assert HGARConfig.from_json(json.dumps(old)) == cfg
