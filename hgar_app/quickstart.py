@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
+
+from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage
 
 
 class Budget(NamedTuple):
@@ -46,7 +46,6 @@ BUDGETS = {
 # with 2 envs (a weak policy's episodes run to the time limit), about 20 s of set-up for the fine-tuning
 # stage (its envs load the checkpoint), then 16 s per DPPO iteration of 256 chunks (20 in 346 s).
 SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S, SEC_PER_FT_CHUNK = 0.27, 0.29, 90 / 50, 20, 16 / 256
-STAGES = ("collect", "pretrain", "eval_pretrained", "finetune", "eval_finetuned", "report")
 STATE_FILE = "quickstart.json"
 
 
@@ -115,40 +114,6 @@ def settings(task: str, budget: str, pre, ft, ev: dict) -> dict:
             "finetune": {k: v for k, v in asdict(ft).items() if k not in paths}, "eval": ev}
 
 
-class RunState:
-    """``quickstart.json``: the run's settings and the stages done, rewritten atomically."""
-
-    def __init__(self, out: Path, want: dict, overwrite: bool):
-        self.file = out / STATE_FILE
-        if out.exists() and any(out.iterdir()):
-            saved = json.loads(self.file.read_text()) if self.file.exists() else None
-            if saved is None:  # not ours: never removed, even with --overwrite
-                raise ValueError(f"{out} is not empty and holds no quickstart; give another --out")
-            if overwrite:
-                shutil.rmtree(out)
-            elif saved["settings"] != want:
-                raise ValueError(self._refusal(out, saved["settings"], want))
-        out.mkdir(parents=True, exist_ok=True)
-        self.done: dict = json.loads(self.file.read_text())["done"] if self.file.exists() else {}
-        self.settings = want
-        self._write()
-
-    @staticmethod
-    def _refusal(out: Path, old: dict, want: dict) -> str:
-        diff = ", ".join(f"{k} {old.get(k)!r} -> {v!r}" for k, v in want.items() if old.get(k) != v)
-        return (f"{out} holds a quickstart with other settings ({diff}); give another --out, or --overwrite "
-                "to start it again")
-
-    def mark(self, stage: str, seconds: float) -> None:
-        self.done[stage] = {"minutes": round(seconds / 60, 2)}
-        self._write()
-
-    def _write(self) -> None:
-        tmp = self.file.with_name(self.file.name + ".tmp")
-        tmp.write_text(json.dumps({"settings": self.settings, "done": self.done}, indent=1))
-        tmp.replace(self.file)
-
-
 def run(task: str = "pusht", budget: str = "default", out: str | Path | None = None, overwrite: bool = False) -> Path:
     """Run (or resume) the quickstart; returns the report's path. Ctrl-C raises KeyboardInterrupt with
     the stage it stopped in and what that stage kept."""
@@ -157,76 +122,28 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path | None = N
     args = QuickstartArgs(task, budget, None if out is None else str(out), overwrite)
     env_id, b, out = hgar_env.env_id(task), BUDGETS[budget], Path(args.out)
     pre, ft, ev_kw = stage_args(task, budget, out)
-    state = RunState(out, settings(task, budget, pre, ft, ev_kw), overwrite)
+    state = RunState(out, settings(task, budget, pre, ft, ev_kw), overwrite, STATE_FILE, "quickstart")
     minutes = expected_minutes(budget)
     expect = f"about {minutes:.0f} min" if minutes >= 1 else "under a minute"
     print(f"hgar quickstart: {env_id}, budget {budget!r}: {expect} on a 2-core CPU "
           f"(more on PushT-M, whose episodes are longer); results in {out}", flush=True)
-    start = time.perf_counter()
-    work = {
-        "collect": (f"collect {b.demos} expert demonstrations", lambda: _collect(task, b.demos, out / "demos.zarr")),
-        "pretrain": (f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)", lambda: _train(pre)),
-        "eval_pretrained": (f"evaluate the pretrained policy ({b.eval_episodes} seeds)",
-                            lambda: _evaluate(out / "pretrain" / "checkpoint", task, out / "eval_pretrained", ev_kw)),
-        "finetune": (f"fine-tune the refiner with DPPO ({b.ft_iterations} iteration{'s' if b.ft_iterations != 1 else ''} of {b.ft_chunks} chunks)",
-                     lambda: _train(ft)),
-        "eval_finetuned": (f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)",
-                           lambda: _evaluate(out / "finetune" / "checkpoint", task, out / "eval_finetuned", ev_kw)),
-        "report": ("write the report", lambda: write_report(out, task, budget)),
-    }
-    for k, name in enumerate(STAGES, 1):
-        text, do = work[name]
-        reused = name in state.done and name != "report"
-        so_far = (time.perf_counter() - start) / 60
-        print(f"[{k}/{len(STAGES)}] {text}: {'done before, reused' if reused else 'running'} ({so_far:.1f} min so far)",
-              flush=True)
-        if reused:
-            continue
-        began = time.perf_counter()
-        try:
-            do()
-        except KeyboardInterrupt as stop:
-            kept = str(stop) or "nothing of this stage was kept"
-            raise KeyboardInterrupt(f"stage {k}/{len(STAGES)} ({name}): {kept}; run the same command again to "
-                                    "resume") from None
-        state.mark(name, time.perf_counter() - began)
+    iterations = f"{b.ft_iterations} iteration{'s' if b.ft_iterations != 1 else ''}"
+    work = [
+        ("collect", f"collect {b.demos} expert demonstrations", lambda: collect_stage(task, b.demos, out / "demos.zarr")),
+        ("pretrain", f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)", lambda: train_stage(pre)),
+        ("eval_pretrained", f"evaluate the pretrained policy ({b.eval_episodes} seeds)",
+         lambda: evaluate_stage(out / "pretrain" / "checkpoint", task, out / "eval_pretrained", ev_kw)),
+        ("finetune", f"fine-tune the refiner with DPPO ({iterations} of {b.ft_chunks} chunks)", lambda: train_stage(ft)),
+        ("eval_finetuned", f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)",
+         lambda: evaluate_stage(out / "finetune" / "checkpoint", task, out / "eval_finetuned", ev_kw)),
+        ("report", "write the report", lambda: write_report(out, task, budget)),
+    ]
+    minutes = run_stages(state, work, always=("report",))
     report = out / "report.md"
-    print(f"hgar quickstart: done in {(time.perf_counter() - start) / 60:.1f} min; wrote {report}")
+    print(f"hgar quickstart: done in {minutes:.1f} min; wrote {report}")
     print(f"next: open {report}; `hgar eval --policy {out / 'finetune' / 'checkpoint'} --episodes 200` measures "
           f"the fine-tuned policy on more seeds; `hgar pretrain --help` and `hgar finetune --help` list the knobs")
     return report
-
-
-def _collect(task: str, episodes: int, data: Path) -> None:
-    from hgar_env import dataset
-    from hgar_env.collect import collect
-
-    if data.exists():  # complete, but the run stopped before marking it: reuse it if it is the one asked for
-        demos = dataset.load(data)
-        if demos.n_episodes == episodes and demos.attrs.get("task") == task:
-            return
-        raise ValueError(f"{data} holds another dataset ({demos.n_episodes} episodes of {demos.attrs.get('task')})")
-    collect(task, episodes, data)
-
-
-def _train(args) -> None:
-    """A training stage (pretrain or fine-tune): resumed from its checkpoint when it was interrupted,
-    started afresh when it was stopped before its first checkpoint."""
-    from dataclasses import replace
-
-    from finetune.train import STATE as FT_STATE, FinetuneArgs, train as finetune
-    from hgar_policy.train import STATE as PRE_STATE, train as pretrain
-
-    fine = isinstance(args, FinetuneArgs)
-    state = FT_STATE if fine else PRE_STATE
-    resume = (Path(args.out) / "checkpoint" / state).exists()
-    (finetune if fine else pretrain)(replace(args, resume=resume, overwrite=not resume))
-
-
-def _evaluate(checkpoint: Path, task: str, out: Path, ev_kw: dict) -> None:
-    from hgar_policy.evaluate import evaluate
-
-    evaluate(checkpoint, task, out=out, **ev_kw)
 
 
 def _plot_pretrain(log_csv: Path, out_png: Path) -> Path:

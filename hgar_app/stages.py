@@ -1,0 +1,105 @@
+"""What the pipelines of the application layer (``hgar quickstart``, ``hgar study``) share: a run
+directory whose JSON file records the settings and the stages done, the loop that runs the stages not
+yet done (reusing the others, and saying where Ctrl-C stopped), and the stages themselves (collect,
+train or fine-tune with resume, evaluate).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Callable
+
+
+class RunState:
+    """``<out>/<file>``: a pipeline's settings and its stages done, rewritten atomically. A directory that
+    holds this kind of run with other settings is refused (``overwrite`` starts it again); one that holds
+    anything else is never removed."""
+
+    def __init__(self, out: Path, want: dict, overwrite: bool, file: str, kind: str):
+        self.file, self.kind = out / file, kind
+        if out.exists() and any(out.iterdir()):
+            saved = json.loads(self.file.read_text()) if self.file.exists() else None
+            if saved is None:  # not ours: never removed, even with --overwrite
+                raise ValueError(f"{out} is not empty and holds no {kind}; give another --out")
+            if overwrite:
+                shutil.rmtree(out)
+            elif saved["settings"] != want:
+                raise ValueError(self._refusal(out, saved["settings"], want))
+        out.mkdir(parents=True, exist_ok=True)
+        self.done: dict = json.loads(self.file.read_text())["done"] if self.file.exists() else {}
+        self.settings = want
+        self._write()
+
+    def _refusal(self, out: Path, old: dict, want: dict) -> str:
+        diff = ", ".join(f"{k} {old.get(k)!r} -> {v!r}" for k, v in want.items() if old.get(k) != v)
+        return (f"{out} holds a {self.kind} with other settings ({diff}); give another --out, or --overwrite "
+                "to start it again")
+
+    def mark(self, stage: str, seconds: float) -> None:
+        self.done[stage] = {"minutes": round(seconds / 60, 2)}
+        self._write()
+
+    def _write(self) -> None:
+        tmp = self.file.with_name(self.file.name + ".tmp")
+        tmp.write_text(json.dumps({"settings": self.settings, "done": self.done}, indent=1))
+        tmp.replace(self.file)
+
+
+def run_stages(state: RunState, work: list[tuple[str, str, Callable[[], object]]], always: tuple[str, ...] = ()) -> float:
+    """Run each (name, description, function) of ``work`` in order, skipping those done before (but not
+    those in ``always``), each announced in one line; returns the minutes taken. Ctrl-C raises
+    KeyboardInterrupt naming the stage and what it kept."""
+    start = time.perf_counter()
+    for k, (name, text, do) in enumerate(work, 1):
+        reused = name in state.done and name not in always
+        so_far = (time.perf_counter() - start) / 60
+        print(f"[{k}/{len(work)}] {text}: {'done before, reused' if reused else 'running'} ({so_far:.1f} min so far)",
+              flush=True)
+        if reused:
+            continue
+        began = time.perf_counter()
+        try:
+            do()
+        except KeyboardInterrupt as stop:
+            kept = str(stop) or "nothing of this stage was kept"
+            raise KeyboardInterrupt(f"stage {k}/{len(work)} ({name}): {kept}; run the same command again to "
+                                    "resume") from None
+        state.mark(name, time.perf_counter() - began)
+    return (time.perf_counter() - start) / 60
+
+
+def collect_stage(task: str, episodes: int, data: Path) -> None:
+    """The expert's demonstrations into ``data``; a complete dataset there is reused if it is the one asked for."""
+    from hgar_env import dataset
+    from hgar_env.collect import collect
+
+    if data.exists():  # complete, but the run stopped before marking it: reuse it if it is the one asked for
+        demos = dataset.load(data)
+        if demos.n_episodes == episodes and demos.attrs.get("task") == task:
+            return
+        raise ValueError(f"{data} holds another dataset ({demos.n_episodes} episodes of {demos.attrs.get('task')})")
+    collect(task, episodes, data)
+
+
+def train_stage(args) -> None:
+    """A training stage (pretrain or fine-tune): resumed from its checkpoint when it was interrupted,
+    started afresh when it was stopped before its first checkpoint."""
+    from dataclasses import replace
+
+    from finetune.train import STATE as FT_STATE, FinetuneArgs, train as finetune
+    from hgar_policy.train import STATE as PRE_STATE, train as pretrain
+
+    fine = isinstance(args, FinetuneArgs)
+    state = FT_STATE if fine else PRE_STATE
+    resume = (Path(args.out) / "checkpoint" / state).exists()
+    (finetune if fine else pretrain)(replace(args, resume=resume, overwrite=not resume))
+
+
+def evaluate_stage(policy, task: str, out: Path, ev_kw: dict) -> None:
+    """``hgar eval`` of ``policy`` (a checkpoint, "expert" or "random") into the run directory ``out``."""
+    from hgar_policy.evaluate import evaluate
+
+    evaluate(policy if policy in ("expert", "random") else Path(policy), task, out=out, **ev_kw)

@@ -1,0 +1,234 @@
+"""``hgar study``: train and evaluate a named set of variants on one task at one budget; one table, one plot.
+
+    hgar study table4 --task pusht-m                  # runs/study/table4-pusht-m: Table 4's rows
+    hgar study table1 --task pusht --steps 6600       # H-GAR against a UVA-like model and the scale's ends
+    hgar study table6 --budget smoke                  # every stage on a tiny budget (its numbers mean nothing)
+
+A study is the paper's table as a list of variants (``STUDIES``): H-GAR ablations (``hgar pretrain
+--ablation``) trained on the same demonstrations for the same number of steps, and reference policies
+(the scripted expert, the random policy) evaluated on the same seeds. Each variant's pretraining and
+evaluation are stages of the run directory's ``study.json``: a stage done under the same settings is
+skipped, an interrupted pretraining resumes from its checkpoint, and a directory made with other
+settings is refused (``--overwrite`` starts it again). The last stage writes ``table.md`` (success with
+its 95 % Wilson interval, score with a 95 % bootstrap interval, each variant's commands) and
+``table.png``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage
+
+STATE_FILE = "study.json"
+
+
+class Variant(NamedTuple):
+    """One row: an H-GAR ablation (``hgar_policy.config.ABLATIONS``) to train, or a reference policy."""
+    name: str
+    ablation: str | None = None  # None: ``policy`` is evaluated as it is
+    policy: str | None = None  # "expert" or "random"
+    paper: str = ""  # what the paper's table reports for this row
+
+
+# The paper's tables (H-GAR, arXiv:2511.17079): the rows each compares, with its figures for reference.
+STUDIES = {
+    "table1": ("Table 1: H-GAR against a UVA-like model (H-GAR without GOS and IAAR, the paper's own account of "
+               "the difference) and the ends of the scale; the paper's Diffusion Policy-C row needs the LeRobot "
+               "path (not yet here)", [
+                   Variant("scripted expert", policy="expert"),
+                   Variant("H-GAR", "full", paper="PushT 0.99, PushT-M 0.90"),
+                   Variant("UVA-like (no GOS, no IAAR)", "no-gos-no-iaar", paper="UVA: PushT 0.96, PushT-M 0.85"),
+                   Variant("random", policy="random")]),
+    "table4": ("Table 4: the model's components", [
+        Variant("H-GAR (GOS, IAAR with the bank)", "full"),
+        Variant("no GOS, no IAAR", "no-gos-no-iaar"),
+        Variant("GOS only", "gos-only"),
+        Variant("GOS + IAAR without the bank", "iaar-no-bank")]),
+    "table5": ("Table 5: what GOS is conditioned on", [
+        Variant("goal frame", "full"),
+        Variant("a random intermediate frame", "goal-random-frame"),
+        Variant("uniform intermediate frames", "goal-uniform-frames")]),
+    "table6": ("Table 6: the memory bank's strategy and size", [
+        Variant("similarity, 32", "full"), Variant("FIFO, 32", "bank-fifo"), Variant("random, 32", "bank-random"),
+        Variant("similarity, 8", "bank-8"), Variant("similarity, 16", "bank-16"), Variant("similarity, 64", "bank-64")]),
+}
+StudyName = Literal[tuple(STUDIES)]
+
+
+class Budget(NamedTuple):
+    demos: int
+    steps: int  # pretraining steps per variant
+    episodes: int  # evaluation seeds per variant
+    max_steps: int | None  # evaluation episode limit (None: the env's)
+
+
+BUDGETS = {
+    # 1,000 demonstrations and 6,600 steps: PushT's 30-minute low-dim row (70 %); 100 seeds, as the issue asks
+    "default": Budget(1000, 6600, 100, None),
+    "smoke": Budget(3, 4, 2, 24),  # every stage in about a minute; its numbers mean nothing
+}
+
+
+@dataclass
+class StudyArgs:
+    """``hgar study``'s options."""
+
+    name: StudyName = field(metadata={"positional": True})
+    """the study: table1 (H-GAR, UVA-like, expert, random), table4 (components), table5 (GOS's conditioning frame), table6 (the memory bank)"""
+    task: str = "pusht-m"
+    """task name or env id"""
+    budget: Literal["default", "smoke"] = "default"
+    """default: 1,000 demonstrations, 6,600 pretraining steps per variant, 100 evaluation seeds; smoke: every stage on a tiny budget"""
+    steps: int | None = None
+    """pretraining steps per variant (default: the budget's)"""
+    demos: int | None = None
+    """expert demonstrations, shared by every variant (default: the budget's)"""
+    episodes: int | None = None
+    """evaluation seeds per variant, from --seed-start (default: the budget's)"""
+    seed_start: int = 100_000
+    """first evaluation seed"""
+    obs_mode: Literal["lowdim", "pixels"] = "lowdim"
+    """what the policies observe"""
+    num_envs: int = 2
+    """envs per evaluation"""
+    out: str | None = None
+    """run directory (default: runs/study/<name>-<task>, or <name>-<task>-<budget> for other budgets)"""
+    overwrite: bool = False
+    """start the study in --out again from nothing (needed when it holds one with other settings)"""
+
+    def __post_init__(self):
+        import hgar_env
+
+        hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+        b = BUDGETS[self.budget]
+        self.steps, self.demos = self.steps or b.steps, self.demos or b.demos
+        self.episodes = self.episodes or b.episodes
+        for name in ("steps", "demos", "episodes", "num_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.out is None:
+            suffix = "" if self.budget == "default" else f"-{self.budget}"
+            self.out = f"runs/study/{self.name}-{self.task}{suffix}"
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-").replace("--", "-")
+
+
+def stage_args(args: StudyArgs, variant: Variant):
+    """A trained variant's pretraining arguments."""
+    from hgar_policy.train import TrainArgs
+
+    out = Path(args.out)
+    # float32, as the README's pretraining rows, so that a step budget reproduces a figure anywhere
+    return TrainArgs(task=args.task, data=str(out / "demos.zarr"), out=str(out / _slug(variant.name) / "pretrain"),
+                     obs_mode=args.obs_mode, ablation=variant.ablation, steps=args.steps,
+                     val_every=max(1, args.steps // 4), amp=False, progress=False)
+
+
+def run(args: StudyArgs) -> Path:
+    """Run (or resume) the study; returns the table's path."""
+    import hgar_env
+
+    name, out = args.name, Path(args.out)
+    title, variants = STUDIES[name]
+    b = BUDGETS[args.budget]
+    ev_kw = dict(episodes=args.episodes, seed_start=args.seed_start, num_envs=args.num_envs, videos=0,
+                 progress=False, max_episode_steps=b.max_steps)
+    settings = {"study": name, "env_id": hgar_env.env_id(args.task), **{k: v for k, v in asdict(args).items()
+                                                                          if k not in ("out", "overwrite", "name")},
+                "eval": ev_kw, "variants": [v._asdict() for v in variants]}
+    state = RunState(out, settings, args.overwrite, STATE_FILE, "study")
+    print(f"hgar study {name}: {title}; {len(variants)} variants on {settings['env_id']} "
+          f"({args.demos} demonstrations, {args.steps} pretraining steps each, {args.episodes} seeds); in {out}",
+          flush=True)
+    work = [("collect", f"collect {args.demos} expert demonstrations",
+             lambda: collect_stage(args.task, args.demos, out / "demos.zarr"))]
+    for v in variants:
+        slug = _slug(v.name)
+        if v.ablation is not None:
+            pre = stage_args(args, v)
+            work.append((f"pretrain {slug}", f"pretrain {v.name} ({v.ablation}, {args.steps} steps)",
+                         lambda pre=pre: train_stage(pre)))
+        policy = v.policy or str(out / slug / "pretrain" / "checkpoint")
+        work.append((f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
+                     lambda p=policy, s=slug: evaluate_stage(p, args.task, out / s / "eval", ev_kw)))
+    work.append(("table", "write the table", lambda: write_table(args, out)))
+    minutes = run_stages(state, work, always=("table",))
+    print(f"hgar study {name}: done in {minutes:.1f} min; wrote {out / 'table.md'} and {out / 'table.png'}")
+    return out / "table.md"
+
+
+def bootstrap_ci(values, n: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95 % percentile bootstrap interval of the mean of ``values`` (fixed resamples: reproducible)."""
+    import numpy as np
+
+    x = np.asarray(values, dtype=np.float64)
+    means = x[np.random.default_rng(seed).integers(0, len(x), (n, len(x)))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def rows(args: StudyArgs, out: Path) -> list[dict]:
+    """Each variant's figures from its evaluation's results.json."""
+    title, variants = STUDIES[args.name]
+    table = []
+    for v in variants:
+        results = json.loads((out / _slug(v.name) / "eval" / "results.json").read_text())
+        m = results["metrics"]
+        scores = [e["score"] for e in results["episodes"]] if "score" in m else None
+        table.append({"variant": v.name, "ablation": v.ablation or v.policy, "episodes": m["episodes"],
+                      "success": m["success_rate"], "success_ci95": m["success_ci95"],
+                      "score": m.get("score"), "score_ci95": bootstrap_ci(scores) if scores else None,
+                      "paper": v.paper})
+    return table
+
+
+def write_table(args: StudyArgs, out: Path) -> Path:
+    """``table.md`` and ``table.png``: every variant's success and score with their intervals."""
+    from hgar_policy.report import figure
+
+    title, _ = STUDIES[args.name]
+    table = rows(args, out)
+    lines = [f"# hgar study {args.name}: {title}", "",
+             f"{args.task}, {args.obs_mode}; {args.demos} demonstrations, {args.steps} pretraining steps per trained "
+             f"variant (tiny preset, float32), {args.episodes} evaluation seeds from {args.seed_start}.", ""]
+    if args.budget == "smoke":
+        lines += ["**A smoke run**: it checks that every stage runs; its numbers mean nothing.", ""]
+    lines += ["| variant | ablation | success (95 % CI) | score (95 % CI) | the paper |", "|---|---|---|---|---|"]
+    for r in table:
+        lo, hi = r["success_ci95"]
+        score = f"{r['score']:.3f} ({r['score_ci95'][0]:.3f}-{r['score_ci95'][1]:.3f})" if r["score"] is not None else "-"
+        lines.append(f"| {r['variant']} | `{r['ablation']}` | {r['success']:.0%} ({lo:.0%}-{hi:.0%}) | {score} | "
+                     f"{r['paper'] or '-'} |")
+    lines += ["", "Two rows whose intervals overlap are not told apart by these seeds.", "",
+              f"Reproduce: `hgar study {args.name} --task {args.task} --budget {args.budget} --steps {args.steps} "
+              f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}`", "", "![table](table.png)"]
+    with figure(out / "table.png") as (_, ax):
+        y = list(range(len(table)))[::-1]
+        for yi, r in zip(y, table):
+            lo, hi = r["success_ci95"]
+            ax.errorbar(r["success"], yi, xerr=[[r["success"] - lo], [hi - r["success"]]], fmt="o", color="C0",
+                        capsize=3, label="success (95 % CI)" if yi == y[0] else None)
+            if r["score"] is not None:
+                slo, shi = r["score_ci95"]
+                ax.errorbar(r["score"], yi - 0.2, xerr=[[r["score"] - slo], [shi - r["score"]]], fmt="s", color="C1",
+                            capsize=3, label="score (95 % CI)" if yi == y[0] else None)
+        ax.set_yticks(y, [r["variant"] for r in table], fontsize=7)
+        ax.set_xlim(0, 1)
+        ax.set_xlabel(f"{args.task}, {args.episodes} seeds")
+        ax.legend(fontsize=7)
+    (out / "table.json").write_text(json.dumps(table, indent=1))
+    path = out / "table.md"
+    tmp = path.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
+    return path
+
+
+def cli(args: StudyArgs) -> int:
+    run(args)
+    return 0

@@ -1,0 +1,53 @@
+"""``hgar study``: a killed study resumes at its next unfinished variant with the finished ones' results
+unchanged; each ablation name changes only what it names."""
+
+import json
+
+import pytest
+
+from hgar_app import study
+from hgar_app.study import StudyArgs, run
+from hgar_policy.config import ABLATIONS, PRESETS, HGARConfig, preset
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_each_ablation_changes_only_what_it_names(name):
+    base, changed = preset("tiny"), preset("tiny", name)
+    differ = {f for f in HGARConfig.__dataclass_fields__ if getattr(base, f) != getattr(changed, f)}
+    assert differ == {k for k, v in ABLATIONS[name].items() if getattr(base, k) != v}
+    assert differ or name == "full"
+    for size in PRESETS:  # on every preset
+        assert preset(size, name).replace(**{k: getattr(preset(size), k) for k in ABLATIONS[name]}) == preset(size)
+
+
+def test_a_killed_study_resumes_at_the_next_variant_and_keeps_the_finished_ones(tmp_path, monkeypatch, capsys):
+    kw = dict(task="pusht", budget="smoke")
+    straight = run(StudyArgs("table5", out=str(tmp_path / "straight"), **kw))
+    evaluate_stage = study.evaluate_stage
+
+    def killed_at_the_second_eval(policy, task, out, ev_kw):
+        if "random-intermediate" in str(out):
+            raise KeyboardInterrupt
+        evaluate_stage(policy, task, out, ev_kw)
+
+    monkeypatch.setattr(study, "evaluate_stage", killed_at_the_second_eval)
+    out = tmp_path / "killed"
+    with pytest.raises(KeyboardInterrupt, match=r"stage 5/8 \(eval a-random-intermediate-frame\)"):
+        run(StudyArgs("table5", out=str(out), **kw))
+    first = (out / "goal-frame" / "eval" / "results.json").read_bytes()
+    monkeypatch.setattr(study, "evaluate_stage", evaluate_stage)
+    capsys.readouterr()
+    run(StudyArgs("table5", out=str(out), **kw))
+    said = capsys.readouterr().out
+    assert "[3/8] evaluate goal frame (2 seeds): done before, reused" in said
+    assert "[5/8] evaluate a random intermediate frame (2 seeds): running" in said
+    assert (out / "goal-frame" / "eval" / "results.json").read_bytes() == first  # not run again
+    # the resumed study's table is the uninterrupted one's
+    assert json.loads((out / "table.json").read_text()) == json.loads((tmp_path / "straight" / "table.json").read_text())
+    assert (out / "table.png").exists() and "| goal frame | `full` |" in straight.read_text()
+
+
+def test_a_study_directory_with_other_settings_is_refused(tmp_path):
+    run(StudyArgs("table5", task="pusht", budget="smoke", out=str(tmp_path / "s")))
+    with pytest.raises(ValueError, match="holds a study with other settings .*steps 4 -> 5"):
+        run(StudyArgs("table5", task="pusht", budget="smoke", steps=5, out=str(tmp_path / "s")))
