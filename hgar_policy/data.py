@@ -23,6 +23,20 @@ def image_key(camera: str) -> str:
     return "img" if camera in ("pixels", "pixels_top") else "img_" + camera.removeprefix("pixels_")
 
 
+GOAL_CAMERA = "goal_pixels"  # PushT-M's goal image, read as a camera by a policy trained with it
+
+
+def camera_images(demos: Demos, camera: str) -> tuple[np.ndarray, np.ndarray]:
+    """A camera's images in a dataset and, per step, the index of the step's image among them: a camera's
+    own frames (T, H, W, 3) with 0..T-1; PushT-M's goal image, one per episode (E, H, W, 3), with each
+    step's episode."""
+    if camera == GOAL_CAMERA:
+        lengths = np.diff(demos.episode_ends, prepend=0)
+        return demos.meta["episode_goal_img"], np.repeat(np.arange(demos.n_episodes), lengths)
+    images = demos.data[image_key(camera)]
+    return images, np.arange(len(images))
+
+
 def is_aloha_layout(data: dict) -> bool:
     """ALOHA datasets store the joints as ``agent_pos`` and ``state`` = agent_pos + environment_state."""
     return "agent_pos" in data
@@ -48,15 +62,17 @@ def agent_pos(data: dict[str, np.ndarray]) -> np.ndarray:
     return data["agent_pos"] if is_aloha_layout(data) else data["state"][:, :2]
 
 
-def observation_spec(data: dict[str, np.ndarray], obs_mode: str) -> dict:
-    """The config fields that say what a policy trained on ``data`` observes and outputs (HGARConfig)."""
+def observation_spec(data: dict[str, np.ndarray], obs_mode: str, goal_image: bool = False) -> dict:
+    """The config fields that say what a policy trained on ``data`` observes and outputs (HGARConfig);
+    ``goal_image``: pixels also read PushT-M's goal image as a second camera."""
     aloha = is_aloha_layout(data)
     cameras = ("pixels_top", "pixels_left_wrist") if aloha else ("pixels",)
     pixels = {"image_size": data["img"].shape[1]} if obs_mode == "pixels" else {}
     return {**pixels, "lowdim_dim": lowdim_obs({k: v[:1] for k, v in data.items()}).shape[1],
             "agent_pos_dim": agent_pos(data).shape[1], "action_dim": data["action"].shape[1],
             "state_keys": ("agent_pos", "environment_state") if aloha else (),
-            "cameras": tuple(c for c in cameras if image_key(c) in data) if obs_mode == "pixels" else ("pixels",)}
+            "cameras": (tuple(c for c in cameras if image_key(c) in data) + ((GOAL_CAMERA,) if goal_image else ())
+                        if obs_mode == "pixels" else ("pixels",))}
 
 
 def required_arrays(obs_mode: str, aloha: bool, goal: bool) -> list[str]:

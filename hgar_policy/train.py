@@ -27,7 +27,7 @@ import torch
 import hgar_env
 from hgar_env import dataset
 from hgar_policy.config import AblationName, PresetName, preset
-from hgar_policy.data import TrainingData, fit_normalizer, image_key, observation_spec, required_arrays
+from hgar_policy.data import TrainingData, camera_images, fit_normalizer, observation_spec, required_arrays
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, HGARPolicy
 from hgar_policy.precision import autocast, autocast_dtype
 from hgar_policy.provenance import git_revision
@@ -62,6 +62,8 @@ class TrainArgs:
     """one of the paper's ablations (Tables 4 to 6); full is H-GAR as published"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
+    goal_image: bool = False
+    """pixels on PushT-M: also read the goal image (the env's goal_pixels: the T at the goal pose alone) as a second camera, beside the frame that already draws the goal"""
     vae: str = "own"
     """pixels: own (a KL-VAE trained as stage 1) or diffusers:<dir> (a local pretrained AutoencoderKL)"""
     text_encoder: str = "learned"
@@ -120,6 +122,9 @@ class TrainArgs:
         ):
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
+        if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
+            raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
+                             "keypoints already)")
         if self.vae != "own" and not self.vae.startswith("diffusers:"):
             raise ValueError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
         kind, _, directory = self.text_encoder.partition(":")
@@ -159,19 +164,20 @@ def action_units(env_id: str) -> str:
     return "(rad and gripper m, joint space)" if env_id in hgar_env.ALOHA_IDS else "px"
 
 
-def train_vae(vae, images: list[np.ndarray], frames: np.ndarray, args: TrainArgs, device) -> dict:
-    """Stage 1 for pixels: fit the KL-VAE to the training ``frames`` (step indices) of every camera's
-    ``images`` (T, H, W, 3), then its latent scale; freeze it."""
+def train_vae(vae, sources: list[tuple[np.ndarray, np.ndarray]], args: TrainArgs, device) -> dict:
+    """Stage 1 for pixels: fit the KL-VAE to the training images, then its latent scale; freeze it.
+    ``sources``: per camera, its images and the indices of the training steps' images among them."""
     from tqdm import tqdm
 
     from hgar_policy.vae import images_to_tensor
 
     rng = np.random.default_rng(args.seed + 2)
+    count = len(sources[0][1])
 
-    def draw(n: int, replace: bool = True) -> torch.Tensor:  # n images, each of a random camera and frame
-        pick = rng.choice(len(frames) * len(images), size=n, replace=replace)
-        cam, idx = np.divmod(pick, len(frames))
-        return images_to_tensor(np.stack([images[c][frames[i]] for c, i in zip(cam, idx)])).to(device)
+    def draw(n: int, replace: bool = True) -> torch.Tensor:  # n images, each of a random camera and step
+        pick = rng.choice(count * len(sources), size=n, replace=replace)
+        cam, idx = np.divmod(pick, count)
+        return images_to_tensor(np.stack([sources[c][0][sources[c][1][i]] for c, i in zip(cam, idx)])).to(device)
 
     opt = torch.optim.Adam(vae.parameters(), lr=1e-3)
     vae.train()
@@ -184,7 +190,7 @@ def train_vae(vae, images: list[np.ndarray], frames: np.ndarray, args: TrainArgs
         opt.step()
     vae.eval()
     with torch.no_grad():
-        std = vae.encode_dist(draw(min(1024, len(frames) * len(images)), replace=False))[0].std()
+        std = vae.encode_dist(draw(min(1024, count * len(sources)), replace=False))[0].std()
         vae.latent_scale.fill_(1.0 / float(std))
     for p in vae.parameters():
         p.requires_grad_(False)
@@ -329,11 +335,14 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
         raise ValueError(f"{args.data} holds {demos.attrs.get('env_id')} demonstrations, not {env_id} (--task)")
     demos.require(required_arrays(args.obs_mode, aloha=env_id in hgar_env.ALOHA_IDS,
                                   goal=env_id == hgar_env.TASKS["pusht-m"]), f"--obs-mode {args.obs_mode} training on {env_id}")
+    if args.goal_image and "episode_goal_img" not in demos.meta:
+        raise ValueError(f"{args.data} holds no goal images (meta/episode_goal_img), which --goal-image reads")
     split = np.random.default_rng(args.seed).permutation(demos.n_episodes)
     n_val = max(1, int(round(args.val_episodes * demos.n_episodes)))
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
     seeds = demos.meta["episode_seeds"]
-    cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id, **observation_spec(demos.data, args.obs_mode),
+    cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id,
+                 **observation_spec(demos.data, args.obs_mode, args.goal_image),
                  instructions=(hgar_env.task_instruction(env_id),), vae=args.vae, text_encoder=args.text_encoder,
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
@@ -355,14 +364,14 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     if cfg.obs_mode == "pixels":
         ends = demos.episode_ends
         train_frames = np.concatenate([np.arange(ends[e - 1] if e else 0, ends[e]) for e in train_eps])
-        images = [demos.data[image_key(camera)] for camera in cfg.cameras]
+        cameras = [camera_images(demos, camera) for camera in cfg.cameras]  # (images, each step's image)
         if state is None and cfg.vae == "own":  # one tokeniser for every camera
-            stage1 = train_vae(policy.vae, images, train_frames, args, device)
+            stage1 = train_vae(policy.vae, [(im, at[train_frames]) for im, at in cameras], args, device)
         for p in policy.vae.parameters():
             p.requires_grad_(False)
         policy.vae.eval()
         # each step's tokens: each camera's, side by side (T, cameras x tokens_per_image, Dt)
-        tokens = np.concatenate([encode_frames(policy.vae, im, cfg.patch_size, device) for im in images], axis=1)
+        tokens = np.concatenate([encode_frames(policy.vae, im, cfg.patch_size, device)[at] for im, at in cameras], axis=1)
     train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
     val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
     ema = copy.deepcopy(policy).eval()

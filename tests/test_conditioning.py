@@ -71,3 +71,23 @@ def test_pusht_m_episodes_with_their_own_goals_do_not_depend_on_their_neighbours
     one = evaluate(policy, num_envs=1, **kw)["episodes"]
     many = evaluate(policy, num_envs=num_envs, **kw)["episodes"]
     assert one == many
+
+
+def test_a_pixel_policy_can_read_pushT_m_goal_image_as_a_second_camera(tmp_path):
+    data = tmp_path / "pm.zarr"
+    collect("pusht-m", 2, data, obs_size=48, progress=False)
+    run = tmp_path / "goal"
+    train(TrainArgs(data=str(data), task="pusht-m", obs_mode="pixels", goal_image=True, out=str(run), steps=2,
+                    batch_size=4, warmup=1, val_every=2, val_episodes=0.5, vae_steps=2, vae_batch_size=4, patch_size=3,
+                    progress=False))
+    policy = HGARPolicy.from_pretrained(run / "checkpoint", env_id="HGAR-PushT-M-v0")
+    assert policy.cfg.cameras == ("pixels", "goal_pixels") and policy.cfg.tokens_per_frame == 2 * 4
+    env = gym.make("HGAR-PushT-M-v0", obs_type="pixels_agent_pos", observation_width=48, observation_height=48)
+    start = [120.0, 380.0, 250.0, 250.0, 0.3]
+    obs = [env.reset(options={"reset_to_state": start, "goal_pose": g})[0] for g in ((200.0, 300.0, 1.0), (320.0, 180.0, 4.0))]
+    tokens = [policy.model_inputs([[policy._check_obs(o)] * 2])[0] for o in obs]
+    n = policy.cfg.tokens_per_image  # the frame's tokens differ too (it draws the goal); the goal camera's must
+    assert not torch.allclose(tokens[0][:, :, n:], tokens[1][:, :, n:])
+    assert policy.select_action(obs[0], episode_start=True).shape == (2,)
+    with pytest.raises(ValueError, match="--goal-image is for --obs-mode pixels on pusht-m"):
+        TrainArgs(data=str(data), task="pusht", obs_mode="pixels", goal_image=True)
