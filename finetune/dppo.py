@@ -240,12 +240,17 @@ class DPPOLoss(LossModule):
     """PPO's clipped surrogate applied to each fine-tuned denoising step with the chunk's advantage, and
     the critic's squared error. Reads ``advantage`` and ``value_target`` (from torchrl's GAE)."""
 
-    def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, normalize_advantage: bool = True):
+    def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, normalize_advantage: bool = True,
+                 step_discount: float = 1.0):
         """The critic's loss is its plain squared error: actor and critic have their own optimisers (and
-        learning rates), so a weight on it would only rescale the critic's gradient before AdamW."""
+        learning rates), so a weight on it would only rescale the critic's gradient before AdamW.
+        ``step_discount`` is DPPO's denoising discount: fine-tuned step k of K (the last is K - 1) has its
+        surrogate weighted by step_discount ** (K - 1 - k), so the early, noisier steps move less."""
         super().__init__()
         self.actor, self.critic = actor, critic
         self.clip_epsilon, self.normalize_advantage = clip_epsilon, normalize_advantage
+        K = actor.ft_steps
+        self.register_buffer("step_weights", step_discount ** torch.arange(K - 1, -1, -1, dtype=torch.float32))
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         adv = td["advantage"].reshape(-1, 1)  # (B, 1): one per chunk, shared by its denoising steps
@@ -255,6 +260,7 @@ class DPPOLoss(LossModule):
         log_ratio = new - td["sample_log_prob"]
         ratio = log_ratio.exp()
         surrogate = torch.min(ratio * adv, ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon) * adv)
+        surrogate = surrogate * self.step_weights.to(surrogate.device)  # (B, K)
         value = self.critic(*(td[k] for k in self.critic.in_keys))
         loss_critic = ((value - td["value_target"]) ** 2).mean()
         with torch.no_grad():

@@ -85,6 +85,10 @@ class FinetuneArgs:
     """GAE lambda (default: the recipe's)"""
     clip_epsilon: float | None = None
     """PPO ratio clip (default: the recipe's)"""
+    step_discount: float = 1.0
+    """DPPO's denoising discount: fine-tuned denoising step k of K weighs step_discount ** (K - 1 - k) in the surrogate (1: all alike)"""
+    target_kl: float | None = None
+    """stop an iteration's PPO epochs at the first minibatch whose approximate KL to the rollout's chain exceeds this (none: every epoch runs)"""
     grad_clip: float = 1.0
     """gradient norm clip of actor and critic"""
     critic_warmup: int | None = None
@@ -125,7 +129,8 @@ class FinetuneArgs:
                  "num_collectors": at_least_1, "epochs": at_least_1, "minibatch": at_least_1, "ft_steps": at_least_1,
                  "eta": zero_or_more, "min_std": zero_or_more, "noise_clip": positive, "actor_lr": positive,
                  "critic_lr": positive, "gamma": (lambda v: 0 < v <= 1, "in (0, 1]"), "lmbda": unit,
-                 "clip_epsilon": positive, "critic_warmup": zero_or_more, "eval_every": zero_or_more,
+                 "clip_epsilon": positive, "step_discount": (lambda v: 0 < v <= 1, "in (0, 1]"), "target_kl": positive,
+                 "critic_warmup": zero_or_more, "eval_every": zero_or_more,
                  "eval_episodes": at_least_1, "eval_envs": at_least_1, "max_episode_steps": at_least_1,
                  "minutes": positive}
         for name, (ok, valid) in rules.items():
@@ -289,21 +294,23 @@ def _update(args: FinetuneArgs, run: _Run, batch, gae, buffer, loss_fn):
     buffer.extend(batch)
     stats = []
     warm = run.iteration < args.critic_warmup
-    for _ in range(args.epochs):
-        for _ in range(max(1, len(buffer) // args.minibatch)):
-            losses = loss_fn(buffer.sample())
-            critic_loss, actor_loss = losses["loss_critic"], losses["loss_objective"]
-            if not (torch.isfinite(critic_loss) and torch.isfinite(actor_loss)):
-                raise FloatingPointError(f"loss diverged (actor {actor_loss.item()}, critic {critic_loss.item()})")
-            run.critic_optim.zero_grad(set_to_none=True)
-            run.actor_optim.zero_grad(set_to_none=True)
-            (critic_loss if warm else critic_loss + actor_loss).backward()
-            torch.nn.utils.clip_grad_norm_(critic.parameters(), args.grad_clip)
-            run.critic_optim.step()
-            if not warm:
-                torch.nn.utils.clip_grad_norm_(actor.trainable_parameters(), args.grad_clip)
-                run.actor_optim.step()
+    for _ in range(args.epochs * max(1, len(buffer) // args.minibatch)):
+        losses = loss_fn(buffer.sample())
+        critic_loss, actor_loss = losses["loss_critic"], losses["loss_objective"]
+        if not (torch.isfinite(critic_loss) and torch.isfinite(actor_loss)):
+            raise FloatingPointError(f"loss diverged (actor {actor_loss.item()}, critic {critic_loss.item()})")
+        if args.target_kl is not None and not warm and float(losses["kl_approx"]) > args.target_kl:
             stats.append(losses.detach())
+            break  # DPPO's early stop: the chain has moved far enough from the one that collected
+        run.critic_optim.zero_grad(set_to_none=True)
+        run.actor_optim.zero_grad(set_to_none=True)
+        (critic_loss if warm else critic_loss + actor_loss).backward()
+        torch.nn.utils.clip_grad_norm_(critic.parameters(), args.grad_clip)
+        run.critic_optim.step()
+        if not warm:
+            torch.nn.utils.clip_grad_norm_(actor.trainable_parameters(), args.grad_clip)
+            run.actor_optim.step()
+        stats.append(losses.detach())
     return batch, (torch.stack(stats).mean() if stats else None)
 
 
@@ -372,7 +379,7 @@ def _learner(args: FinetuneArgs, run: _Run, device: str):
               deactivate_vmap=True)
     buffer = ReplayBuffer(storage=LazyTensorStorage(args.frames_per_batch, device=device),
                           sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
-    return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon)
+    return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon, step_discount=args.step_discount)
 
 
 def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:

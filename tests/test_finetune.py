@@ -470,3 +470,39 @@ def test_a_run_prints_its_recipe_and_saves_the_settings_it_used(tmp_path, capsys
     assert "reward=progress" in line and "min_std=0.02" in line and "frames_per_batch" not in line  # given by flag
     saved = json.loads((tmp_path / "ft" / "run.json").read_text())["args"]
     assert (saved["reward"], saved["ft_steps"], saved["frames_per_batch"]) == ("progress", 3, 8)
+
+
+def test_the_denoising_discount_weighs_the_early_steps_less():
+    policy = tiny_policy()
+    actor = ChainActor(policy, ft_steps=3)
+    env = ChunkEnv(policy)
+    critic = Critic(actor, env.observation_space["state"].shape[0])
+    loss_fn = DPPOLoss(actor, critic, normalize_advantage=False, step_discount=0.5)
+    torch.testing.assert_close(loss_fn.step_weights, torch.tensor([0.25, 0.5, 1.0]))
+    td = actor(obs_batch(env, [0, 1]))
+    td["state"] = torch.zeros(2, env.observation_space["state"].shape[0])
+    td["advantage"], td["value_target"] = torch.ones(2, 1), torch.zeros(2, 1)
+    # ratios of 1 (the chain is scored by the weights that drew it): the surrogate is the weights' mean
+    assert float(loss_fn(td)["loss_objective"]) == pytest.approx(-(0.25 + 0.5 + 1.0) / 3, abs=1e-5)
+
+
+def test_target_kl_stops_an_iterations_epochs_before_the_chain_moves_too_far(tmp_path, monkeypatch):
+    from safetensors.torch import load_file
+
+    calls = []
+    forward = DPPOLoss.forward
+
+    def far(self, td):  # every minibatch reports a KL above the target
+        out = forward(self, td)
+        calls.append(1)
+        out["kl_approx"] = torch.tensor(1.0)
+        return out
+
+    monkeypatch.setattr(DPPOLoss, "forward", far)
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
+                       num_envs=2, epochs=3, minibatch=4, critic_warmup=0, eval_every=0, max_episode_steps=16,
+                       progress=False, target_kl=0.5))
+    assert len(calls) == 2  # one minibatch per iteration, of the 6 (3 epochs x 2) it would run
+    pre, ft = (load_file(tmp_path / d / "model.safetensors") for d in ("pre", "ft/checkpoint"))
+    assert all(torch.equal(pre[k], ft[k]) for k in pre if k.startswith("net.fine_head."))  # no update was taken
