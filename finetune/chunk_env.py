@@ -9,9 +9,9 @@ policy conditions on, so a policy call is a pure function of it:
     pixels        (To, C, H, W, 3) uint8   pixel policies (C cameras), with agent_pos (To, Dp) float32
     bank_entries  (C, D) float32           the memory bank of this episode's executed chunks, encoded by
     bank_count    (1,) int64               the checkpoint's frozen chunk encoder; emptied at reset
-    state         (k,) float32             privileged state for the critic, where the task exposes it
+    state         (k,) float32             the critic's: privileged state where the task exposes it
                                            (PushT: agent, block, goal; ALOHA: joints, objects, stages
-                                           done), and the share of the time limit left
+                                           done), then the share of the time limit left (alone elsewhere)
 
 Episode seeds: with ``seeds=(first, stride)`` the env plays seeds first, first + stride, ... (a reset
 without a seed takes the next; one before any step replays the current), and ``info["episode_seed"]``
@@ -156,9 +156,8 @@ class ChunkEnv(gym.Env):
             raise ValueError(f"reward 'progress' needs the task's progress (PushT's coverage, ALOHA's stages), "
                              f"which {env_id} does not give")
         self._phi = 0.0
-        state = self._state(obs, info)
-        if state is not None:
-            obs_spaces["state"] = spaces.Box(-np.inf, np.inf, state.shape, np.float32)
+        self.privileged = privileged_state(obs, info) is not None  # else the state is the time left alone
+        obs_spaces["state"] = spaces.Box(-np.inf, np.inf, self._state(obs, info).shape, np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
         self._history: deque = deque(maxlen=(To - 1) * cfg.obs_stride + 1)
         self._bank = MemoryBank(1, cfg.bank_size, cfg.width, cfg.bank_strategy)
@@ -176,17 +175,15 @@ class ChunkEnv(gym.Env):
             out["agent_pos"] = np.stack([a for _, a in frames])
         out["bank_entries"] = self._bank.entries[0].numpy().copy()
         out["bank_count"] = self._bank.count.numpy().copy()
-        state = self._state(obs, info)
-        if state is not None:
-            out["state"] = state
+        out["state"] = self._state(obs, info)
         return out
 
-    def _state(self, obs, info: dict) -> np.ndarray | None:
+    def _state(self, obs, info: dict) -> np.ndarray:
+        """The privileged state, where the task gives one, and always last the share of the time left (1
+        without a time limit)."""
         state = privileged_state(obs, info)
-        if state is None:
-            return None
-        left = 1.0 - self._t / self._limit if self._limit else 1.0  # always last; 1 without a time limit
-        return np.append(state, np.float32(left))
+        left = np.float32(1.0 - self._t / self._limit if self._limit else 1.0)
+        return np.append(np.zeros(0, np.float32) if state is None else state, left).astype(np.float32)
 
     def reset(self, *, seed=None, options=None):
         if seed is not None:

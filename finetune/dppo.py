@@ -200,34 +200,33 @@ class ChainActor(nn.Module):
 
 
 class Critic(nn.Module):
-    """V(s) on the privileged state (``state``) when the env gives it; else on the frozen backbone's
-    pooled latents of the observation (detached). ``in_keys`` are what it reads.
+    """V(s) on the chunk env's ``state``: the privileged state where the task gives one; else the frozen
+    backbone's pooled latents of the observation (detached) beside the state, which then holds the time
+    left alone (``latents``). ``in_keys`` are what it reads.
 
-    The chunk env's state ends with the share of the time limit left; V is scaled by it, so a state
-    at the limit is worth 0 and the bootstrap at a time-limit end is anchored."""
+    The state ends with the share of the time limit left; V is scaled by it, so a state at the limit is
+    worth 0 and the bootstrap at a time-limit end is anchored."""
 
-    def __init__(self, actor: ChainActor, state_dim: int | None, width: int = 256):
+    def __init__(self, actor: ChainActor, state_dim: int, width: int = 256, latents: bool = False):
         super().__init__()
         self._actor = [actor]  # a list, not a submodule: the actor's weights are not the critic's
-        self.use_state = state_dim is not None
-        if self.use_state:
-            self.in_keys = ["state"]
-        else:
-            self.in_keys = ["observation"] if actor.cfg.obs_mode == "lowdim" else ["pixels", "agent_pos"]
-        dim = state_dim if self.use_state else actor.cfg.width
+        self.latents = latents
+        obs_keys = ["observation"] if actor.cfg.obs_mode == "lowdim" else ["pixels", "agent_pos"]
+        self.in_keys = (obs_keys if latents else []) + ["state"]
+        dim = state_dim + (actor.cfg.width if latents else 0)
         self.net = nn.Sequential(nn.Linear(dim, width), nn.Tanh(), nn.Linear(width, width), nn.Tanh(), nn.Linear(width, 1))
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        if self.use_state:
-            x = inputs[0]
-            return self.net(x.float()) * x[..., -1:].float()  # (..., 1), 0 with no time left
-        else:
+        state = inputs[-1].float()
+        x = state
+        if self.latents:
+            obs = inputs[:-1]
             # GAE may pass (B, T, ...) before each env's (To, C, H, W, 3) pixels or (To, d) observations
-            lead = inputs[0].shape[: -5 if self.in_keys[0] == "pixels" else -2]
-            flat = TensorDict({k: v.reshape(-1, *v.shape[len(lead):]) for k, v in zip(self.in_keys, inputs)}, [])
+            lead = obs[0].shape[: -5 if self.in_keys[0] == "pixels" else -2]
+            flat = TensorDict({k: v.reshape(-1, *v.shape[len(lead):]) for k, v in zip(self.in_keys, obs)}, [])
             _, context = self._actor[0].condition(flat)
-            x = context.flatten(1, 2).mean(1).reshape(*lead, -1)
-        return self.net(x.float())  # (..., 1)
+            x = torch.cat([context.flatten(1, 2).mean(1).reshape(*lead, -1).float(), state], dim=-1)
+        return self.net(x) * state[..., -1:]  # (..., 1), 0 with no time left
 
     def module(self):
         """As a torchrl ``TensorDictModule`` writing ``state_value``, for GAE."""

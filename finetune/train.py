@@ -251,9 +251,9 @@ def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
     from finetune.chunk_env import ChunkEnv
 
     probe = ChunkEnv(policy, args.task, args.reward, args.max_episode_steps)  # one env, for the state's size
-    state_space = probe.observation_space.get("state")
+    state_dim, privileged = probe.observation_space["state"].shape[-1], probe.privileged
     probe.close()
-    critic = Critic(actor, state_space.shape[-1] if state_space is not None else None).to(device)
+    critic = Critic(actor, state_dim, latents=not privileged).to(device)
     env_id = policy.cfg.env_id if args.task is None else __import__("hgar_env").env_id(args.task)
     return _Run(args, out, source, policy, actor, critic, env_id, device)
 

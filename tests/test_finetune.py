@@ -506,3 +506,17 @@ def test_target_kl_stops_an_iterations_epochs_before_the_chain_moves_too_far(tmp
     assert len(calls) == 2  # one minibatch per iteration, of the 6 (3 epochs x 2) it would run
     pre, ft = (load_file(tmp_path / d / "model.safetensors") for d in ("pre", "ft/checkpoint"))
     assert all(torch.equal(pre[k], ft[k]) for k in pre if k.startswith("net.fine_head."))  # no update was taken
+
+
+def test_without_a_privileged_state_the_critic_reads_the_latents_and_the_time_left():
+    policy = tiny_policy()
+    actor = ChainActor(policy)
+    env = ChunkEnv(policy, max_episode_steps=40)
+    assert env.privileged  # PushT's; a task without one has the time left alone as its state
+    critic = Critic(actor, 1, latents=True)
+    assert critic.in_keys == ["observation", "state"]
+    obs = torch.as_tensor(np.stack([env.reset(seed=s)[0]["observation"] for s in range(6)])).view(2, 3, 2, 20)
+    time_left = torch.tensor([1.0, 0.5, 0.0]).expand(2, 3)[..., None]
+    v = critic(obs, time_left)  # GAE's (envs, time) lead dimensions
+    assert v.shape == (2, 3, 1) and torch.all(v[:, 2] == 0)  # no time left: worth 0
+    assert not torch.allclose(v[0, 0], v[1, 0])  # the observation reaches it
