@@ -83,3 +83,29 @@ def test_eval_reports_stage_wise_completion_with_intervals(lowdim, tmp_path):
     k = sum(e["stages"]["mouse_on_pad"] for e in res["episodes"])
     assert res["metrics"]["stage_ci95"]["mouse_on_pad"] == list(wilson(k, 2))
     assert f"| stage 1, mouse_on_pad: completed (with every earlier stage) | {k}/2" in (out / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("task", ["aloha-placement", "aloha-drawer", "aloha-towel"])
+def test_every_aloha_tasks_observations_take_the_path_its_dataset_was_written_with(task, tmp_path):
+    """The config that training derives from a dataset (observation_spec) reads the env's observations as
+    the dataset stores them, in both modes; one expert episode per task."""
+    import hgar_env
+    from hgar_policy.config import preset
+    from hgar_policy.data import agent_pos, fit_normalizer, observation_spec
+
+    collect(task, 1, tmp_path / "d.zarr", obs_size=32, progress=False)
+    demos = dataset.load(tmp_path / "d.zarr")
+    env_id = hgar_env.env_id(task)
+    for mode in ("lowdim", "pixels"):
+        cfg = preset("tiny", obs_mode=mode, env_id=env_id, patch_size=2, **observation_spec(demos.data, mode))
+        policy = HGARPolicy(cfg, fit_normalizer(demos, cfg))
+        env = gym.make(env_id, obs_type=policy.obs_type, image_size=32)
+        obs, _ = env.reset(seed=int(demos.meta["episode_seeds"][0]))
+        checked = policy._check_obs(obs)
+        if mode == "lowdim":
+            np.testing.assert_array_equal(checked, demos.data["state"][0].astype(np.float32))
+        else:
+            images, joints = checked
+            np.testing.assert_array_equal(images[0], demos.data["img"][0])
+            np.testing.assert_array_equal(images[1], demos.data["img_left_wrist"][0])
+            np.testing.assert_array_equal(joints, agent_pos(demos.data)[0])
