@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage
+from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 
 class Budget(NamedTuple):
@@ -204,11 +204,7 @@ def write_report(out: Path, task: str, budget: str) -> Path:
               f"- `hgar eval --policy {out / 'finetune' / 'checkpoint'} --episodes 200`: the fine-tuned policy on more seeds",
               f"- `hgar pretrain --task {task} --data {out / 'demos.zarr'} --steps 8000`: a longer pretraining",
               f"- `hgar finetune --checkpoint {out / 'pretrain' / 'checkpoint'} --minutes 30`: a longer fine-tuning"]
-    report = out / "report.md"
-    tmp = report.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(report)
-    return report
+    return write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
 def cli(args: QuickstartArgs) -> int:

@@ -43,9 +43,15 @@ class RunState:
         self._write()
 
     def _write(self) -> None:
-        tmp = self.file.with_name(self.file.name + ".tmp")
-        tmp.write_text(json.dumps({"settings": self.settings, "done": self.done}, indent=1))
-        tmp.replace(self.file)
+        write_text(self.file, json.dumps({"settings": self.settings, "done": self.done}, indent=1))
+
+
+def write_text(path: Path, text: str) -> Path:
+    """``text`` into ``path`` through a temporary file and a rename: never half-written."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
 
 
 def run_stages(state: RunState, work: list[tuple[str, str, Callable[[], object]]], always: tuple[str, ...] = ()) -> float:

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage
+from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 STATE_FILE = "study.json"
 
@@ -221,12 +221,8 @@ def write_table(args: StudyArgs, out: Path) -> Path:
         ax.set_xlim(0, 1)
         ax.set_xlabel(f"{args.task}, {args.episodes} seeds")
         ax.legend(fontsize=7)
-    (out / "table.json").write_text(json.dumps(table, indent=1))
-    path = out / "table.md"
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
-    return path
+    write_text(out / "table.json", json.dumps(table, indent=1))
+    return write_text(out / "table.md", "\n".join(lines) + "\n")
 
 
 def cli(args: StudyArgs) -> int:
