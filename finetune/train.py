@@ -32,7 +32,9 @@ STATE = "finetune_state.pt"
 RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "iterations", "eval_every", "progress"}
 LOG_COLUMNS = ["iteration", "time/elapsed_s", "train/env_steps", "train/chunks", "train/episodes",
                "train/success_rate", "train/return", "train/reward_per_chunk", "train/kl", "train/clip_fraction",
-               "train/value_mse", "train/value_ev", "eval/success_rate", "eval/score"]
+               "train/value_mse", "train/value_ev", "eval/success_rate", "eval/score",
+               # where each iteration's wall time goes: collecting its chunks, the PPO update, the evaluation
+               "time/collect_s", "time/update_s", "time/eval_s"]
 
 
 @dataclass
@@ -332,10 +334,11 @@ class _Log:
     def first_evaluation(self, m: dict) -> None:
         """The row of the evaluation before any update (iteration 0)."""
         self._write([0, round(time.perf_counter() - self.start, 1), 0, 0, 0, "", "", "", "", "", "", "",
-                     m["success_rate"], m.get("score", "")])
+                     m["success_rate"], m.get("score", ""), "", "", ""])
 
-    def iteration(self, batch, stats, ev: dict) -> None:
-        """One iteration's row: the training rollouts' episodes, the losses, the evaluation if one ran."""
+    def iteration(self, batch, stats, ev: dict, seconds: tuple[float, float, float]) -> None:
+        """One iteration's row: the training rollouts' episodes, the losses, the evaluation if one ran, and
+        the seconds spent collecting, updating and evaluating."""
         run = self.run
         nxt = batch["next"]
         done = nxt["done"].reshape(-1)
@@ -345,7 +348,8 @@ class _Log:
         keys = ("kl_approx", "clip_fraction", "value_mse", "value_explained_variance")
         losses = [float(stats[k]) for k in keys] if stats is not None else [""] * 4
         self._write([run.iteration, round(time.perf_counter() - self.start, 1), run.frames, len(batch), episodes,
-                     success, ret, float(nxt["reward"].mean()), *losses, ev.get("success_rate", ""), ev.get("score", "")])
+                     success, ret, float(nxt["reward"].mean()), *losses, ev.get("success_rate", ""), ev.get("score", ""),
+                     *(round(x, 2) for x in seconds)])
         if ev:
             plot_curve(run.out / "log.csv", run.out / "curve.png")
         self.bar.update(1)
@@ -442,7 +446,9 @@ def train(args: FinetuneArgs) -> dict:
             run.checkpoint()  # so that a run stopped in its first iteration still leaves a loadable checkpoint
             if args.eval_every > 0:
                 log.first_evaluation(run.evaluate())
+        ready = time.perf_counter()
         for batch in collector:
+            collected = time.perf_counter()
             if run.iteration >= args.iterations:
                 break
             run.note_seeds(batch)
@@ -450,9 +456,12 @@ def train(args: FinetuneArgs) -> dict:
             collector.update_policy_weights_()
             run.iteration += 1
             run.frames += int(batch["next", "executed_steps"].sum())
+            updated = time.perf_counter()
             evaluate = args.eval_every > 0 and (run.iteration % args.eval_every == 0 or run.iteration == args.iterations)
-            log.iteration(batch, stats, run.evaluate() if evaluate else {})
+            ev = run.evaluate() if evaluate else {}
+            log.iteration(batch, stats, ev, (collected - ready, updated - collected, time.perf_counter() - updated))
             run.checkpoint()
+            ready = time.perf_counter()
             if args.minutes is not None and time.perf_counter() - start > 60 * args.minutes:
                 result["stopped"] = "minutes"
                 break

@@ -470,6 +470,10 @@ def test_a_run_prints_its_recipe_and_saves_the_settings_it_used(tmp_path, capsys
     assert "reward=progress" in line and "min_std=0.02" in line and "frames_per_batch" not in line  # given by flag
     saved = json.loads((tmp_path / "ft" / "run.json").read_text())["args"]
     assert (saved["reward"], saved["ft_steps"], saved["frames_per_batch"]) == ("progress", 3, 8)
+    import csv
+
+    last = list(csv.DictReader(open(tmp_path / "ft" / "log.csv")))[-1]  # where the iteration's time went
+    assert float(last["time/collect_s"]) > 0 and float(last["time/update_s"]) > 0 and float(last["time/eval_s"]) >= 0
 
 
 def test_the_denoising_discount_weighs_the_early_steps_less():
