@@ -109,3 +109,20 @@ def test_every_aloha_tasks_observations_take_the_path_its_dataset_was_written_wi
             np.testing.assert_array_equal(images[0], demos.data["img"][0])
             np.testing.assert_array_equal(images[1], demos.data["img_left_wrist"][0])
             np.testing.assert_array_equal(joints, agent_pos(demos.data)[0])
+
+
+def test_an_aloha_policy_fine_tunes_with_the_stages_as_its_progress(lowdim, tmp_path):
+    import csv
+
+    from finetune.chunk_env import ChunkEnv
+    from finetune.train import FinetuneArgs, train
+
+    env = ChunkEnv(lowdim, max_episode_steps=16)
+    assert env.privileged and env.observation_space["state"].shape == (7 + 7 + 1 + 1,)  # joints, mouse, stages, time
+    lowdim.save_pretrained(tmp_path / "pre")
+    result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1,
+                                frames_per_batch=8, num_envs=2, minibatch=4, epochs=1, critic_warmup=0, eval_every=1,
+                                eval_episodes=1, max_episode_steps=16, progress=False))
+    assert result["stopped"] == "done" and result["env_steps"] > 0
+    rows = list(csv.DictReader(open(tmp_path / "ft" / "log.csv")))
+    assert rows[-1]["eval/success_rate"] != ""  # evaluated through hgar eval's code on the ALOHA env
