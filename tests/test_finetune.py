@@ -317,11 +317,14 @@ def test_same_seed_gives_the_same_fine_tuned_weights(tmp_path):
                            frames_per_batch=8, num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0,
                            max_episode_steps=24, progress=False, reward="dense", seed=seed))
         weights = load_file(tmp_path / name / "checkpoint" / "model.safetensors")
-        rows = [row.split(",")[2:] for row in (tmp_path / name / "log.csv").read_text().splitlines()[1:]]
+        import csv
+
+        with open(tmp_path / name / "log.csv", newline="") as f:  # every column but the wall times
+            rows = [{k: v for k, v in r.items() if not k.startswith("time/")} for r in csv.DictReader(f)]
         return weights, rows
 
     (a, log_a), (b, log_b), (c, _) = run("a", 0), run("b", 0), run("c", 1)
-    assert log_a == log_b  # env steps, episodes, returns, KL, ... (the elapsed time aside)
+    assert log_a == log_b  # env steps, episodes, returns, KL, ... (the wall times aside)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert any(not torch.equal(a[k], c[k]) for k in a)
 
