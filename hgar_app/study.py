@@ -17,6 +17,7 @@ its 95 % Wilson interval, score with a 95 % bootstrap interval, each variant's c
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -116,7 +117,8 @@ class StudyArgs:
 
 
 def _slug(name: str) -> str:
-    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-").replace("--", "-")
+    """A variant's directory name: its name in lower case, each run of other characters one dash."""
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
 
 
 def stage_args(args: StudyArgs, variant: Variant):

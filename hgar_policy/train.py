@@ -197,6 +197,12 @@ def train_vae(vae, sources: list[tuple[np.ndarray, np.ndarray]], args: TrainArgs
     return {"vae/rec_mse": float(info["rec"])}
 
 
+def _per_step(tokens: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """One camera's tokens per step: a camera's own frames are already (no copy); the goal image's, one
+    per episode, are repeated over its steps."""
+    return tokens if len(tokens) == len(at) else tokens[at]
+
+
 def encode_frames(vae, frames: np.ndarray, patch: int, device, batch: int = 256) -> np.ndarray:
     """All frames -> observation tokens (T, N, Dt), once, so that H-GAR training never runs the VAE."""
     from hgar_policy.vae import images_to_tensor, patchify
@@ -371,7 +377,8 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
             p.requires_grad_(False)
         policy.vae.eval()
         # each step's tokens: each camera's, side by side (T, cameras x tokens_per_image, Dt)
-        tokens = np.concatenate([encode_frames(policy.vae, im, cfg.patch_size, device)[at] for im, at in cameras], axis=1)
+        tokens = np.concatenate([_per_step(encode_frames(policy.vae, im, cfg.patch_size, device), at)
+                                 for im, at in cameras], axis=1)
     train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
     val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
     ema = copy.deepcopy(policy).eval()
