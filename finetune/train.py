@@ -272,12 +272,27 @@ def _collector(args: FinetuneArgs, run: _Run):
     if args.num_collectors > 1:
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
+        if not _atomic_weight_sync():
+            import torchrl
+
+            raise ValueError(f"--num-collectors {args.num_collectors} needs torchrl 0.15's atomic weight sync, so that "
+                             f"no worker acts with half-updated weights; this environment has torchrl {torchrl.__version__} "
+                             "(LeRobot's venv: torch 2.10 gets torchrl 0.14). Use --num-collectors 1")
+
         # workers act with the weights of the last update_policy_weights_(), never a half-updated mix
         collector = Collector(env_fns, run.actor, num_collectors=args.num_collectors, sync=True,
                               weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kw)
     else:
         collector = Collector(env_fns[0](), run.actor, **kw)
     return collector  # not collector.set_seed: each env plays its own episode seeds (make_env)
+
+
+def _atomic_weight_sync() -> bool:
+    import inspect
+
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    return "atomic" in inspect.signature(SharedMemWeightSyncScheme.__init__).parameters
 
 
 def _update(args: FinetuneArgs, run: _Run, batch, gae, buffer, loss_fn):

@@ -11,6 +11,9 @@ the last action) where ours stores the T seen before each action, and any of the
 are deterministic, the replay is the episode, and one that does not end as the recording did (another
 length, or success where it had none) is refused with the episode named. The dataset is written beside
 its place and renamed into it when complete.
+
+LeRobot (``--format lerobot``): a LeRobotDataset v3.0 written by LeRobot's own code; ``hgar import``
+reads it back (``hgar_env.lerobot_format``).
 """
 
 from __future__ import annotations
@@ -36,18 +39,27 @@ class ExportArgs:
 
     data: str
     """the dataset to export (written by hgar collect)"""
-    format: Literal["minari"] = "minari"
-    """minari: a Minari dataset (pip install -e ".[minari]")"""
-    out: str = "runs/minari"
-    """the Minari datasets root it goes into (set MINARI_DATASETS_PATH to it to load the dataset)"""
+    format: Literal["minari", "lerobot"] = "minari"
+    """minari: a Minari dataset (pip install -e ".[minari]"); lerobot: a LeRobotDataset v3.0 (pip install -e ".[lerobot]" in a venv of its own: README, LeRobot)"""
+    out: str | None = None
+    """minari: the Minari datasets root it goes into (set MINARI_DATASETS_PATH to it to load the dataset), default runs/minari; lerobot: the dataset's root directory, default runs/lerobot/<task>"""
     dataset_id: str | None = None
-    """the dataset's id (default: hgar/<task>/expert-v0)"""
+    """the dataset's id (default: minari hgar/<task>/expert-v0, lerobot hgar/<task>)"""
     obs_type: str = "state"
-    """the env observation the episodes are replayed with, as gym.make(..., obs_type=...) takes it"""
+    """minari: the env observation the episodes are replayed with, as gym.make(..., obs_type=...) takes it"""
+    video: bool = False
+    """lerobot: the frames as AV1 videos, as LeRobot's own datasets are (lossy; off: lossless PNG frames)"""
+    env_state: bool = False
+    """lerobot: the object state as observation.environment_state too, which LeRobot policies then read as an input (off: only in the hgar.state column)"""
     overwrite: bool = False
     """replace a dataset of this id already in --out"""
     progress: bool = True
     """show a progress bar"""
+
+    def __post_init__(self):
+        if self.out is None:
+            name = Path(self.data).name.removesuffix(".zarr")
+            self.out = "runs/minari" if self.format == "minari" else f"runs/lerobot/{name}"
 
 
 def replay(env: gym.Env, seed: int, actions: np.ndarray, success: bool) -> dict:
@@ -144,6 +156,15 @@ def _create(dataset_id: str, episodes: list[dict], env: gym.Env, demos, args: Ex
 
 
 def cli(args: ExportArgs) -> int:
+    if args.format == "lerobot":
+        from hgar_env.lerobot_format import export_lerobot
+
+        repo_id = export_lerobot(args)
+        print(f"hgar export: wrote the LeRobotDataset {repo_id} into {args.out}")
+        print(f"next: python -c \"from lerobot.datasets.lerobot_dataset import LeRobotDataset as D; "
+              f"print(D('{repo_id}', root='{args.out}'))\"; lerobot-train --dataset.repo_id={repo_id} "
+              f"--dataset.root={args.out} ...; hgar import --data {args.out} --out <a .zarr>")
+        return 0
     dataset_id = export_minari(args)
     print(f"hgar export: wrote the Minari dataset {dataset_id} into {args.out}")
     print(f"next: MINARI_DATASETS_PATH={args.out} python -c \"import minari; d = minari.load_dataset('{dataset_id}'); "

@@ -10,8 +10,9 @@ seed, so an episode depends on its seed alone: the metrics are identical with 1 
 async. An env whose seeds are used up is reset with its last seed and idles; its steps are not counted.
 
 Policies: an H-GAR checkpoint directory, ``expert`` (the task's scripted expert), ``random`` (uniform
-actions), or any object with ``select_action(obs, episode_start)`` or SB3's ``predict(obs, state,
-episode_start, deterministic)`` (through the Python function).
+actions), ``lerobot:<dir>`` (a LeRobot policy, run by LeRobot's code: ``hgar_policy.lerobot_agent``), or
+any object with ``select_action(obs, episode_start)`` or SB3's ``predict(obs, state, episode_start,
+deterministic)`` (through the Python function).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ class Agent:
     """``start(i, seed)`` when env i begins an episode; ``act(obs, infos, active) -> (num_envs, Da)``."""
 
     obs_type = "state"
+    env_kwargs: dict = {}  # what the env must be made with for this agent (image size, cameras)
 
     def start(self, i: int, seed: int) -> None: ...
 
@@ -132,6 +134,8 @@ def make_agent(policy, env_id: str, obs_type: str | None = None, batch_invariant
     -> (agent, description)."""
     if isinstance(policy, HGARPolicy):
         return HGARAgent(policy, batch_invariant, keep_frames), {"kind": "hgar", **_describe(policy)}
+    if isinstance(policy, Agent):  # an adapter already made (a LeRobot policy)
+        return policy, policy.describe()
     if isinstance(policy, (str, Path)) and str(policy) == "expert":
         return ExpertAgent(env_id), {"kind": "expert"}
     if isinstance(policy, (str, Path)) and str(policy) == "random":
@@ -201,7 +205,7 @@ def run_episodes(agent: Agent, env_id: str, seeds: list[int], num_envs: int = 1,
         raise ValueError(f"vectorization must be one of {', '.join(VECTORIZATIONS)}, got {vectorization!r}")
     num_envs = max(1, min(num_envs, len(seeds)))
     record = set(seeds[:video_episodes])
-    kwargs = {"obs_type": agent.obs_type, **(env_kwargs or {})}
+    kwargs = {"obs_type": agent.obs_type, **agent.env_kwargs, **(env_kwargs or {})}
     if record:
         kwargs["render_mode"] = "rgb_array"
     spec = gym.spec(env_id)
@@ -329,7 +333,13 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     if num_envs < 1:
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     path = None
-    if isinstance(policy, (str, Path)) and str(policy) not in ("expert", "random"):
+    if isinstance(policy, (str, Path)) and str(policy).startswith("lerobot:"):
+        from hgar_policy.lerobot_agent import PREFIX, LeRobotAgent
+
+        if task is None:
+            raise ValueError("give the task (--task) for a LeRobot policy")
+        policy = LeRobotAgent(str(policy)[len(PREFIX):], hgar_env.env_id(task), device)
+    elif isinstance(policy, (str, Path)) and str(policy) not in ("expert", "random"):
         path = Path(policy)
         if not path.exists():
             raise FileNotFoundError(f"no policy at {path}: give an H-GAR checkpoint directory, 'expert' or 'random'")
@@ -429,7 +439,7 @@ class EvalArgs:
     """``hgar eval``'s options."""
 
     policy: str
-    """an H-GAR checkpoint directory, 'expert' (the task's scripted expert) or 'random'"""
+    """an H-GAR checkpoint directory, 'expert' (the task's scripted expert), 'random', or lerobot:DIR (a LeRobot pretrained_model directory; needs --task)"""
     task: str | None = None
     """task name or env id (default: the checkpoint's; needed for expert and random)"""
     episodes: int = EPISODES
@@ -468,7 +478,11 @@ class EvalArgs:
         if self.out is None:
             from hgar_policy.runs import run_name
 
-            name = self.policy if self.policy in ("expert", "random") else run_name(self.policy)
+            lerobot = self.policy.startswith("lerobot:")
+            if lerobot and self.task is None:
+                raise ValueError("give the task (--task) for a LeRobot policy")
+            name = self.policy if self.policy in ("expert", "random") else \
+                "lerobot-" + run_name(self.policy.removeprefix("lerobot:")) if lerobot else run_name(self.policy)
             self.out = str(Path("runs/eval") / f"{name}-{self.task or 'own'}")
 
 

@@ -283,12 +283,17 @@ def test_a_checkpoint_without_a_refiner_is_refused():
 
 @pytest.mark.parametrize("collectors", [1, 2])
 def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
+    from finetune.train import _atomic_weight_sync
     from hgar_policy.evaluate import evaluate
 
     tiny_policy().save_pretrained(tmp_path / "pre")
     args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
                         num_envs=2, num_collectors=collectors, epochs=1, minibatch=4, critic_warmup=1, eval_every=2,
                         eval_episodes=2, max_episode_steps=24, progress=False, reward="dense")
+    if collectors > 1 and not _atomic_weight_sync():  # torchrl 0.14 (LeRobot's venv): refused, by name
+        with pytest.raises(ValueError, match="--num-collectors 2 needs torchrl 0.15's atomic weight sync"):
+            train(args)
+        return
     result = train(args)
     assert result["stopped"] == "done" and result["iterations"] == 2 and result["env_steps"] > 0
     loaded = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")

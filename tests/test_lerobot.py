@@ -1,0 +1,167 @@
+"""LeRobot: ``hgar export/import --format lerobot`` through LeRobot's own dataset code, and a LeRobot
+Diffusion Policy trained by ``lerobot-train`` and evaluated by ``hgar eval --policy lerobot:DIR``.
+
+All but the first tests need the ``lerobot`` package, which lives in a venv of its own (README, LeRobot;
+``.ci/run`` makes one and runs this file there)."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from hgar_env import dataset
+from hgar_env.collect import collect
+from hgar_policy.lerobot_agent import plan
+
+
+def _feature(*shape):
+    return SimpleNamespace(shape=shape)
+
+
+def test_a_policy_s_inputs_map_to_the_env_s_observation_or_are_refused_by_name():
+    obs_type, kwargs, sources = plan("HGAR-PushT-v0", {"observation.image": _feature(3, 84, 84),
+                                                       "observation.state": _feature(2)})
+    assert obs_type == "pixels_agent_pos" and kwargs == {"observation_width": 84, "observation_height": 84}
+    assert sources["observation.image"] == "pixels" and sources["observation.state"] == "agent_pos"
+    obs_type, kwargs, sources = plan("HGAR-AlohaMouse-v0", {"observation.images.top": _feature(3, 96, 96),
+                                                            "observation.state": _feature(7),
+                                                            "observation.environment_state": _feature(7)})
+    assert obs_type == "pixels_agent_pos" and kwargs == {"image_size": 96, "cameras": ("top",), "environment_state": True}
+    assert sources["observation.images.top"] == "pixels_top"
+    assert plan("HGAR-AlohaMouse-v0", {"observation.state": _feature(7),
+                                       "observation.environment_state": _feature(7)})[0] == "state"
+    with pytest.raises(ValueError, match="cannot provide the LeRobot policy's inputs observation.velocity: "
+                                         ".*the policy reads observation.image, observation.velocity"):
+        plan("HGAR-PushT-v0", {"observation.image": _feature(3, 96, 96), "observation.velocity": _feature(2)})
+    with pytest.raises(ValueError, match=r"inputs observation.images.front"):
+        plan("HGAR-AlohaMouse-v0", {"observation.images.front": _feature(3, 96, 96)})
+    with pytest.raises(ValueError, match=r"observation.image \[3, 96, 64\]"):
+        plan("HGAR-PushT-v0", {"observation.image": _feature(3, 96, 64)})
+
+
+lerobot = pytest.importorskip("lerobot", reason="LeRobot lives in a venv of its own (README, LeRobot)")
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+from hgar_env.export import ExportArgs  # noqa: E402
+from hgar_env.lerobot_format import ImportArgs, export_lerobot, import_lerobot  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    collect("pusht", 2, root / "pusht.zarr", progress=False)
+    collect("aloha-mouse", 2, root / "mouse.zarr", progress=False)
+    return root
+
+
+def _export(src: Path, out: Path, **kw) -> LeRobotDataset:
+    repo_id = export_lerobot(ExportArgs(data=str(src), format="lerobot", out=str(out), progress=False, **kw))
+    return LeRobotDataset(repo_id, root=out)
+
+
+def _assert_same(a: dataset.Demos, b: dataset.Demos):
+    assert a.attrs == b.attrs and sorted(a.data) == sorted(b.data) and sorted(a.meta) == sorted(b.meta)
+    np.testing.assert_array_equal(a.episode_ends, b.episode_ends)
+    for key in a.data:
+        assert a.data[key].dtype == b.data[key].dtype, key
+        np.testing.assert_array_equal(a.data[key], b.data[key], err_msg=key)
+    for key in a.meta:
+        np.testing.assert_array_equal(a.meta[key], b.meta[key], err_msg=key)
+
+
+@pytest.mark.parametrize("task, images", [("pusht", {"img": "observation.image"}),
+                                          ("aloha-mouse", {"img": "observation.images.top",
+                                                           "img_left_wrist": "observation.images.left_wrist"})])
+def test_lerobot_reads_our_export_and_an_import_gives_our_dataset_back_exactly(collected, tmp_path, task, images):
+    src = collected / ("pusht.zarr" if task == "pusht" else "mouse.zarr")
+    ours = dataset.load(src)
+    ds = _export(src, tmp_path / "lr", env_state=True)
+    assert ds.num_episodes == 2 and ds.num_frames == ours.n_steps and ds.meta.info["codebase_version"] == "v3.0"
+    aloha = task != "pusht"
+    assert ds.fps == (50 if aloha else 10)
+    agent = ours.data["agent_pos"] if aloha else ours.data["state"][:, :2].astype(np.float32)
+    for i in (0, int(ours.episode_ends[0]), ours.n_steps - 1):  # the first frame, the second episode's, the last
+        item = ds[i]
+        episode = int(np.searchsorted(ours.episode_ends, i, side="right"))
+        assert int(item["episode_index"]) == episode
+        assert int(item["frame_index"]) == i - (int(ours.episode_ends[episode - 1]) if episode else 0)
+        for mine, key in images.items():
+            assert tuple(item[key].shape) == (3, 96, 96)
+            np.testing.assert_array_equal(np.round(item[key].permute(1, 2, 0).numpy() * 255), ours.data[mine][i])
+        np.testing.assert_array_equal(item["observation.state"].numpy(), agent[i])
+        np.testing.assert_array_equal(item["observation.environment_state"].numpy(),
+                                      ours.data["state"][i, agent.shape[1]:].astype(np.float32))
+        np.testing.assert_array_equal(item["action"].numpy(), ours.data["action"][i])
+        assert item["task"] == ours.attrs["instructions"][0]
+    last = ds[ours.n_steps - 1]
+    assert bool(last["next.done"]) and bool(last["next.success"]) == bool(ours.meta["episode_success"][-1])
+    import_lerobot(ImportArgs(data=str(tmp_path / "lr"), out=str(tmp_path / "back.zarr"), progress=False))
+    _assert_same(ours, dataset.load(tmp_path / "back.zarr"))
+
+
+def test_an_export_is_atomic_and_never_overwrites_unasked(collected, tmp_path):
+    out = tmp_path / "lr"
+    _export(collected / "pusht.zarr", out)
+    before = (out / "meta" / "info.json").read_text()
+    with pytest.raises(ValueError, match="exists; pass --overwrite"):
+        _export(collected / "pusht.zarr", out)
+    _export(collected / "pusht.zarr", out, overwrite=True)
+    assert (out / "meta" / "info.json").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lr"]  # no temporary left beside it
+
+
+def test_a_foreign_dataset_imports_for_its_task_and_a_mismatch_names_the_keys(collected, tmp_path):
+    theirs = tmp_path / "theirs"
+    _export(collected / "mouse.zarr", theirs, env_state=True)
+    for f in (theirs / "meta").glob("hgar*"):  # what a dataset not written by us lacks
+        f.unlink()
+    with pytest.raises(ValueError, match="not written by hgar export: give the task"):
+        import_lerobot(ImportArgs(data=str(theirs), out=str(tmp_path / "x.zarr")))
+    with pytest.raises(ValueError, match=r"does not fit HGAR-PushT-v0: it needs action \[2\], observation.state \[2\], "
+                                         r"observation.image; it lacks or differs in action, observation.state, "
+                                         r"observation.image \(it holds observation.images.top"):
+        import_lerobot(ImportArgs(data=str(theirs), out=str(tmp_path / "x.zarr"), task="pusht"))
+    import_lerobot(ImportArgs(data=str(theirs), out=str(tmp_path / "m.zarr"), task="aloha-mouse"))
+    ours, back = dataset.load(collected / "mouse.zarr"), dataset.load(tmp_path / "m.zarr")
+    for key in ("img", "img_left_wrist", "agent_pos", "state", "action", "reward"):  # the stages are not theirs
+        np.testing.assert_array_equal(back.data[key], ours.data[key], err_msg=key)
+    assert list(back.meta["episode_seeds"]) == [-1, -1]  # unknown
+    np.testing.assert_array_equal(back.meta["episode_success"], ours.meta["episode_success"])
+    with pytest.raises(FileNotFoundError, match="not a LeRobotDataset"):
+        import_lerobot(ImportArgs(data=str(tmp_path), out=str(tmp_path / "y.zarr"), task="pusht"))
+
+
+def test_a_lerobot_diffusion_policy_trained_by_lerobot_train_is_evaluated_by_hgar_eval(collected, tmp_path):
+    """LeRobot's own training script, a Diffusion Policy small enough for a CPU, a few steps on our export;
+    then ``hgar eval --policy lerobot:DIR``: valid metrics, and episodes that depend on their seeds alone."""
+    _export(collected / "pusht.zarr", tmp_path / "lr")
+    train = shutil.which("lerobot-train", path=str(Path(sys.executable).parent))
+    cmd = [train, "--dataset.repo_id=hgar/pusht", f"--dataset.root={tmp_path / 'lr'}", "--policy.type=diffusion",
+           "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.down_dims=[32,64]",
+           "--policy.diffusion_step_embed_dim=32", "--policy.num_inference_steps=4", "--steps=2", "--batch_size=4",
+           "--save_freq=2", "--eval_freq=0", "--num_workers=0", "--wandb.enable=false",
+           f"--output_dir={tmp_path / 'dp'}"]
+    subprocess.run(cmd, check=True, capture_output=True, env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"})
+    model = tmp_path / "dp" / "checkpoints" / "last" / "pretrained_model"
+    from hgar_policy.evaluate import evaluate
+
+    runs = []
+    for num_envs in (1, 2):
+        runs.append(evaluate(f"lerobot:{model}", "pusht", episodes=2, num_envs=num_envs, max_episode_steps=12,
+                             videos=0, progress=False, out=tmp_path / f"eval{num_envs}"))
+    m = runs[0]["metrics"]
+    assert 0 <= m["success_rate"] <= 1 and 0 <= m["score"] <= 1 and m["episodes"] == 2
+    assert runs[0]["policy"]["kind"] == "lerobot:diffusion" and runs[0]["policy"]["n_action_steps"] == 8
+    assert [e["length"] for e in runs[0]["episodes"]] == [12, 12] or m["success_rate"] > 0
+    assert runs[0]["episodes"] == runs[1]["episodes"]  # 1 or 2 envs: the same episodes
+    assert json.loads((tmp_path / "eval1" / "results.json").read_text())["metrics"] == m
+    with pytest.raises(ValueError, match=r"the LeRobot policy's actions have shape \(2,\); HGAR-AlohaMouse-v0 takes \(7,\)"
+                                         r"|cannot provide the LeRobot policy's inputs"):
+        evaluate(f"lerobot:{model}", "aloha-mouse", episodes=1, videos=0, progress=False)
+    with pytest.raises(FileNotFoundError, match="no LeRobot policy at"):
+        evaluate(f"lerobot:{tmp_path}", "pusht", episodes=1, videos=0, progress=False)
