@@ -205,7 +205,8 @@ class _Run:
         from hgar_policy.runs import replace_dir
 
         tmp = self.out / "checkpoint.tmp-finetune"
-        self.finetuned_policy().save_pretrained(tmp)
+        self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
+                                                      "command": "hgar finetune (run.json holds its settings)"})
         torch.save({"critic": self.critic.state_dict(), "base_iaar": self.actor.base_iaar.state_dict(),
                     "base_head": self.actor.base_head.state_dict(), "actor_optim": self.actor_optim.state_dict(),
                     "critic_optim": self.critic_optim.state_dict(), "torch_rng": torch.get_rng_state(),

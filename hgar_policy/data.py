@@ -94,7 +94,7 @@ class TrainingData:
                  obs_tokens: np.ndarray | None = None):
         """``obs_tokens`` (T, N, Dt): per-step observation tokens (VAE latents for pixels); for lowdim
         they are built here from the state."""
-        self.cfg = cfg
+        self.cfg, self.episodes = cfg, episodes
         norm = lambda key, a: normalizer.normalize(key, torch.as_tensor(a, dtype=torch.float32)).numpy()  # noqa: E731
         if obs_tokens is None:
             if cfg.obs_mode != "lowdim":

@@ -340,9 +340,12 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
             raise ValueError("give the task (--task) for a LeRobot policy")
         policy = LeRobotAgent(str(policy)[len(PREFIX):], hgar_env.env_id(task), device)
     elif isinstance(policy, (str, Path)) and str(policy) not in ("expert", "random"):
-        path = Path(policy)
+        from hgar_policy.hub import resolve
+
+        path = resolve(policy)  # a directory, or a Hub repo id's snapshot
         if not path.exists():
-            raise FileNotFoundError(f"no policy at {path}: give an H-GAR checkpoint directory, 'expert' or 'random'")
+            raise FileNotFoundError(f"no policy at {path}: give an H-GAR checkpoint directory, a Hub repo id, "
+                                    "lerobot:DIR, 'expert' or 'random'")
         policy = HGARPolicy.from_pretrained(path, env_id=hgar_env.env_id(task) if task else None, device=device)
     if task is None and not isinstance(policy, HGARPolicy):
         raise ValueError("give the task (--task) for a policy that is not an H-GAR checkpoint")
@@ -390,6 +393,10 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     }
     if out is not None:
         report.write_run(results, recordings, Path(out), getattr(policy, "cfg", None), fvd_i3d)
+        if path is not None:  # the checkpoint's model card lists its evaluations
+            from hgar_policy.hub import record_evaluation
+
+            record_evaluation(path, policy.cfg, results)
     return results
 
 

@@ -254,10 +254,13 @@ class HGARPolicy(nn.Module):
         return self.select_action(observation, episode_start), None
 
     # -- checkpoints ----------------------------------------------------------------------------------
-    def save_pretrained(self, directory: str | os.PathLike) -> Path:
-        """config.json + model.safetensors + normalizer.safetensors, written to a temporary directory
+    def save_pretrained(self, directory: str | os.PathLike, card: dict | None = None) -> Path:
+        """config.json + model.safetensors + normalizer.safetensors + the model card (README.md, with
+        ``card``'s lines on the run that made it: ``hgar_policy.hub``), written to a temporary directory
         beside ``directory`` and renamed into place."""
         from safetensors.torch import save_file
+
+        from hgar_policy.hub import write_card
 
         directory = Path(directory)
         directory.parent.mkdir(parents=True, exist_ok=True)
@@ -266,15 +269,25 @@ class HGARPolicy(nn.Module):
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         save_file(state, str(tmp / WEIGHTS), metadata={"type": "hgar-policy", "version": "1"})
         self.normalizer.save(tmp / NORMALIZER)
+        write_card(tmp, self.cfg, card)
         replace_dir(tmp, directory)
         return directory
 
+    def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
+        """Upload this policy as a checkpoint (model card included) to the Hub repo ``repo_id``."""
+        from hgar_policy.hub import push_to_hub
+
+        return push_to_hub(self, repo_id, private=private, token=token)
+
     @classmethod
     def from_pretrained(cls, directory: str | os.PathLike, env_id: str | None = None, device="cpu") -> "HGARPolicy":
-        """Load a checkpoint; with ``env_id``, refuse one trained for another task."""
+        """Load a checkpoint: a directory, or a Hub repo id (``user/name[@revision]``, from the local cache
+        first: ``hgar_policy.hub``); with ``env_id``, refuse one trained for another task."""
         from safetensors.torch import load_file
 
-        directory = Path(directory)
+        from hgar_policy.hub import resolve
+
+        directory = resolve(directory)
         for name in (CONFIG, WEIGHTS, NORMALIZER):
             if not (directory / name).exists():
                 raise FileNotFoundError(f"{directory}: not an H-GAR checkpoint (missing {name})")

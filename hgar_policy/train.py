@@ -272,6 +272,7 @@ class _Trainer:
         self.amp = autocast_dtype(args.amp, device)
         self.step = 0
         self.best_val = math.inf  # the lowest held-out action error so far (its EMA policy is in best/)
+        self.last_val = math.inf
 
     def train_step(self) -> tuple[torch.Tensor, dict]:
         args = self.args
@@ -312,6 +313,7 @@ class _Trainer:
         its best checkpoint) the same policy as ``out/best``, hard-linked: it costs no space until a later
         checkpoint replaces these files."""
         best = val <= self.best_val  # a tie goes to the later, longer-trained policy
+        self.last_val = val
         if best:
             self.best_val = val  # saved with the trainer state, for a resumed run
         self.checkpoint(out)
@@ -324,10 +326,21 @@ class _Trainer:
                     shutil.copy2(out / "checkpoint" / name, tmp / name)
             replace_dir(tmp, out / "best")
 
+    def card(self) -> dict:
+        """The model card's lines on this run."""
+        args = self.args
+        card = {"data": f"{args.data} ({len(self.train_data.episodes)} episodes trained on, "
+                        f"{len(self.val_data.episodes)} held out)",
+                "budget": f"{self.step} of {args.steps} optimiser steps, batch {args.batch_size}, lr {args.lr:g}"}
+        if math.isfinite(self.best_val):
+            card["held-out action error (val/action_l2, EMA weights)"] = \
+                f"{self.last_val:.4g} at the last validation, best {self.best_val:.4g}"
+        return card
+
     def checkpoint(self, out: Path) -> None:
         """The EMA policy and the trainer state, into ``out/checkpoint`` in one rename."""
         tmp = out / "checkpoint.tmp-policy"
-        self.ema.save_pretrained(tmp)
+        self.ema.save_pretrained(tmp, self.card())
         torch.save(self.state(), tmp / STATE)
         replace_dir(tmp, out / "checkpoint")
 

@@ -53,3 +53,21 @@ def test_an_existing_export_is_refused_and_a_replay_that_diverges_is_named(demos
     env = gym.make("HGAR-PushT-M-v0", obs_type="state")
     with pytest.raises(ValueError, match="the replay of seed 1 ended .*without the recorded success|ended at step"):
         replay(env, 1, ep["action"], True)  # another seed's start: the recorded actions do not finish it
+
+
+def test_minari_reads_an_aloha_export_with_its_stages_env(tmp_path, monkeypatch):
+    out = tmp_path / "mouse.zarr"
+    collect("aloha-mouse", 1, out, progress=False)
+    root = tmp_path / "minari"
+    dataset_id = export_minari(ExportArgs(data=str(out), out=str(root), progress=False))
+    assert dataset_id == "hgar/aloha-mouse/expert-v0"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    loaded = minari.load_dataset(dataset_id)
+    ours = dataset.load(out)
+    ep, mine = next(loaded.iterate_episodes()), ours.episode(0)
+    np.testing.assert_array_equal(ep.actions, mine["action"])
+    # obs_type "state": joints and object state, which our data/state holds side by side
+    np.testing.assert_array_equal(ep.observations["agent_pos"][:-1], mine["agent_pos"])
+    np.testing.assert_array_equal(np.concatenate([ep.observations["agent_pos"], ep.observations["environment_state"]],
+                                                 axis=1)[:-1], mine["state"])
+    assert ep.terminations[-1] and loaded.recover_environment().spec.id == "HGAR-AlohaMouse-v0"
