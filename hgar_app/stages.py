@@ -105,7 +105,8 @@ def train_stage(args) -> None:
 
 
 def evaluate_stage(policy, task: str, out: Path, ev_kw: dict) -> None:
-    """``hgar eval`` of ``policy`` (a checkpoint, "expert" or "random") into the run directory ``out``."""
+    """``hgar eval`` of ``policy`` (a checkpoint, "expert", "random" or "lerobot:DIR") into the run directory ``out``."""
     from hgar_policy.evaluate import evaluate
 
-    evaluate(policy if policy in ("expert", "random") else Path(policy), task, out=out, **ev_kw)
+    named = policy in ("expert", "random") or str(policy).startswith("lerobot:")
+    evaluate(policy if named else Path(policy), task, out=out, **ev_kw)

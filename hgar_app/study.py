@@ -28,18 +28,23 @@ STATE_FILE = "study.json"
 
 
 class Variant(NamedTuple):
-    """One row: an H-GAR ablation (``hgar_policy.config.ABLATIONS``) to train, or a reference policy."""
+    """One row: an H-GAR ablation (``hgar_policy.config.ABLATIONS``) to train, a LeRobot policy type to
+    train with LeRobot's own code, or a reference policy."""
     name: str
     ablation: str | None = None  # None: ``policy`` is evaluated as it is
     policy: str | None = None  # "expert" or "random"
     paper: str = ""  # what the paper's table reports for this row
+    lerobot: str | None = None  # a LeRobot policy type ("diffusion"), trained by lerobot-train
+
+
+DIFFUSION_POLICY = Variant("Diffusion Policy (LeRobot)", lerobot="diffusion",
+                           paper="Diffusion Policy-C: PushT 0.91, PushT-M 0.68")
 
 
 # The paper's tables (H-GAR, arXiv:2511.17079): the rows each compares, with its figures for reference.
 STUDIES = {
     "table1": ("Table 1: H-GAR against a UVA-like model (H-GAR without GOS and IAAR, the paper's own account of "
-               "the difference) and the ends of the scale; the paper's Diffusion Policy-C row needs the LeRobot "
-               "path (not yet here)", [
+               "the difference) and the ends of the scale; with --lerobot-steps, LeRobot's Diffusion Policy too", [
                    Variant("scripted expert", policy="expert"),
                    Variant("H-GAR", "full", paper="PushT 0.99, PushT-M 0.90"),
                    Variant("UVA-like (no GOS, no IAAR)", "no-gos-no-iaar", paper="UVA: PushT 0.96, PushT-M 0.85"),
@@ -65,12 +70,16 @@ class Budget(NamedTuple):
     steps: int  # pretraining steps per variant
     episodes: int  # evaluation seeds per variant
     max_steps: int | None  # evaluation episode limit (None: the env's)
+    lerobot: tuple[str, ...] = ()  # lerobot-train's options for the size of its Diffusion Policy
 
 
 BUDGETS = {
-    # 1,000 demonstrations and 6,600 steps: PushT's 30-minute low-dim row (70 %); 100 seeds, as the issue asks
-    "default": Budget(1000, 6600, 100, None),
-    "smoke": Budget(3, 4, 2, 24),  # every stage in about a minute; its numbers mean nothing
+    # 1,000 demonstrations and 6,600 steps: PushT's 30-minute low-dim row (70 %); 100 seeds, as the issue asks.
+    # LeRobot's Diffusion Policy at a CPU's size: a 3-level U-Net of (64, 128, 256), 10 inference steps
+    "default": Budget(1000, 6600, 100, None, ("--policy.down_dims=[64,128,256]", "--policy.num_inference_steps=10",
+                                               "--batch_size=64")),
+    "smoke": Budget(3, 4, 2, 24, ("--policy.down_dims=[32,64]", "--policy.diffusion_step_embed_dim=32",
+                                  "--policy.num_inference_steps=4", "--batch_size=4")),  # its numbers mean nothing
 }
 
 
@@ -96,6 +105,8 @@ class StudyArgs:
     """what the policies observe"""
     num_envs: int = 2
     """envs per evaluation"""
+    lerobot_steps: int = 0
+    """table1: also train LeRobot's Diffusion Policy for this many steps with lerobot-train on the demonstrations exported to LeRobot's format, and evaluate it through hgar eval --policy lerobot: (run the study in LeRobot's venv: README, LeRobot); 0: no such row"""
     out: str | None = None
     """run directory (default: runs/study/<name>-<task>, or <name>-<task>-<budget> for other budgets)"""
     overwrite: bool = False
@@ -111,6 +122,9 @@ class StudyArgs:
         for name in ("steps", "demos", "episodes", "num_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.lerobot_steps < 0 or (self.lerobot_steps and self.name != "table1"):
+            raise ValueError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 only "
+                             f"(got {self.lerobot_steps} for {self.name})")
         if self.out is None:
             suffix = "" if self.budget == "default" else f"-{self.budget}"
             self.out = f"runs/study/{self.name}-{self.task}{suffix}"
@@ -132,12 +146,57 @@ def stage_args(args: StudyArgs, variant: Variant):
                      val_every=max(1, args.steps // 4), amp=False, progress=False)
 
 
+def variants_of(args: StudyArgs) -> list[Variant]:
+    title, variants = STUDIES[args.name]
+    return variants + ([DIFFUSION_POLICY] if args.lerobot_steps else [])
+
+
+def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
+    """LeRobot's own training script on the exported demonstrations, into ``out`` (its output directory;
+    a run interrupted before the end is started again: lerobot-train resumes only from its own config)."""
+    import shutil
+    import subprocess
+    import sys
+
+    from hgar_env.lerobot_format import _lerobot
+
+    _lerobot()  # a missing LeRobot is said before anything runs
+    train = shutil.which("lerobot-train", path=str(Path(sys.executable).parent)) or shutil.which("lerobot-train")
+    shutil.rmtree(out, ignore_errors=True)
+    device = "cuda" if __import__("torch").cuda.is_available() else "cpu"
+    cmd = [train, f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", "--policy.type=diffusion",
+           f"--policy.device={device}", "--policy.push_to_hub=false", f"--steps={args.lerobot_steps}",
+           f"--save_freq={args.lerobot_steps}", "--eval_freq=0", "--num_workers=0", "--wandb.enable=false",
+           f"--seed={0}", *BUDGETS[args.budget].lerobot, f"--output_dir={out}"]
+    log = out.with_name(out.name + ".log")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as f:
+        done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**__import__("os").environ,
+                                                                          "HF_HUB_OFFLINE": "1"})
+    if done.returncode != 0:
+        raise ValueError(f"lerobot-train failed (exit {done.returncode}); its output is in {log}")
+
+
+def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:
+    from hgar_env.export import ExportArgs
+    from hgar_env.lerobot_format import export_lerobot
+
+    data, train_dir = out / "demos-lerobot", out / slug / "lerobot-train"
+    export = ExportArgs(data=str(out / "demos.zarr"), format="lerobot", out=str(data), overwrite=True,
+                        images=args.obs_mode == "pixels", env_state=args.obs_mode == "lowdim", progress=False)
+    return [("export lerobot", "export the demonstrations to LeRobot's format", lambda: export_lerobot(export)),
+            (f"pretrain {slug}", f"train {v.name} ({args.lerobot_steps} lerobot-train steps)",
+             lambda: lerobot_train_stage(args, data, train_dir)),
+            f"lerobot:{train_dir / 'checkpoints' / 'last' / 'pretrained_model'}"]
+
+
 def run(args: StudyArgs) -> Path:
     """Run (or resume) the study; returns the table's path."""
     import hgar_env
 
     name, out = args.name, Path(args.out)
-    title, variants = STUDIES[name]
+    title, _ = STUDIES[name]
+    variants = variants_of(args)
     b = BUDGETS[args.budget]
     ev_kw = dict(episodes=args.episodes, seed_start=args.seed_start, num_envs=args.num_envs, videos=0,
                  progress=False, max_episode_steps=b.max_steps)
@@ -152,11 +211,14 @@ def run(args: StudyArgs) -> Path:
              lambda: collect_stage(args.task, args.demos, out / "demos.zarr"))]
     for v in variants:
         slug = _slug(v.name)
+        policy = v.policy or str(out / slug / "pretrain" / "checkpoint")
         if v.ablation is not None:
             pre = stage_args(args, v)
             work.append((f"pretrain {slug}", f"pretrain {v.name} ({v.ablation}, {args.steps} steps)",
                          lambda pre=pre: train_stage(pre)))
-        policy = v.policy or str(out / slug / "pretrain" / "checkpoint")
+        elif v.lerobot is not None:
+            *stages, policy = _lerobot_stages(args, out, v, slug)
+            work += stages
         work.append((f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
                      lambda p=policy, s=slug: evaluate_stage(p, args.task, out / s / "eval", ev_kw)))
     work.append(("table", "write the table", lambda: write_table(args, out)))
@@ -176,13 +238,13 @@ def bootstrap_ci(values, n: int = 2000, seed: int = 0) -> tuple[float, float]:
 
 def rows(args: StudyArgs, out: Path) -> list[dict]:
     """Each variant's figures from its evaluation's results.json."""
-    title, variants = STUDIES[args.name]
     table = []
-    for v in variants:
+    for v in variants_of(args):
         results = json.loads((out / _slug(v.name) / "eval" / "results.json").read_text())
         m = results["metrics"]
         scores = [e["score"] for e in results["episodes"]] if "score" in m else None
-        table.append({"variant": v.name, "ablation": v.ablation or v.policy, "episodes": m["episodes"],
+        table.append({"variant": v.name, "ablation": v.ablation or v.policy or f"lerobot:{v.lerobot}",
+                      "episodes": m["episodes"],
                       "success": m["success_rate"], "success_ci95": m["success_ci95"],
                       "score": m.get("score"), "score_ci95": bootstrap_ci(scores) if scores else None,
                       "paper": v.paper})
@@ -208,7 +270,12 @@ def write_table(args: StudyArgs, out: Path) -> Path:
                      f"{r['paper'] or '-'} |")
     lines += ["", "Two rows whose intervals overlap are not told apart by these seeds.", "",
               f"Reproduce: `hgar study {args.name} --task {args.task} --budget {args.budget} --steps {args.steps} "
-              f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}`", "", "![table](table.png)"]
+              f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}"
+              + (f" --lerobot-steps {args.lerobot_steps}" if args.lerobot_steps else "") + "`", "",
+              "![table](table.png)"]
+    if args.lerobot_steps:
+        lines[4:4] = [f"LeRobot's Diffusion Policy: {args.lerobot_steps} steps of `lerobot-train` with "
+                      f"{' '.join(BUDGETS[args.budget].lerobot)} (its output in `{_slug(DIFFUSION_POLICY.name)}/`).", ""]
     with figure(out / "table.png") as (_, ax):
         y = list(range(len(table)))[::-1]
         for yi, r in zip(y, table):

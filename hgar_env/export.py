@@ -49,6 +49,8 @@ class ExportArgs:
     """minari: the env observation the episodes are replayed with, as gym.make(..., obs_type=...) takes it"""
     video: bool = False
     """lerobot: the frames as AV1 videos, as LeRobot's own datasets are (lossy; off: lossless PNG frames)"""
+    images: bool = True
+    """lerobot: the camera frames (off: a low-dim dataset, as LeRobot's pusht_keypoints, which an import gives back without them)"""
     env_state: bool = False
     """lerobot: the object state as observation.environment_state too, which LeRobot policies then read as an input (off: only in the hgar.state column)"""
     overwrite: bool = False

@@ -75,12 +75,12 @@ def camera_keys(aloha: bool) -> dict[str, str]:
 
 
 # -- export -------------------------------------------------------------------------------------------
-def features(demos: dataset.Demos, aloha: bool, video: bool, env_state: bool) -> tuple[dict, dict]:
+def features(demos: dataset.Demos, aloha: bool, video: bool, env_state: bool, images: bool = True) -> tuple[dict, dict]:
     """(LeRobot features, our array -> (its column, its per-step shape)) for ``demos``."""
     data = demos.data
     feats, columns = {}, {}
     for ours, key in camera_keys(aloha).items():
-        if ours in data:
+        if ours in data and images:
             feats[key] = {"dtype": "video" if video else "image", "shape": tuple(data[ours].shape[1:]),
                           "names": ["height", "width", "channel"]}
             columns[ours] = (key, data[ours].shape[1:])
@@ -97,7 +97,7 @@ def features(demos: dataset.Demos, aloha: bool, video: bool, env_state: bool) ->
     feats["next.done"] = {"dtype": "bool", "shape": (1,), "names": None}
     feats["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
     for ours, array in data.items():  # the rest of ours, in its own dtype
-        if ours not in columns:
+        if ours not in columns and ours not in camera_keys(aloha):
             key = f"hgar.{ours}"
             feats[key] = {"dtype": str(array.dtype), "shape": (int(np.prod(array.shape[1:], dtype=int)),), "names": None}
             columns[ours] = (key, array.shape[1:])
@@ -138,7 +138,7 @@ def export_lerobot(args) -> str:
     final = Path(args.out)
     if final.exists() and not args.overwrite:
         raise ValueError(f"{final} exists; pass --overwrite to replace it")
-    feats, columns = features(demos, aloha, args.video, args.env_state)
+    feats, columns = features(demos, aloha, args.video, args.env_state, args.images)
     env = gym.make(env_id)
     fps = int(env.metadata["render_fps"])
     env.close()

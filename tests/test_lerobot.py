@@ -165,3 +165,18 @@ def test_a_lerobot_diffusion_policy_trained_by_lerobot_train_is_evaluated_by_hga
         evaluate(f"lerobot:{model}", "aloha-mouse", episodes=1, videos=0, progress=False)
     with pytest.raises(FileNotFoundError, match="no LeRobot policy at"):
         evaluate(f"lerobot:{tmp_path}", "pusht", episodes=1, videos=0, progress=False)
+
+
+def test_table1_with_lerobot_s_diffusion_policy_row_runs_every_stage(tmp_path):
+    """``hgar study table1 --lerobot-steps N``: the demonstrations exported, LeRobot's Diffusion Policy
+    trained by lerobot-train on them and evaluated beside H-GAR on the same seeds (a smoke budget)."""
+    from hgar_app.study import StudyArgs, run
+
+    table = run(StudyArgs("table1", task="pusht", budget="smoke", lerobot_steps=2, out=str(tmp_path / "s")))
+    text = table.read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| Diffusion Policy (LeRobot) |"))
+    assert "`lerobot:diffusion`" in row and "Diffusion Policy-C: PushT 0.91" in row
+    assert "--lerobot-steps 2" in text and "2 steps of `lerobot-train`" in text
+    results = json.loads((tmp_path / "s" / "diffusion-policy-lerobot" / "eval" / "results.json").read_text())
+    assert results["policy"]["kind"] == "lerobot:diffusion" and results["metrics"]["episodes"] == 2
+    assert results["policy"]["inputs"] == ["observation.state", "observation.environment_state"]  # low-dim
