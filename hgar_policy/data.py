@@ -67,9 +67,11 @@ def observation_spec(data: dict[str, np.ndarray], obs_mode: str, goal_image: boo
     ``goal_image``: pixels also read PushT-M's goal image as a second camera."""
     aloha = is_aloha_layout(data)
     cameras = ("pixels_top", "pixels_left_wrist") if aloha else ("pixels",)
-    pixels = {"image_size": data["img"].shape[1]} if obs_mode == "pixels" else {}
-    return {**pixels, "lowdim_dim": lowdim_obs({k: v[:1] for k, v in data.items()}).shape[1],
-            "agent_pos_dim": agent_pos(data).shape[1], "action_dim": data["action"].shape[1],
+    # pixels: the image size; low-dim: the vector's length (a pixel dataset may lack what it is made of,
+    # as an imported LeRobotDataset without the block pose does)
+    mode = {"image_size": data["img"].shape[1]} if obs_mode == "pixels" else \
+        {"lowdim_dim": lowdim_obs({k: v[:1] for k, v in data.items()}).shape[1]}
+    return {**mode, "agent_pos_dim": agent_pos(data).shape[1], "action_dim": data["action"].shape[1],
             "state_keys": ("agent_pos", "environment_state") if aloha else (),
             "cameras": (tuple(c for c in cameras if image_key(c) in data) + ((GOAL_CAMERA,) if goal_image else ())
                         if obs_mode == "pixels" else ("pixels",))}

@@ -136,6 +136,26 @@ def test_a_foreign_dataset_imports_for_its_task_and_a_mismatch_names_the_keys(co
         import_lerobot(ImportArgs(data=str(tmp_path), out=str(tmp_path / "y.zarr"), task="pusht"))
 
 
+def test_a_foreign_pusht_dataset_without_the_block_pose_trains_pixels_and_says_what_low_dim_lacks(collected, tmp_path):
+    from hgar_env.dataset import DatasetError
+    from hgar_policy.data import observation_spec, required_arrays
+
+    theirs = tmp_path / "theirs"  # as LeRobot's own lerobot/pusht: frames, the agent, actions, rewards
+    _export(collected / "pusht.zarr", theirs)
+    for f in (theirs / "meta").glob("hgar*"):
+        f.unlink()
+    import_lerobot(ImportArgs(data=str(theirs), out=str(tmp_path / "p.zarr"), task="pusht"))
+    back, ours = dataset.load(tmp_path / "p.zarr"), dataset.load(collected / "pusht.zarr")
+    assert sorted(back.data) == ["action", "img", "reward", "state"]
+    np.testing.assert_array_equal(back.data["img"], ours.data["img"])
+    np.testing.assert_array_equal(back.data["state"], ours.data["state"][:, :2].astype(np.float32))
+    back.require(required_arrays("pixels", aloha=False, goal=False), "pixels")
+    spec = observation_spec(back.data, "pixels")
+    assert spec["image_size"] == 96 and spec["agent_pos_dim"] == 2 and spec["cameras"] == ("pixels",)
+    with pytest.raises(DatasetError, match="lacks data/keypoint, which low-dim"):
+        back.require(required_arrays("lowdim", aloha=False, goal=False), "low-dim training")
+
+
 def test_a_lerobot_diffusion_policy_trained_by_lerobot_train_is_evaluated_by_hgar_eval(collected, tmp_path):
     """LeRobot's own training script, a Diffusion Policy small enough for a CPU, a few steps on our export;
     then ``hgar eval --policy lerobot:DIR``: valid metrics, and episodes that depend on their seeds alone."""
