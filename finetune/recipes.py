@@ -35,12 +35,26 @@ PUSHT = Recipe(
     tasks=("HGAR-PushT-v0",),
 )
 
+# The ALOHA tasks: PushT's recipe with a std floor 4 x smaller. Joint targets tolerate far less noise than
+# PushT's agent target: on the mouse low-dim checkpoint (6,000 steps, 70 % on seeds 100000-100049), the
+# stochastic chain's training rollouts succeeded in 0 of 10 episodes (seeds 300000-300009) at PushT's floor
+# of 0.02, and at 0.01, against 6/10 for the deterministic chain, 6/10 at 0.005 and 7/10 at 0.002; a
+# 20-minute run at 0.02 collected 0 % success and no reward at all. Its fine-tuning gain is not measured yet.
+ALOHA = Recipe(
+    name="aloha-k3-floor0.005",
+    settings={**PUSHT.settings, "min_std": 0.005},
+    evidence=("PushT's recipe (" + PUSHT.name + ") with the std floor at 0.005, the largest of 0.002 / 0.005 / 0.01 / "
+              "0.02 at which the mouse policy's training rollouts keep its deterministic success (6/10, 7/10, 0/10, "
+              "0/10 on seeds 300000-300009); the fine-tuning gain is not measured yet (issue 17)"),
+    tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
+)
+
 # What a task without its own measured recipe gets: PushT's, since it is the only one measured to improve
 # a policy; its progress reward reads each task's progress (PushT's coverage, ALOHA's stages done).
 GENERIC = Recipe(name="generic (PushT's, not measured on this task)", settings=dict(PUSHT.settings),
                  evidence="none on this task: PushT's recipe, " + PUSHT.evidence)
 
-RECIPES = {task: recipe for recipe in (PUSHT,) for task in recipe.tasks}
+RECIPES = {task: recipe for recipe in (PUSHT, ALOHA) for task in recipe.tasks}
 
 
 def recipe_for(env_id: str) -> Recipe:

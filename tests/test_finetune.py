@@ -453,10 +453,12 @@ def test_resume_continues_the_episode_seeds_where_the_run_stopped(tmp_path, monk
 
 
 def test_each_task_gets_its_recipe_and_a_task_without_one_the_generic_recipe_which_says_so():
-    from finetune.recipes import GENERIC, PUSHT, recipe_for
+    from finetune.recipes import ALOHA, GENERIC, PUSHT, recipe_for
 
-    assert recipe_for("HGAR-PushT-v0") is PUSHT
-    generic = recipe_for("HGAR-AlohaMouse-v0")
+    assert recipe_for("HGAR-PushT-v0") is PUSHT and recipe_for("HGAR-AlohaMouse-v0") is ALOHA
+    assert ALOHA.settings["min_std"] == 0.005 and {k: v for k, v in ALOHA.settings.items() if k != "min_std"} == \
+        {k: v for k, v in PUSHT.settings.items() if k != "min_std"}
+    generic = recipe_for("HGAR-PushT-M-v0")
     assert generic is GENERIC and "not measured" in generic.name and generic.evidence.startswith("none on this task")
     filled, recipe = FinetuneArgs(checkpoint="c", out="o").with_recipe("HGAR-PushT-v0")
     assert recipe is PUSHT and all(getattr(filled, k) == v for k, v in PUSHT.settings.items())
