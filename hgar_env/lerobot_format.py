@@ -96,7 +96,7 @@ def features(demos: dataset.Demos, aloha: bool, video: bool, env_state: bool, im
         columns[ours] = (key, data[ours].shape[1:])
     feats["next.done"] = {"dtype": "bool", "shape": (1,), "names": None}
     feats["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
-    for ours, array in data.items():  # the rest of ours, in its own dtype
+    for ours, array in sorted(data.items()):  # the rest of ours, in its own dtype, in a fixed order
         if ours not in columns and ours not in camera_keys(aloha):
             key = f"hgar.{ours}"
             feats[key] = {"dtype": str(array.dtype), "shape": (int(np.prod(array.shape[1:], dtype=int)),), "names": None}
