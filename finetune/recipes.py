@@ -39,7 +39,9 @@ PUSHT = Recipe(
 # PushT's agent target: on the mouse low-dim checkpoint (6,000 steps, 70 % on seeds 100000-100049), the
 # stochastic chain's training rollouts succeeded in 0 of 10 episodes (seeds 300000-300009) at PushT's floor
 # of 0.02, and at 0.01, against 6/10 for the deterministic chain, 6/10 at 0.005 and 7/10 at 0.002; a
-# 20-minute run at 0.02 collected 0 % success and no reward at all. Its fine-tuning gain is not measured yet.
+# 20-minute run at 0.02 collected 0 % success and no reward at all. At 0.005, 10 minutes (20 iterations): the
+# rollouts succeed in about half the episodes, and 66 % (52-78) against 62 % (48-74) before on seeds 200000:
+# no gain measured yet.
 ALOHA = Recipe(
     name="aloha-k3-floor0.005",
     settings={**PUSHT.settings, "min_std": 0.005},
