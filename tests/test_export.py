@@ -71,3 +71,15 @@ def test_minari_reads_an_aloha_export_with_its_stages_env(tmp_path, monkeypatch)
     np.testing.assert_array_equal(np.concatenate([ep.observations["agent_pos"], ep.observations["environment_state"]],
                                                  axis=1)[:-1], mine["state"])
     assert ep.terminations[-1] and loaded.recover_environment().spec.id == "HGAR-AlohaMouse-v0"
+
+
+def test_minari_reads_a_pusht_export(tmp_path, monkeypatch):
+    out = tmp_path / "pusht.zarr"
+    collect("pusht", 1, out, progress=False)
+    dataset_id = export_minari(ExportArgs(data=str(out), out=str(tmp_path / "minari"), progress=False))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    loaded, mine = minari.load_dataset(dataset_id), dataset.load(out).episode(0)
+    ep = next(loaded.iterate_episodes())
+    np.testing.assert_array_equal(ep.actions, mine["action"])
+    np.testing.assert_allclose(ep.observations[:-1], mine["state"], atol=1e-9)  # agent, block (x, y, angle)
+    assert dataset_id == "hgar/pusht/expert-v0" and loaded.recover_environment().spec.id == "HGAR-PushT-v0"
