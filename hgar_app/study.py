@@ -154,25 +154,27 @@ def variants_of(args: StudyArgs) -> list[Variant]:
 def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
     """LeRobot's own training script on the exported demonstrations, into ``out`` (its output directory;
     a run interrupted before the end is started again: lerobot-train resumes only from its own config)."""
+    import os
     import shutil
     import subprocess
     import sys
 
-    from hgar_env.lerobot_format import _lerobot
+    import torch
 
-    _lerobot()  # a missing LeRobot is said before anything runs
+    from hgar_env.lerobot_format import lerobot_dataset_class
+
+    lerobot_dataset_class()  # a missing LeRobot is said before anything runs
     train = shutil.which("lerobot-train", path=str(Path(sys.executable).parent)) or shutil.which("lerobot-train")
     shutil.rmtree(out, ignore_errors=True)
-    device = "cuda" if __import__("torch").cuda.is_available() else "cpu"
+    device = "cuda" if torch.cuda.is_available() else "cpu"
     cmd = [train, f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", "--policy.type=diffusion",
            f"--policy.device={device}", "--policy.push_to_hub=false", f"--steps={args.lerobot_steps}",
            f"--save_freq={args.lerobot_steps}", "--eval_freq=0", "--num_workers=0", "--wandb.enable=false",
-           f"--seed={0}", *BUDGETS[args.budget].lerobot, f"--output_dir={out}"]
+           "--seed=0", *BUDGETS[args.budget].lerobot, f"--output_dir={out}"]
     log = out.with_name(out.name + ".log")
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as f:
-        done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**__import__("os").environ,
-                                                                          "HF_HUB_OFFLINE": "1"})
+        done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     if done.returncode != 0:
         raise ValueError(f"lerobot-train failed (exit {done.returncode}); its output is in {log}")
 

@@ -58,7 +58,7 @@ def _quiet() -> None:
                             category=DeprecationWarning)
 
 
-def _lerobot():
+def lerobot_dataset_class():
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
     except ImportError as err:
@@ -129,7 +129,7 @@ def export_lerobot(args) -> str:
 
     from hgar_env.collect import is_aloha
 
-    LeRobotDataset = _lerobot()
+    LeRobotDataset = lerobot_dataset_class()
     _quiet()
     demos = dataset.load(args.data)
     env_id, task = demos.attrs["env_id"], demos.attrs.get("task", "")
@@ -259,7 +259,7 @@ def _theirs(ds, env_id: str) -> dict[str, tuple[str, tuple, str]]:
 def import_lerobot(args: ImportArgs) -> Path:
     import hgar_env
 
-    LeRobotDataset = _lerobot()
+    LeRobotDataset = lerobot_dataset_class()
     _quiet()
     root = Path(args.data)
     if not (root / "meta" / "info.json").exists():

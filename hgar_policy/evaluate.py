@@ -485,11 +485,14 @@ class EvalArgs:
         if self.out is None:
             from hgar_policy.runs import run_name
 
-            lerobot = self.policy.startswith("lerobot:")
-            if lerobot and self.task is None:
-                raise ValueError("give the task (--task) for a LeRobot policy")
-            name = self.policy if self.policy in ("expert", "random") else \
-                "lerobot-" + run_name(self.policy.removeprefix("lerobot:")) if lerobot else run_name(self.policy)
+            if self.policy in ("expert", "random"):
+                name = self.policy
+            elif self.policy.startswith("lerobot:"):
+                if self.task is None:
+                    raise ValueError("give the task (--task) for a LeRobot policy")
+                name = "lerobot-" + run_name(self.policy.removeprefix("lerobot:"))
+            else:
+                name = run_name(self.policy)
             self.out = str(Path("runs/eval") / f"{name}-{self.task or 'own'}")
 
 

@@ -43,7 +43,11 @@ def resolve(name_or_path: str | os.PathLike) -> Path:
     """A checkpoint directory, or a Hub repo id's snapshot directory (the local cache first)."""
     if not is_repo_id(name_or_path):
         return Path(name_or_path)
-    hub = _hub()
+    try:
+        hub = _hub()
+    except ValueError:  # most likely a mistyped path: say both
+        raise FileNotFoundError(f"{name_or_path}: no such checkpoint directory (and, without huggingface_hub, not "
+                                "looked up as a Hub repo id: pip install -e \".[hub]\")") from None
     repo_id, _, revision = str(name_or_path).partition("@")
     try:
         return Path(hub.snapshot_download(repo_id, revision=revision or None, local_files_only=True))

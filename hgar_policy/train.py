@@ -332,7 +332,7 @@ class _Trainer:
         card = {"data": f"{args.data} ({len(self.train_data.episodes)} episodes trained on, "
                         f"{len(self.val_data.episodes)} held out)",
                 "budget": f"{self.step} of {args.steps} optimiser steps, batch {args.batch_size}, lr {args.lr:g}"}
-        if math.isfinite(self.best_val):
+        if math.isfinite(self.last_val):  # a validation ran in this process (a resumed run's comes later)
             card["held-out action error (val/action_l2, EMA weights)"] = \
                 f"{self.last_val:.4g} at the last validation, best {self.best_val:.4g}"
         return card

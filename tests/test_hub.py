@@ -31,6 +31,15 @@ def test_every_checkpoint_has_a_model_card_and_lists_its_evaluations(tmp_path):
     assert HGARPolicy.from_pretrained(ckpt).cfg.env_id == "HGAR-PushT-v0"  # the card is not in the way
 
 
+def test_a_mistyped_path_is_named_as_such_without_huggingface_hub(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "huggingface_hub", None)  # the default install: no hub extra
+    with pytest.raises(FileNotFoundError, match=r"runs/nothere: no such checkpoint directory \(and, without "
+                                                r"huggingface_hub, not looked up as a Hub repo id"):
+        HGARPolicy.from_pretrained("runs/nothere")
+
+
 hub = pytest.importorskip("huggingface_hub", reason="the hub extra: pip install -e \".[hub]\"")
 from huggingface_hub import constants  # noqa: E402
 
