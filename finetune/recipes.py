@@ -36,18 +36,18 @@ PUSHT = Recipe(
 )
 
 # The ALOHA tasks: PushT's recipe with a std floor 4 x smaller. Joint targets tolerate far less noise than
-# PushT's agent target: on the mouse low-dim checkpoint (6,000 steps, 70 % on seeds 100000-100049), the
-# stochastic chain's training rollouts succeeded in 0 of 10 episodes (seeds 300000-300009) at PushT's floor
-# of 0.02, and at 0.01, against 6/10 for the deterministic chain, 6/10 at 0.005 and 7/10 at 0.002; a
-# 20-minute run at 0.02 collected 0 % success and no reward at all. At 0.005, 10 minutes (20 iterations): the
+# PushT's agent target: on the mouse low-dim checkpoint (6,000 steps, 70 % on seeds 100000-100049),
+# examples/chain_noise_floor.py gives 5/10 episodes (seeds 300000-300009) for the deterministic chain, 5/10
+# at a floor of 0.002, 6/10 at 0.005, 1/10 at 0.01 and 0/10 at PushT's 0.02; a 20-minute run at 0.02
+# collected 0 % success and no reward at all. At 0.005, 10 minutes (20 iterations): the
 # rollouts succeed in about half the episodes, and 66 % (52-78) against 62 % (48-74) before on seeds 200000:
 # no gain measured yet.
 ALOHA = Recipe(
     name="aloha-k3-floor0.005",
     settings={**PUSHT.settings, "min_std": 0.005},
     evidence=("PushT's recipe (" + PUSHT.name + ") with the std floor at 0.005, the largest of 0.002 / 0.005 / 0.01 / "
-              "0.02 at which the mouse policy's training rollouts keep its deterministic success (6/10, 7/10, 0/10, "
-              "0/10 on seeds 300000-300009); the fine-tuning gain is not measured yet (issue 17)"),
+              "0.02 at which the mouse policy's training rollouts keep its deterministic success (5/10: 5/10, 6/10, 1/10, "
+              "0/10 on seeds 300000-300009, examples/chain_noise_floor.py); the fine-tuning gain is not measured yet (issue 17)"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 
