@@ -59,7 +59,7 @@ class NoiseSchedule:
     @torch.no_grad()
     def sample(self, eps_fn, shape, n_steps: int, eta: float = 0.0, generator=None, device=None,
                dtype=torch.float32, min_std: float | list[float] = 0.0, noise_clip: float | None = None,
-               return_chain: bool = False):
+               return_chain: bool = False, x_T: torch.Tensor | None = None):
         """x_0 from pure noise with ``n_steps`` respaced steps; ``eps_fn(x_t, t_tensor) -> eps``.
 
         ``generator``: None (torch's global RNG), one ``torch.Generator``, or one per batch row, so that a
@@ -69,8 +69,11 @@ class NoiseSchedule:
         noise, the chain of step means). A step whose std is 0 everywhere draws no noise. With
         ``return_chain``, returns (x_0, the chain (B, n_steps + 1, ...) from x_T to x_0, each step's
         Gaussian (mean, std floored)): each chain entry was drawn from the Gaussian of the step before it,
-        which is what RL fine-tuning scores (``finetune.dppo``)."""
-        x = randn(shape, generator, device, dtype)
+        which is what RL fine-tuning scores (``finetune.dppo``). ``x_T`` gives the initial noise instead of
+        drawing it (DSRL steers it: ``finetune.dsrl``)."""
+        if x_T is not None and tuple(x_T.shape) != tuple(shape):
+            raise ValueError(f"x_T has shape {tuple(x_T.shape)}, the sample {tuple(shape)}")
+        x = randn(shape, generator, device, dtype) if x_T is None else x_T.to(device=device, dtype=dtype)
         chain, gaussians = [x], []
         steps = self.timesteps(n_steps)
         floors = list(min_std) if isinstance(min_std, (list, tuple)) else [min_std] * n_steps

@@ -387,9 +387,10 @@ class HGARModel(nn.Module):
     # -- inference ----------------------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, obs_tokens, text, agent_pos=None, bank: MemoryBank | None = None, generator=None,
-                with_frames: bool = False):
+                with_frames: bool = False, init_noise: torch.Tensor | None = None):
         """Sample an action chunk (B, H, Da) in [-1, 1]; with ``with_frames`` also the goal and the
-        intermediate frames' tokens (B, F, N, Dt). Returns a dict."""
+        intermediate frames' tokens (B, F, N, Dt); ``init_noise`` (B, H, Da) is the chain's x_T instead of
+        a draw (DSRL's steering). Returns a dict."""
         cfg = self.cfg
         n_steps = cfg.sample_steps
         z, a_coarse = self.encode(obs_tokens, text, agent_pos)
@@ -404,7 +405,7 @@ class HGARModel(nn.Module):
         shape = (B, cfg.horizon, cfg.action_dim)
         floors = step_floors(n_steps, cfg.sample_min_std, cfg.sample_floor_steps)
         action = self.action_schedule.sample(eps_fn, shape, n_steps, cfg.sample_eta, generator, obs_tokens.device,
-                                             min_std=floors, noise_clip=cfg.sample_noise_clip).clamp(-1, 1)
+                                             min_std=floors, noise_clip=cfg.sample_noise_clip, x_T=init_noise).clamp(-1, 1)
         out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}
         if with_frames:
             # from copies of the random streams: looking at the predicted frames (videos, the prediction

@@ -65,6 +65,9 @@ class HGARPolicy(nn.Module):
         self.keep_frames = False
         self.predicted_frames: dict[int, np.ndarray] = {}  # env -> (F, H, W, 3) uint8 or (F, obs_dim) floats
         self.chunk_seconds: deque[float] = deque(maxlen=100_000)  # wall time of recent chunk predictions, per env
+        # ``steering``: None, or a callable (obs tokens (B, To, N, Dt)) -> the chain's initial noise (B, H, Da),
+        # a noise-space policy (DSRL, ``finetune.dsrl``) in place of the drawn noise; not part of the checkpoint
+        self.steering = None
 
     # -- training contract ----------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
@@ -211,8 +214,9 @@ class HGARPolicy(nn.Module):
         sel = torch.as_tensor(envs, device=device)
         bank = MemoryBank(len(envs), self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
         bank.load_state({"entries": self._bank.entries[sel], "count": self._bank.count[sel]})
+        init = self.steering(tokens) if self.steering is not None else None
         out = self.net.predict(tokens, text, agent_pos, bank=bank if self.cfg.use_bank else None,
-                               generator=self._generator(envs), with_frames=self.keep_frames)
+                               generator=self._generator(envs), with_frames=self.keep_frames, init_noise=init)
         actions = self.normalizer.unnormalize("action", out["action"]).cpu().numpy()  # (B, H, Da)
         if self.keep_frames:
             for i, frames in zip(envs, self.decode_frames(out["frames"])):
