@@ -8,9 +8,48 @@ import numpy as np
 from gymnasium import spaces
 
 from hgar_env import pusht_geometry as geom
-from hgar_env.pusht import TABLE, PushTEnv
+from hgar_env.pusht import GOAL_POSE, TABLE, PushTEnv
 
 GOAL_XY_RANGE = (156.0, 356.0)
+FRAMES = ("table", "goal")
+# in the goal frame, points lie within these bounds: |p - goal| <= sqrt(2) (356 - 0) for agent targets, and
+# sqrt(2) (512 + 121 - 156) for T keypoints (the T may hang 121 px over a wall), around PushT's goal centre
+_ACTION_REACH = math.sqrt(2) * GOAL_XY_RANGE[1]
+_POINT_REACH = math.sqrt(2) * (TABLE + geom.KEYPOINT_REACH - GOAL_XY_RANGE[0])
+
+
+def _rigid(points, angle, before, after) -> np.ndarray:
+    """rotate (points - before) by angle, then add after; (..., 2) each, angle (...)."""
+    d = points - before
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], axis=-1) + after
+
+
+def to_goal_frame(points, goal_pose) -> np.ndarray:
+    """Table points (..., 2) -> the goal frame of ``goal_pose`` ((3,), or (..., 3), one per point): the
+    rigid map that takes the episode's goal T onto PushT's fixed goal (``hgar_env.pusht.GOAL_POSE``), so
+    that a PushT-M observation reads as a PushT one with the walls moved."""
+    p = np.asarray(points, np.float64)
+    g = np.broadcast_to(np.asarray(goal_pose, np.float64), (*p.shape[:-1], 3))
+    return _rigid(p, GOAL_POSE[2] - g[..., 2], g[..., :2], np.asarray(GOAL_POSE[:2]))
+
+
+def from_goal_frame(points, goal_pose) -> np.ndarray:
+    """The inverse of ``to_goal_frame``: goal-frame points (..., 2) -> table points."""
+    p = np.asarray(points, np.float64)
+    g = np.broadcast_to(np.asarray(goal_pose, np.float64), (*p.shape[:-1], 3))
+    return _rigid(p, g[..., 2] - GOAL_POSE[2], np.asarray(GOAL_POSE[:2]), g[..., :2])
+
+
+def keypoints_in_goal_frame(obs, goal_pose) -> np.ndarray:
+    """A ``keypoints`` observation (..., 38) in the table frame -> the goal frame: the T's 9 keypoints and
+    the agent mapped by ``to_goal_frame``, the goal T's 9 keypoints then PushT's goal's (a constant)."""
+    obs = np.asarray(obs, np.float64)
+    points = obs[..., :20].reshape(*obs.shape[:-1], 10, 2)
+    goal = np.asarray(goal_pose, np.float64)
+    mapped = np.stack([to_goal_frame(points[..., i, :], goal) for i in range(10)], axis=-2)
+    fixed = np.broadcast_to(np.array(geom.keypoints(GOAL_POSE)).ravel(), (*obs.shape[:-1], 18))
+    return np.concatenate([mapped.reshape(*obs.shape[:-1], 20), fixed], axis=-1)
 
 
 class PushTMEnv(PushTEnv):
@@ -45,7 +84,13 @@ class PushTMEnv(PushTEnv):
     As ``HGAR-PushT-v0``: success (coverage > threshold) terminates, 300 steps truncate.
 
     ## Arguments
-    As ``HGAR-PushT-v0``.
+    As ``HGAR-PushT-v0``, and ``frame``: ``"table"`` (default) or ``"goal"``. In the goal frame the
+    low-dim observations (``state``, ``keypoints``) and the actions are taken through the rigid map that
+    puts the episode's goal T onto PushT's goal pose (``to_goal_frame``): the goal part of the observation
+    is then a constant, the block and agent are seen relative to the goal, and an action is a target in
+    that frame (mapped back to the table, then clipped to it). ``info`` (poses, coverage) and the images
+    stay in the table frame; the experts act in the table frame. The action space widens to
+    ``Box(-248, 760, (2,))``, the goal frame's image of the table.
 
     ## Version History
     - v0: initial release.
@@ -58,7 +103,27 @@ class PushTMEnv(PushTEnv):
     'Push the gray T block onto the target at x=..., y=..., rotated ... degrees.'
     """
 
+    def __init__(self, obs_type: str = "state", frame: str = "table", **kwargs):
+        if frame not in FRAMES:
+            raise ValueError(f"unknown frame {frame!r}; valid: {', '.join(FRAMES)}")
+        if frame == "goal" and obs_type not in ("state", "keypoints"):
+            raise ValueError(f"frame='goal' maps the low-dim observations (state, keypoints); obs_type {obs_type!r} "
+                             "holds images, which stay in the table frame")
+        self.frame = frame
+        super().__init__(obs_type=obs_type, **kwargs)
+        if frame == "goal":
+            c = GOAL_POSE[0]  # = GOAL_POSE[1]
+            self.action_space = spaces.Box(c - _ACTION_REACH, c + _ACTION_REACH, shape=(2,), dtype=np.float32)
+
+    def step(self, action):
+        act = np.asarray(action, dtype=np.float64)
+        if self.frame == "goal" and act.shape == (2,):  # PushT's step checks the shape and finiteness
+            action = from_goal_frame(act, self.goal_pose)
+        return super().step(action)
+
     def _make_observation_space(self) -> spaces.Space:
+        if self.frame == "goal":
+            return self._goal_frame_space()
         base = super()._make_observation_space()
         goal_state = spaces.Box(np.zeros(3), np.array([TABLE, TABLE, 2 * math.pi]), dtype=np.float64)
         if self.obs_type == "state":
@@ -103,8 +168,24 @@ class PushTMEnv(PushTEnv):
         )
         self._goal_pixels = None
 
+    def _goal_frame_space(self) -> spaces.Box:
+        """The goal frame's bounds: block and agent within the frame's image of the table; the goal part
+        (PushT's goal, a constant) within the table frame's own bounds."""
+        lo, hi = GOAL_POSE[0] - _POINT_REACH, GOAL_POSE[0] + _POINT_REACH
+        if self.obs_type == "state":
+            return spaces.Box(np.array([lo] * 4 + [0.0] * 4), np.array([hi] * 4 + [2 * math.pi, TABLE, TABLE, 2 * math.pi]),
+                              dtype=np.float64)
+        return spaces.Box(np.concatenate([np.full(20, lo), np.zeros(18)]), np.concatenate([np.full(20, hi), np.full(18, TABLE)]),
+                          dtype=np.float64)
+
     def _get_obs(self):
         obs = super()._get_obs()
+        if self.frame == "goal":
+            if self.obs_type == "keypoints":
+                return keypoints_in_goal_frame(np.concatenate([obs, np.zeros(18)]), self.goal_pose)
+            agent, block = to_goal_frame(obs[:2], self.goal_pose), to_goal_frame(obs[2:4], self.goal_pose)
+            angle = (obs[4] + GOAL_POSE[2] - self.goal_pose[2]) % (2 * math.pi)
+            return np.array([*agent, *block, angle, *GOAL_POSE], dtype=np.float64)
         if self.obs_type == "state":
             return np.concatenate([obs, self.goal_pose])
         if self.obs_type == "keypoints":

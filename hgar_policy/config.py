@@ -85,6 +85,9 @@ class HGARConfig:
     bank_strategy: str = "similarity"
     bank_history: int = 40  # past chunks (of Ta actions) replayed into the bank for each training window
     goal_strategy: str = "goal"
+    # what the env is made with for this policy, beside obs_type (hgar eval, fine-tuning): PushT-M's
+    # frame="goal" for a policy that observes and acts in the goal's frame (hgar_env.pusht_m)
+    env_kwargs: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):

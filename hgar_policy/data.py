@@ -13,6 +13,7 @@ import torch
 
 from hgar_env import pusht_geometry as geom
 from hgar_env.dataset import Demos, Windows
+from hgar_env.pusht_m import keypoints_in_goal_frame, to_goal_frame
 from hgar_policy.config import HGARConfig
 from hgar_policy.normalize import Normalizer
 
@@ -42,10 +43,26 @@ def is_aloha_layout(data: dict) -> bool:
     return "agent_pos" in data
 
 
-def lowdim_obs(data: dict[str, np.ndarray]) -> np.ndarray:
+def frame_of(cfg: HGARConfig) -> str:
+    """The frame a policy observes and acts in: PushT-M's ``frame`` env option ("table" by default)."""
+    return cfg.env_kwargs.get("frame", "table")
+
+
+def actions(data: dict[str, np.ndarray], frame: str = "table") -> np.ndarray:
+    """The demonstrations' actions as the env takes them in ``frame``: PushT-M's goal frame maps each
+    target with the episode's goal (``hgar_env.pusht_m.to_goal_frame``)."""
+    if frame == "table":
+        return data["action"]
+    return to_goal_frame(data["action"], data["goal_state"]).astype(np.float32)
+
+
+def lowdim_obs(data: dict[str, np.ndarray], frame: str = "table") -> np.ndarray:
     """The low-dim observation per step, as the env gives it: for the PushT family its ``keypoints``
     obs_type (9 T keypoints, the agent, and for PushT-M the goal T's 9 keypoints: (T, 20) or (T, 38)); for
-    ALOHA its ``state`` obs_type, agent_pos and environment_state concatenated (``state_keys``)."""
+    ALOHA its ``state`` obs_type, agent_pos and environment_state concatenated (``state_keys``). In
+    PushT-M's goal frame, the keypoints as ``frame="goal"`` gives them (``keypoints_in_goal_frame``)."""
+    if frame != "table":
+        return keypoints_in_goal_frame(lowdim_obs(data), data["goal_state"])
     if is_aloha_layout(data):
         return np.asarray(data["state"], dtype=np.float64)
     parts = [data["keypoint"].reshape(len(data["keypoint"]), -1), data["state"][:, :2]]
@@ -85,9 +102,9 @@ def required_arrays(obs_mode: str, aloha: bool, goal: bool) -> list[str]:
 
 
 def fit_normalizer(demos: Demos, cfg: HGARConfig) -> Normalizer:
-    arrays = {"action": demos.data["action"], "agent_pos": agent_pos(demos.data)}
+    arrays = {"action": actions(demos.data, frame_of(cfg)), "agent_pos": agent_pos(demos.data)}
     if cfg.obs_mode == "lowdim":
-        arrays["obs"] = lowdim_obs(demos.data)
+        arrays["obs"] = lowdim_obs(demos.data, frame_of(cfg))
     return Normalizer.fit(arrays)
 
 
@@ -101,8 +118,8 @@ class TrainingData:
         if obs_tokens is None:
             if cfg.obs_mode != "lowdim":
                 raise ValueError("pixel training needs the frames' latent tokens")
-            obs_tokens = norm("obs", lowdim_obs(demos.data))[:, None, :]  # (T, 1, lowdim_dim)
-        action = norm("action", demos.data["action"])
+            obs_tokens = norm("obs", lowdim_obs(demos.data, frame_of(cfg)))[:, None, :]  # (T, 1, lowdim_dim)
+        action = norm("action", actions(demos.data, frame_of(cfg)))
         data = {"tokens": obs_tokens.astype(np.float32), "action": action, "past_action": action,
                 "agent_pos": norm("agent_pos", agent_pos(demos.data))}
         steps = Demos(data=data, episode_ends=demos.episode_ends, meta=demos.meta, attrs=demos.attrs)

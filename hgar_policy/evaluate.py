@@ -59,6 +59,7 @@ class Agent:
 class HGARAgent(Agent):
     def __init__(self, policy: HGARPolicy, batch_invariant: bool = True, keep_frames: bool = False):
         self.policy, self.obs_type = policy, policy.obs_type
+        self.env_kwargs = dict(policy.cfg.env_kwargs)  # PushT-M's goal frame, for a policy trained in it
         policy.batch_invariant, policy.keep_frames = batch_invariant, keep_frames
         policy.chunk_seconds.clear()
         self._starting: dict[int, int] = {}  # env -> seed of the episode it starts
@@ -378,7 +379,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         "env_id": env_id,
         "env_version": spec.version,
         "max_episode_steps": max_episode_steps or spec.max_episode_steps,
-        "env_kwargs": env_kwargs or {},
+        "env_kwargs": {**agent.env_kwargs, **(env_kwargs or {})},  # beside obs_type: what the envs were made with
         "policy": desc,
         "seeds": {"start": seed_start, "count": episodes},
         "num_envs": num_envs,

@@ -64,6 +64,8 @@ class TrainArgs:
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
     goal_image: bool = False
     """pixels on PushT-M: also read the goal image (the env's goal_pixels: the T at the goal pose alone) as a second camera, beside the frame that already draws the goal"""
+    goal_frame: bool = False
+    """low-dim on PushT-M: observe and act in the goal's frame (the env's frame='goal': the episode's goal T mapped onto PushT's goal pose), the dataset's table-frame arrays mapped the same way"""
     vae: str = "own"
     """pixels: own (a KL-VAE trained as stage 1) or diffusers:<dir> (a local pretrained AutoencoderKL)"""
     text_encoder: str = "learned"
@@ -125,6 +127,9 @@ class TrainArgs:
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
             raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
                              "keypoints already)")
+        if self.goal_frame and (self.obs_mode != "lowdim" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
+            raise ValueError("--goal-frame is for --obs-mode lowdim on pusht-m (the frame maps PushT-M's low-dim "
+                             "observations and actions; images stay in the table frame)")
         if self.vae != "own" and not self.vae.startswith("diffusers:"):
             raise ValueError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
         kind, _, directory = self.text_encoder.partition(":")
@@ -345,6 +350,17 @@ class _Trainer:
         replace_dir(tmp, out / "checkpoint")
 
 
+def _env_kwargs(args: TrainArgs, env_id: str, data: dict) -> dict:
+    """What the env must be made with for the trained policy (``HGARConfig.env_kwargs``): PushT-M's goal
+    frame, and a pixel policy's image size where it is not the envs' default 96."""
+    kwargs = {"frame": "goal"} if args.goal_frame else {}
+    size = data["img"].shape[1] if args.obs_mode == "pixels" else 96
+    if size != 96:
+        kwargs.update({"image_size": size} if env_id in hgar_env.ALOHA_IDS else
+                      {"observation_width": size, "observation_height": size})
+    return kwargs
+
+
 def _setup(args: TrainArgs, device: str) -> _Trainer:
     """Dataset, split, config, normaliser, policy (and its VAE stage for pixels), EMA, optimiser; the
     trainer state of the run being resumed."""
@@ -363,6 +379,7 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id,
                  **observation_spec(demos.data, args.obs_mode, args.goal_image),
                  instructions=(hgar_env.task_instruction(env_id),), vae=args.vae, text_encoder=args.text_encoder,
+                 env_kwargs=_env_kwargs(args, env_id, demos.data),
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
     pretrained_vae = None
