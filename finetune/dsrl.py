@@ -207,6 +207,10 @@ class DSRLArgs:
     """SAC gradient steps per chunk collected (its update-to-data ratio)"""
     width: int = 256
     """hidden width of SAC's two-layer actor and critics"""
+    ent_coef: float = 0.01
+    """SAC's initial entropy coefficient, then tuned to the target entropy (-H x Da). SB3's default 1 outweighs
+    the progress reward (about 0.05 per chunk) by far: its first run pushed the noise to the bounds, and the
+    rollouts fell from 83 % to 11 % success in 64k env steps"""
     eval_every: int = 20480
     """evaluate the steered policy every this many chunks (0: never; DPPO's recipe: every 20 x 1,024)"""
     eval_episodes: int = 50
@@ -219,8 +223,8 @@ class DSRLArgs:
     def __post_init__(self):
         if self.minutes <= 0 or (self.env_steps is not None and self.env_steps <= 0):
             raise ValueError("minutes and env_steps must be positive")
-        if self.num_envs < 1 or self.batch_size < 1 or self.updates_per_chunk <= 0:
-            raise ValueError("num_envs, batch_size and updates_per_chunk must be positive")
+        if self.num_envs < 1 or self.batch_size < 1 or self.updates_per_chunk <= 0 or self.ent_coef <= 0:
+            raise ValueError("num_envs, batch_size, updates_per_chunk and ent_coef must be positive")
 
 
 class _Progress(BaseCallback):
@@ -308,6 +312,7 @@ def train(args: DSRLArgs) -> dict:
     sac = SAC("MlpPolicy", venv, learning_rate=args.learning_rate, buffer_size=args.buffer_size,
               learning_starts=args.learning_starts, batch_size=args.batch_size, gamma=args.gamma, train_freq=1,
               gradient_steps=gradient_steps, policy_kwargs={"net_arch": [args.width, args.width]},
+              ent_coef=f"auto_{args.ent_coef}",
               seed=args.seed, device="cpu", verbose=0)
     progress = _Progress(args, policy, env_id, out, start)
     progress.init_callback(sac)  # so that the evaluation before learning can reach SAC's actor
