@@ -90,9 +90,10 @@ def test_ctrl_c_saves_a_resumable_run_and_says_so_in_one_line(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
     deadline = time.time() + 120
-    while not (out / "log.csv").exists() and time.time() < deadline:  # the loop has begun
+    log = out / "log.csv"
+    # the loop has begun (a step's row is logged, so the Ctrl-C handler is in place), however slow the machine
+    while not (log.exists() and len(log.read_text().splitlines()) > 1) and time.time() < deadline:
         time.sleep(0.2)
-    time.sleep(2)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "Traceback" not in err, err

@@ -89,3 +89,15 @@ def test_a_policy_trained_in_the_goal_frame_sees_what_its_env_gives_and_is_evalu
     res = evaluate(policy, episodes=1, videos=0, progress=False, max_episode_steps=16)
     assert res["env_kwargs"] == {"frame": "goal"} and res["metrics"]["episodes"] == 1
     assert hgar_env.env_id("pusht-m") == res["env_id"]
+
+
+def test_the_config_carries_what_the_env_must_be_made_with():
+    from hgar_policy.train import _env_kwargs
+
+    pixels = {"img": np.zeros((1, 64, 64, 3), np.uint8)}
+    assert _env_kwargs(TrainArgs(task="pusht", data="x", obs_mode="pixels"), "HGAR-PushT-v0", pixels) == \
+        {"observation_width": 64, "observation_height": 64}
+    assert _env_kwargs(TrainArgs(task="aloha-mouse", data="x", obs_mode="pixels"), "HGAR-AlohaMouse-v0", pixels) == \
+        {"image_size": 64}
+    assert _env_kwargs(TrainArgs(task="pusht-m", data="x", goal_frame=True), "HGAR-PushT-M-v0", {}) == {"frame": "goal"}
+    assert _env_kwargs(TrainArgs(task="pusht", data="x"), "HGAR-PushT-v0", {}) == {}
