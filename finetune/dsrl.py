@@ -300,6 +300,7 @@ def train(args: DSRLArgs) -> dict:
     start = time.perf_counter()
     out = Path(args.out)
     start_run(out, asdict(args), "noise_policy.zip", False, args.overwrite, set())
+    (out / "noise_policy.zip").unlink(missing_ok=True)  # an old run's, which --overwrite replaces: it marks a finished run
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(args.seed)
     policy = deterministic(HGARPolicy.from_pretrained(args.checkpoint).eval())

@@ -42,12 +42,12 @@ def from_goal_frame(points, goal_pose) -> np.ndarray:
 
 
 def keypoints_in_goal_frame(obs, goal_pose) -> np.ndarray:
-    """A ``keypoints`` observation (..., 38) in the table frame -> the goal frame: the T's 9 keypoints and
-    the agent mapped by ``to_goal_frame``, the goal T's 9 keypoints then PushT's goal's (a constant)."""
+    """A ``keypoints`` observation in the table frame (..., 38), or PushT's first 20 numbers of it -> the
+    goal frame (..., 38): the T's 9 keypoints and the agent mapped by ``to_goal_frame``, then PushT's goal
+    T's 9 keypoints (a constant) in place of the episode's."""
     obs = np.asarray(obs, np.float64)
     points = obs[..., :20].reshape(*obs.shape[:-1], 10, 2)
-    goal = np.asarray(goal_pose, np.float64)
-    mapped = np.stack([to_goal_frame(points[..., i, :], goal) for i in range(10)], axis=-2)
+    mapped = to_goal_frame(points, np.asarray(goal_pose, np.float64)[..., None, :])  # one goal for all 10 points
     fixed = np.broadcast_to(np.array(geom.keypoints(GOAL_POSE)).ravel(), (*obs.shape[:-1], 18))
     return np.concatenate([mapped.reshape(*obs.shape[:-1], 20), fixed], axis=-1)
 
@@ -182,7 +182,7 @@ class PushTMEnv(PushTEnv):
         obs = super()._get_obs()
         if self.frame == "goal":
             if self.obs_type == "keypoints":
-                return keypoints_in_goal_frame(np.concatenate([obs, np.zeros(18)]), self.goal_pose)
+                return keypoints_in_goal_frame(obs, self.goal_pose)
             agent, block = to_goal_frame(obs[:2], self.goal_pose), to_goal_frame(obs[2:4], self.goal_pose)
             angle = (obs[4] + GOAL_POSE[2] - self.goal_pose[2]) % (2 * math.pi)
             return np.array([*agent, *block, angle, *GOAL_POSE], dtype=np.float64)
