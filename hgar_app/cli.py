@@ -36,6 +36,7 @@ COMMANDS = {
              "closed-loop evaluation of a policy over fixed seeds, with a report"),
     "compare": ("hgar_policy.report", "CompareArgs", "cli", "one table and bar plot of several evaluation runs"),
     "finetune": ("finetune.train", "FinetuneArgs", "cli", "RL fine-tuning (DPPO) of a checkpoint's refiner from rewards"),
+    "merge": ("hgar_env.merge", "MergeArgs", "cli", "several demonstration datasets pooled into one (PushT's into PushT-M's)"),
     "export": ("hgar_env.export", "ExportArgs", "cli", "a dataset in a community format (Minari, LeRobot)"),
     "import": ("hgar_env.lerobot_format", "ImportArgs", "import_cli", "a LeRobotDataset as one of our datasets"),
     "study": ("hgar_app.study", "StudyArgs", "cli",

@@ -74,11 +74,7 @@ class Demos:
 
 
 def write(path: str | os.PathLike, episodes: list[dict[str, np.ndarray]], meta: dict[str, np.ndarray], attrs: dict) -> Path:
-    """Write episodes (dicts of per-step arrays) as one dataset, atomically: a temporary directory
-    beside ``path`` is renamed into place once complete, so a reader never sees half a dataset."""
-    import zarr
-
-    path = Path(path)
+    """Write episodes (dicts of per-step arrays) as one dataset, atomically (``write_parts``)."""
     if not episodes:
         raise ValueError("no episodes to write")
     keys = episodes[0].keys()
@@ -86,15 +82,35 @@ def write(path: str | os.PathLike, episodes: list[dict[str, np.ndarray]], meta: 
     for i, ep in enumerate(episodes):
         if ep.keys() != keys or any(len(v) != lengths[i] for v in ep.values()):
             raise ValueError(f"episode {i} has keys or lengths unlike the others")
+    return write_parts(path, {key: [ep[key] for ep in episodes] for key in keys}, np.cumsum(lengths), meta, attrs)
+
+
+def write_parts(path: str | os.PathLike, data: dict[str, list], episode_ends: np.ndarray, meta: dict[str, np.ndarray],
+                attrs: dict) -> Path:
+    """Write a dataset whose per-step array ``key`` is its parts ``data[key]`` one after another (NumPy or
+    zarr arrays, read one part at a time, so a part can be a whole other dataset's images), atomically: a
+    temporary directory beside ``path`` is renamed into place once complete, so a reader never sees half
+    a dataset, and a dataset already at ``path`` stays there until the new one is complete."""
+    import zarr
+
+    path = Path(path)
+    n = int(episode_ends[-1])
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         root = zarr.open_group(tmp, mode="w", zarr_format=2)
-        for key in keys:
-            array = np.concatenate([ep[key] for ep in episodes])
+        for key, parts in data.items():
+            held = sum(part.shape[0] for part in parts)
+            if held != n:
+                raise ValueError(f"data/{key}'s parts hold {held} steps, not {n}")
+            shape = (n, *parts[0].shape[1:])
             # chunks of ~100 steps for images (a training batch reads few chunks), whole arrays otherwise
-            chunk = (min(len(array), 100 if array.ndim >= 3 else 100_000), *array.shape[1:])
-            root.create_array(f"data/{key}", data=array, chunks=chunk, config=_ALL_CHUNKS)
-        root.create_array("meta/episode_ends", data=np.cumsum(lengths).astype(np.int64), config=_ALL_CHUNKS)
+            chunk = (min(n, 100 if len(shape) >= 3 else 100_000), *shape[1:])
+            array = root.create_array(f"data/{key}", shape=shape, dtype=parts[0].dtype, chunks=chunk, config=_ALL_CHUNKS)
+            at = 0
+            for part in parts:
+                array[at : at + part.shape[0]] = np.asarray(part[:])
+                at += part.shape[0]
+        root.create_array("meta/episode_ends", data=np.asarray(episode_ends, dtype=np.int64), config=_ALL_CHUNKS)
         for key, value in meta.items():
             root.create_array(f"meta/{key}", data=np.asarray(value), config=_ALL_CHUNKS)
         root.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION, **attrs})
@@ -111,8 +127,9 @@ def write(path: str | os.PathLike, episodes: list[dict[str, np.ndarray]], meta: 
     return path
 
 
-def load(path: str | os.PathLike) -> Demos:
-    """Read a whole dataset into memory, checking that it is ours and complete."""
+def open_arrays(path: str | os.PathLike) -> tuple[dict, dict, dict]:
+    """A dataset's attributes and its per-step (``data``) and per-episode (``meta``) arrays as zarr arrays,
+    read lazily, after checking that it is ours and that no array or chunk file is missing."""
     import zarr
 
     path = Path(path)
@@ -132,33 +149,47 @@ def load(path: str | os.PathLike) -> Demos:
             warnings.simplefilter("ignore")
             arrays = {f"{g}/{k}": a for g in ("data", "meta") for k, a in root[g].arrays()}
         on_disk = {f"{g}/{d.name}" for g in ("data", "meta") for d in (path / g).iterdir() if d.is_dir()}
-        damaged = sorted(on_disk - set(arrays))
-        if damaged:
-            raise DatasetError(f"{path}: {', '.join(damaged)} damaged: the array metadata (.zarray) is missing "
-                               "or unreadable")
-        for name, a in arrays.items():
-            # zarr reads a missing chunk file as fill values without complaint: count them instead
-            if a.nchunks_initialized != a.nchunks:
-                raise DatasetError(f"{path}: {name} lacks {a.nchunks - a.nchunks_initialized} of its "
-                                   f"{a.nchunks} chunk files (truncated copy?)")
-        data = {k[5:]: np.asarray(a[:]) for k, a in arrays.items() if k.startswith("data/")}
-        meta = {k[5:]: np.asarray(a[:]) for k, a in arrays.items() if k.startswith("meta/")}
-    except DatasetError:
-        raise
     except Exception as err:
         raise DatasetError(f"{path}: unreadable or truncated ({err})") from err
-    ends = meta.pop("episode_ends", None)
-    if ends is None or "action" not in data:
+    damaged = sorted(on_disk - set(arrays))
+    if damaged:
+        raise DatasetError(f"{path}: {', '.join(damaged)} damaged: the array metadata (.zarray) is missing "
+                           "or unreadable")
+    for name, a in arrays.items():
+        # zarr reads a missing chunk file as fill values without complaint: count them instead
+        if a.nchunks_initialized != a.nchunks:
+            raise DatasetError(f"{path}: {name} lacks {a.nchunks - a.nchunks_initialized} of its "
+                               f"{a.nchunks} chunk files (truncated copy?)")
+    data = {k[5:]: a for k, a in arrays.items() if k.startswith("data/")}
+    meta = {k[5:]: a for k, a in arrays.items() if k.startswith("meta/")}
+    if "episode_ends" not in meta or "action" not in data:
         raise DatasetError(f"{path}: missing meta/episode_ends or data/action")
-    n = len(data["action"])
+    n = data["action"].shape[0]
+    try:
+        ends = np.asarray(meta["episode_ends"][:])
+    except Exception as err:
+        raise DatasetError(f"{path}: meta/episode_ends unreadable ({err})") from err
     if len(ends) == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] != n:
         raise DatasetError(f"{path}: episode_ends do not match the {n} steps stored (truncated?)")
     for key, array in data.items():
-        if len(array) != n:
-            raise DatasetError(f"{path}: data/{key} has {len(array)} steps, data/action has {n} (truncated?)")
+        if array.shape[0] != n:
+            raise DatasetError(f"{path}: data/{key} has {array.shape[0]} steps, data/action has {n} (truncated?)")
     for key, array in meta.items():
-        if len(array) != len(ends):
-            raise DatasetError(f"{path}: meta/{key} has {len(array)} rows for {len(ends)} episodes")
+        if array.shape[0] != len(ends):
+            raise DatasetError(f"{path}: meta/{key} has {array.shape[0]} rows for {len(ends)} episodes")
+    return attrs, data, meta
+
+
+def load(path: str | os.PathLike, keys=None) -> Demos:
+    """Read a dataset into memory, checking that it is ours and complete (``open_arrays``); ``keys``: only
+    these per-step arrays (those the dataset lacks are left out: ``Demos.require`` names them)."""
+    attrs, data, meta = open_arrays(path)
+    try:
+        data = {k: np.asarray(a[:]) for k, a in data.items() if keys is None or k in keys or k == "action"}
+        meta = {k: np.asarray(a[:]) for k, a in meta.items()}
+    except Exception as err:
+        raise DatasetError(f"{path}: unreadable or truncated ({err})") from err
+    ends = meta.pop("episode_ends")
     return Demos(data=data, episode_ends=ends.astype(np.int64), meta=meta, attrs=attrs, path=str(path))
 
 

@@ -365,11 +365,11 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     """Dataset, split, config, normaliser, policy (and its VAE stage for pixels), EMA, optimiser; the
     trainer state of the run being resumed."""
     env_id = hgar_env.env_id(args.task)
-    demos = dataset.load(args.data)
+    needed = required_arrays(args.obs_mode, aloha=env_id in hgar_env.ALOHA_IDS, goal=env_id == hgar_env.TASKS["pusht-m"])
+    demos = dataset.load(args.data, keys=needed)  # a low-dim run leaves the images on disk
     if demos.attrs.get("env_id") != env_id:
         raise ValueError(f"{args.data} holds {demos.attrs.get('env_id')} demonstrations, not {env_id} (--task)")
-    demos.require(required_arrays(args.obs_mode, aloha=env_id in hgar_env.ALOHA_IDS,
-                                  goal=env_id == hgar_env.TASKS["pusht-m"]), f"--obs-mode {args.obs_mode} training on {env_id}")
+    demos.require(needed, f"--obs-mode {args.obs_mode} training on {env_id}")
     if args.goal_image and "episode_goal_img" not in demos.meta:
         raise ValueError(f"{args.data} holds no goal images (meta/episode_goal_img), which --goal-image reads")
     split = np.random.default_rng(args.seed).permutation(demos.n_episodes)
