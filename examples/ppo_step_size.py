@@ -22,6 +22,7 @@ from tensordict import TensorDict
 from finetune.chunk_env import BankEncoder, ChunkEnv
 from finetune.dppo import ChainActor
 from hgar_policy.policy import HGARPolicy
+from hgar_policy.precision import autocast_dtype
 
 
 def start_states(checkpoint: str, n: int, seed: int) -> TensorDict:
@@ -33,10 +34,13 @@ def start_states(checkpoint: str, n: int, seed: int) -> TensorDict:
 
 
 def clipped_after_iteration(checkpoint: str, states: TensorDict, lr: float, min_std: float, ft_steps: int,
-                            clip: float, epochs: int, minibatch: int) -> tuple[float, float]:
-    """(share of ratios outside [1 - clip, 1 + clip], median |ratio - 1|) after one iteration at ``lr``."""
+                            clip: float, epochs: int, minibatch: int, amp: bool = False) -> tuple[float, float, float]:
+    """(share of ratios outside [1 - clip, 1 + clip], median |ratio - 1|, approximate KL) after one
+    iteration at ``lr``; ``amp``: the networks under bf16 autocast where the CPU has bf16 units, as
+    ``hgar finetune`` runs them."""
     torch.manual_seed(0)
-    actor = ChainActor(HGARPolicy.from_pretrained(checkpoint), ft_steps, eta=0.0, min_std=min_std, explore_frozen=False)
+    actor = ChainActor(HGARPolicy.from_pretrained(checkpoint), ft_steps, eta=0.0, min_std=min_std, explore_frozen=False,
+                       autocast=autocast_dtype(amp, "cpu"))
     batch = actor(states.clone())
     with torch.no_grad():
         old = actor.chain_log_prob(batch)  # (B, K)
@@ -51,8 +55,9 @@ def clipped_after_iteration(checkpoint: str, states: TensorDict, lr: float, min_
             (-surrogate.mean()).backward()
             optim.step()
     with torch.no_grad():
-        off = (actor.chain_log_prob(batch) - old).exp() - 1
-    return float((off.abs() > clip).float().mean()), float(off.abs().median())
+        log_ratio = actor.chain_log_prob(batch) - old
+    off = log_ratio.exp() - 1
+    return float((off.abs() > clip).float().mean()), float(off.abs().median()), float((off - log_ratio).mean())
 
 
 def main():
@@ -66,15 +71,16 @@ def main():
     parser.add_argument("--minibatch", type=int, default=64)
     parser.add_argument("--epochs", type=int, default=4)
     parser.add_argument("--seed", type=int, default=300000)
+    parser.add_argument("--amp", action="store_true", help="bf16 autocast, as hgar finetune runs on CPUs with bf16 units")
     args = parser.parse_args()
     states = start_states(args.checkpoint, args.chunks, args.seed)
     print(f"{args.checkpoint}: std floor {args.min_std}, {args.epochs} epochs x {args.chunks // args.minibatch} "
-          f"minibatches of {args.minibatch}, clip {args.clip}")
+          f"minibatches of {args.minibatch}, clip {args.clip}, {'bf16' if autocast_dtype(args.amp, 'cpu') else 'float32'}")
     for lr in args.lrs:
-        clipped, median = clipped_after_iteration(args.checkpoint, states, lr, args.min_std, args.ft_steps, args.clip,
-                                                  args.epochs, args.minibatch)
+        clipped, median, kl = clipped_after_iteration(args.checkpoint, states, lr, args.min_std, args.ft_steps,
+                                                      args.clip, args.epochs, args.minibatch, args.amp)
         print(f"actor lr {lr:g}: {clipped:.0%} of the ratios outside the clip range after the iteration, "
-              f"median |ratio - 1| {median:.3f}")
+              f"median |ratio - 1| {median:.3f}, approximate KL {kl:.2g}")
 
 
 if __name__ == "__main__":

@@ -41,13 +41,17 @@ PUSHT = Recipe(
 # at a floor of 0.002, 6/10 at 0.005, 1/10 at 0.01 and 0/10 at PushT's 0.02; a 20-minute run at 0.02
 # collected 0 % success and no reward at all. At 0.005, 10 minutes (20 iterations): the
 # rollouts succeed in about half the episodes, and 66 % (52-78) against 62 % (48-74) before on seeds 200000:
-# no gain measured yet.
+# no gain measured yet. On placement (15 minutes) it harms the policy, with 58-85 % of the ratios clipped per
+# iteration: its actor rate is PushT's, too large at this floor (examples/ppo_step_size.py); a rate scaled by
+# the floor squared (1.25e-6) harmed less but did not help either. No ALOHA recipe is measured to gain yet.
 ALOHA = Recipe(
     name="aloha-k3-floor0.005",
     settings={**PUSHT.settings, "min_std": 0.005},
     evidence=("PushT's recipe (" + PUSHT.name + ") with the std floor at 0.005, the largest of 0.002 / 0.005 / 0.01 / "
               "0.02 at which the mouse policy's training rollouts keep its deterministic success (5/10: 5/10, 6/10, 1/10, "
-              "0/10 on seeds 300000-300009, examples/chain_noise_floor.py); the fine-tuning gain is not measured yet (issue 17)"),
+              "0/10 on seeds 300000-300009, examples/chain_noise_floor.py); mouse, 10 min: 62 % -> 66 % (inside the intervals); "
+              "placement, 15 min: cube 52 % -> 18 %, toy 12 % -> 2 % (it harms that policy; at actor lr 1.25e-6, 28 % / 4 %; "
+              "seeds 200000-200049, README, RL fine-tuning; issue 17)"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 

@@ -114,5 +114,5 @@ def test_ppo_step_size(tmp_path):
     out = run_example("ppo_step_size.py", ckpt, "--lrs", "0", "1e-2", "--chunks", "8", "--minibatch", "4", "--epochs", "1",
                       "--ft-steps", "2")
     still, moved = [line for line in out.splitlines() if line.startswith("actor lr")]
-    assert still == "actor lr 0: 0% of the ratios outside the clip range after the iteration, median |ratio - 1| 0.000"
-    assert "actor lr 0.01:" in moved and float(moved.rsplit(" ", 1)[1]) > 0.01
+    assert still.startswith("actor lr 0: 0% of the ratios outside the clip range after the iteration, median |ratio - 1| 0.000")
+    assert "actor lr 0.01:" in moved and float(moved.split("median |ratio - 1| ")[1].split(",")[0]) > 0.01
