@@ -454,7 +454,8 @@ def train(args: FinetuneArgs) -> dict:
     gae, buffer, loss_fn = _learner(args, run, device)
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": asdict(args), "source": str(source), "env_id": run.env_id,
-                                              "git_revision": git_revision(), "device": device}, indent=1))
+                                              "git_revision": git_revision(), "device": device,
+                                              "autocast": str(run.actor.autocast)}, indent=1))
     log = _Log(args, run, start)
     result = {"stopped": "done"}
     try:
