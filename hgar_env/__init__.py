@@ -61,6 +61,11 @@ def env_id(task: str) -> str:
     raise ValueError(f"unknown task {task!r}; valid: {valid}")
 
 
+def task_name(env_id: str) -> str:
+    """A registered id -> its short task name ("HGAR-PushT-v0" -> "pusht"); an id without one, itself."""
+    return next((name for name, i in TASKS.items() if i == env_id), env_id)
+
+
 def task_instruction(task: str) -> str:
     """The task's own instruction, the same in every episode: what a policy is conditioned on in training
     and at test. (PushT-M's ``info["instruction"]`` also names each episode's goal pose; the goal reaches

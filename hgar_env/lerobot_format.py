@@ -278,8 +278,7 @@ def import_lerobot(args: ImportArgs) -> Path:
         raise ValueError(f"{root} was not written by hgar export: give the task its episodes are of (--task)")
     else:
         env_id = hgar_env.env_id(args.task)
-        task = next(name for name, i in hgar_env.TASKS.items() if i == env_id)
-        attrs = {"env_id": env_id, "task": task, "source": f"LeRobotDataset {ds.repo_id} ({root})"}
+        attrs = {"env_id": env_id, "task": hgar_env.task_name(env_id), "source": f"LeRobotDataset {ds.repo_id} ({root})"}
         columns = _theirs(ds, env_id)
     raw = _columns(ds, sorted({key for key, _, _ in columns.values()} | {"episode_index"}))
     data = {ours: raw[key].reshape(len(raw[key]), *shape).astype(dtype, copy=False)

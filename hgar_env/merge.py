@@ -13,7 +13,6 @@ source at a time, so pooling datasets of images needs the memory of one source's
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,20 +49,23 @@ class MergeArgs:
 
 
 class _Source:
-    """One dataset, read lazily, with what it gives the pooled dataset (a PushT one, as PushT-M)."""
+    """One dataset, read lazily; ``join`` makes it what it gives the pooled dataset (a PushT one, PushT-M's)."""
 
-    def __init__(self, path: str, env_id: str):
+    def __init__(self, path: str):
         self.path = path
         self.attrs, self.data, self.meta = dataset.open_arrays(path)
+        self.env_id = self.attrs.get("env_id")
         self.ends = np.asarray(self.meta["episode_ends"][:], dtype=np.int64)
-        own = self.attrs.get("env_id")
-        self.as_pusht_m = own == hgar_env.TASKS["pusht"] and env_id == hgar_env.TASKS["pusht-m"]
-        if own != env_id and not self.as_pusht_m:
-            raise dataset.DatasetError(f"{path} holds {own} demonstrations, which cannot join a {env_id} dataset "
-                                       "(only PushT's join PushT-M's, as episodes with PushT's goal)")
-        self.instructions = list(self.attrs.get("instructions", []))
-        if self.as_pusht_m:
-            self._pusht_m_goal()
+        self.instructions = list(self.attrs.get("instructions") or [""])
+
+    def join(self, env_id: str) -> None:
+        """Check that this dataset's episodes belong in a dataset of ``env_id``; PushT's get PushT-M's goal."""
+        if self.env_id == env_id:
+            return
+        if not (self.env_id == hgar_env.TASKS["pusht"] and env_id == hgar_env.TASKS["pusht-m"]):
+            raise dataset.DatasetError(f"{self.path} holds {self.env_id} demonstrations, which cannot join a {env_id} "
+                                       "dataset (only PushT's join PushT-M's, as episodes with PushT's goal)")
+        self._pusht_m_goal()
 
     def _pusht_m_goal(self) -> None:
         """PushT's fixed goal as a PushT-M dataset stores a goal: per step, per episode, and in words."""
@@ -71,9 +73,8 @@ class _Source:
 
         size = int(self.attrs.get("obs_size", 96))
         env = gym.make(hgar_env.TASKS["pusht-m"], observation_width=size, observation_height=size).unwrapped
-        env.reset(seed=0, options={"goal_pose": GOAL_POSE})
-        goal = np.array([GOAL_POSE[0], GOAL_POSE[1], GOAL_POSE[2] % (2 * math.pi)], dtype=np.float64)
-        self.data = {**self.data, "goal_state": np.broadcast_to(goal, (int(self.ends[-1]), 3))}
+        env.reset(seed=0, options={"goal_pose": GOAL_POSE})  # the env's own goal pose, angle in [0, 2 pi)
+        self.data = {**self.data, "goal_state": np.broadcast_to(np.array(env.goal_pose), (int(self.ends[-1]), 3))}
         if "img" in self.data:
             self.meta = {**self.meta, "episode_goal_img": np.broadcast_to(env.goal_image(), (len(self.ends), size, size, 3))}
         self.instructions = [env.instruction]
@@ -81,7 +82,7 @@ class _Source:
         env.close()
 
     def summary(self) -> dict:
-        return {"path": self.path, "env_id": self.attrs.get("env_id"), "episodes": len(self.ends),
+        return {"path": self.path, "env_id": self.env_id, "episodes": len(self.ends),
                 "expert_stats": self.attrs.get("expert_stats")}
 
 
@@ -91,9 +92,10 @@ def merge(paths: list[str], out: str | Path, task: str | None = None, overwrite:
     out = Path(out)
     if out.exists() and not overwrite:
         raise ValueError(f"{out} exists; pass --overwrite to replace it, or another --out")
-    first = dataset.open_arrays(paths[0])[0].get("env_id")
-    env_id = hgar_env.env_id(task) if task else first
-    sources = [_Source(p, env_id) for p in paths]
+    sources = [_Source(p) for p in paths]
+    env_id = hgar_env.env_id(task) if task else sources[0].env_id
+    for s in sources:
+        s.join(env_id)
     _check_compatible(sources)
     keys = sorted(set.intersection(*(set(s.data) for s in sources)))
     dropped = sorted(set.union(*(set(s.data) for s in sources)) - set(keys))
@@ -107,7 +109,7 @@ def merge(paths: list[str], out: str | Path, task: str | None = None, overwrite:
     meta["episode_source"] = np.concatenate([np.full(len(s.ends), i, dtype=np.int64) for i, s in enumerate(sources)])
     offsets = np.cumsum([0] + [int(s.ends[-1]) for s in sources[:-1]])
     ends = np.concatenate([s.ends + o for s, o in zip(sources, offsets)])
-    attrs = {**sources[0].attrs, "env_id": env_id, "task": _task_name(env_id), "instructions": instructions,
+    attrs = {**sources[0].attrs, "env_id": env_id, "task": hgar_env.task_name(env_id), "instructions": instructions,
              "env_version": gym.spec(env_id).version, "sources": [s.summary() for s in sources],
              "expert_stats": _pooled_stats(sources)}
     dataset.write_parts(out, {k: [s.data[k] for s in sources] for k in keys}, ends, meta, attrs)
@@ -128,14 +130,10 @@ def _check_compatible(sources: list[_Source]) -> None:
     seen: dict[tuple[str, int], str] = {}
     for s in (s for s in sources if "episode_seeds" in s.meta):  # an imported dataset may have none
         for seed in np.asarray(s.meta["episode_seeds"][:]).tolist():
-            where = seen.setdefault((s.attrs.get("env_id"), seed), s.path)
+            where = seen.setdefault((s.env_id, seed), s.path)
             if where != s.path:
-                raise dataset.DatasetError(f"{where} and {s.path} both hold the {s.attrs.get('env_id')} episode of "
+                raise dataset.DatasetError(f"{where} and {s.path} both hold the {s.env_id} episode of "
                                            f"seed {seed}: pooling would train on it twice")
-
-
-def _task_name(env_id: str) -> str:
-    return next((name for name, i in hgar_env.TASKS.items() if i == env_id), env_id)
 
 
 def _pooled_stats(sources: list[_Source]) -> dict:
@@ -144,7 +142,10 @@ def _pooled_stats(sources: list[_Source]) -> dict:
     if not all("episodes_played" in st for st in stats):
         return {}
     played = sum(st["episodes_played"] for st in stats)
-    mean = lambda k: sum(st[k] * st["episodes_played"] for st in stats) / played  # noqa: E731
+
+    def mean(key: str) -> float:  # over the played episodes
+        return sum(st[key] * st["episodes_played"] for st in stats) / played
+
     return {"episodes_played": played, "success_rate": mean("success_rate"), "mean_score": mean("mean_score"),
             "collect_seconds": round(sum(st.get("collect_seconds", 0.0) for st in stats), 1)}
 
@@ -155,5 +156,5 @@ def cli(args: MergeArgs) -> int:
           f"{len(args.data)} datasets")
     if done["dropped"]:
         print(f"left out data/{', data/'.join(done['dropped'])}: not in every dataset")
-    print(f"next: hgar pretrain --task {_task_name(done['env_id'])} --data {args.out}")
+    print(f"next: hgar pretrain --task {hgar_env.task_name(done['env_id'])} --data {args.out}")
     return 0

@@ -60,8 +60,8 @@ def test_a_pusht_episode_replays_in_pusht_m_with_pushts_goal(sources, tmp_path):
 def test_bad_pools_are_refused(sources, tmp_path):
     with pytest.raises(ValueError, match="cannot join"):  # PushT-M's episodes have no place in a PushT dataset
         merge([str(sources / "t.zarr"), str(sources / "m.zarr")], tmp_path / "a.zarr")
+    collect("pusht-m", 1, tmp_path / "again.zarr", obs_size=32, progress=False)
     with pytest.raises(ValueError, match="episode of seed 0"):
-        collect("pusht-m", 1, tmp_path / "again.zarr", obs_size=32, progress=False)
         merge([str(sources / "m.zarr"), str(tmp_path / "again.zarr")], tmp_path / "b.zarr")
     collect("pusht", 1, tmp_path / "big.zarr", seed_start=50, obs_size=48, progress=False)
     with pytest.raises(ValueError, match="obs_size"):
