@@ -339,9 +339,10 @@ class _Log:
         from torch.utils.tensorboard import SummaryWriter
         from tqdm import tqdm
 
-        from hgar_policy.runs import open_log
+        from hgar_policy.runs import logged_seconds, open_log
 
-        self.run, self.start = run, start
+        # the log's clock goes on from where a resumed run's kept rows stopped
+        self.run, self.start = run, start - (logged_seconds(run.out / "log.csv", run.iteration) if args.resume else 0.0)
         self.file, self.csv = open_log(run.out / "log.csv", LOG_COLUMNS, run.iteration if args.resume else None)
         self.writer = SummaryWriter(run.out / "tb", purge_step=run.frames if args.resume else None)
         self.bar = tqdm(total=args.iterations, initial=run.iteration, desc="finetune", disable=not args.progress,

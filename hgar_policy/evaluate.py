@@ -17,6 +17,7 @@ deterministic)`` (through the Python function).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import time
@@ -333,6 +334,51 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         raise ValueError(f"episodes must be at least 1, got {episodes}")
     if num_envs < 1:
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+    policy, path = _load_policy(policy, task, device)
+    env_id = hgar_env.env_id(task) if task else policy.cfg.env_id
+    agent, desc = make_agent(policy, env_id, obs_type, batch_invariant=not batched, keep_frames=videos > 0)
+    if path is not None:
+        desc["path"] = str(path)
+    _check_action_space(policy, env_id)
+    seeds = list(range(seed_start, seed_start + episodes))
+    _warn_demo_overlap(desc.get("demo_seeds"), seeds)
+    start = time.perf_counter()
+    pin = not batched and str(device).startswith("cpu")
+    with _one_thread(pin) as threads:
+        eps, recordings = run_episodes(agent, env_id, seeds, num_envs, vectorization, video_episodes=videos,
+                                       env_kwargs=env_kwargs, max_episode_steps=max_episode_steps, progress=progress)
+    wall = time.perf_counter() - start
+    spec = gym.spec(env_id)
+    results = {
+        "command": command,
+        "env_id": env_id,
+        "env_version": spec.version,
+        "max_episode_steps": max_episode_steps or spec.max_episode_steps,
+        "env_kwargs": {**agent.env_kwargs, **(env_kwargs or {})},  # beside obs_type: what the envs were made with
+        "policy": desc,
+        "seeds": {"start": seed_start, "count": episodes},
+        "num_envs": num_envs,
+        "vectorization": vectorization,
+        "batched": batched,
+        "torch_threads": threads,
+        "metrics": metrics(eps),
+        "episodes": [vars(e) for e in eps],
+        "timing": _timing(agent.chunk_seconds(), wall, eps),
+        "git_revision": git_revision(),
+        "package_versions": package_versions(),
+    }
+    if out is not None:
+        report.write_run(results, recordings, Path(out), getattr(policy, "cfg", None), fvd_i3d)
+        if path is not None:  # the checkpoint's model card lists its evaluations
+            from hgar_policy.hub import record_evaluation
+
+            record_evaluation(path, policy.cfg, results)
+    return results
+
+
+def _load_policy(policy, task: str | None, device: str):
+    """A checkpoint directory, Hub repo id or ``lerobot:DIR`` loaded; other policies as given. Returns the
+    policy and the checkpoint's path (None for anything but an H-GAR checkpoint)."""
     path = None
     if isinstance(policy, (str, Path)) and str(policy).startswith("lerobot:"):
         from hgar_policy.lerobot_agent import PREFIX, LeRobotAgent
@@ -350,55 +396,25 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         policy = HGARPolicy.from_pretrained(path, env_id=hgar_env.env_id(task) if task else None, device=device)
     if task is None and not isinstance(policy, HGARPolicy):
         raise ValueError("give the task (--task) for a policy that is not an H-GAR checkpoint")
-    env_id = hgar_env.env_id(task) if task else policy.cfg.env_id
-    agent, desc = make_agent(policy, env_id, obs_type, batch_invariant=not batched, keep_frames=videos > 0)
-    if path is not None:
-        desc["path"] = str(path)
-    _check_action_space(policy, env_id)
-    seeds = list(range(seed_start, seed_start + episodes))
-    _warn_demo_overlap(desc.get("demo_seeds"), seeds)
+    return policy, path
+
+
+@contextlib.contextmanager
+def _one_thread(pin: bool):
+    """Run on one torch intra-op thread when ``pin``, and yield the thread count the episodes ran on.
+
+    torch's CPU kernels split reductions by thread count, and PushT's contacts amplify the last bit: one
+    thread makes results independent of the machine's core count (and batch-1 inference of the tiny
+    preset is faster on one thread here: 23 against 37 ms per chunk)."""
     import torch
 
-    # torch's CPU kernels split reductions by thread count, and PushT's contacts amplify the last bit:
-    # one intra-op thread makes results independent of the machine's core count (and batch-1 inference of
-    # the tiny preset is faster on one thread here: 23 against 37 ms per chunk)
     threads = torch.get_num_threads()
-    pin = not batched and str(device).startswith("cpu")
     if pin:
         torch.set_num_threads(1)
-    start = time.perf_counter()
     try:
-        eps, recordings = run_episodes(agent, env_id, seeds, num_envs, vectorization, video_episodes=videos,
-                                       env_kwargs=env_kwargs, max_episode_steps=max_episode_steps, progress=progress)
+        yield 1 if pin else threads
     finally:
         torch.set_num_threads(threads)
-    wall = time.perf_counter() - start
-    spec = gym.spec(env_id)
-    results = {
-        "command": command,
-        "env_id": env_id,
-        "env_version": spec.version,
-        "max_episode_steps": max_episode_steps or spec.max_episode_steps,
-        "env_kwargs": {**agent.env_kwargs, **(env_kwargs or {})},  # beside obs_type: what the envs were made with
-        "policy": desc,
-        "seeds": {"start": seed_start, "count": episodes},
-        "num_envs": num_envs,
-        "vectorization": vectorization,
-        "batched": batched,
-        "torch_threads": 1 if pin else threads,
-        "metrics": metrics(eps),
-        "episodes": [vars(e) for e in eps],
-        "timing": _timing(agent.chunk_seconds(), wall, eps),
-        "git_revision": git_revision(),
-        "package_versions": package_versions(),
-    }
-    if out is not None:
-        report.write_run(results, recordings, Path(out), getattr(policy, "cfg", None), fvd_i3d)
-        if path is not None:  # the checkpoint's model card lists its evaluations
-            from hgar_policy.hub import record_evaluation
-
-            record_evaluation(path, policy.cfg, results)
-    return results
 
 
 def _check_action_space(policy, env_id: str) -> None:

@@ -3,7 +3,8 @@
 - ``start_run``: a directory that already holds a run is continued (``resume``, with the same settings)
   or replaced (``overwrite``), never silently restarted over it.
 - ``open_log``: a CSV log with exactly one header; on resume, the rows logged after the checkpoint being
-  resumed are dropped, so the log reads as one uninterrupted run.
+  resumed are dropped, so the log reads as one uninterrupted run; ``logged_seconds`` is the wall time its
+  kept rows reached, where a resumed run's clock goes on.
 - ``StopAtStepEnd``: Ctrl-C is taken at the end of the current step, so the state saved on the way out
   is a consistent, resumable one; a second Ctrl-C stops at once.
 - ``replace_dir``: a directory (a checkpoint, a report) put into place in one rename.
@@ -68,6 +69,21 @@ def open_log(path: Path, header: list[str], resume_at: int | None):
     f = path.open("a", newline="")
     return f, csv.writer(f)
 
+
+
+def logged_seconds(path: Path, resume_at: int, column: str = "time/elapsed_s") -> float:
+    """The ``column`` of the last row of the CSV log at ``path`` whose first column is at most
+    ``resume_at`` (the seconds a resumed run had already spent); 0 without such a row."""
+    if not path.exists():
+        return 0.0
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, [])
+        if column not in header:
+            return 0.0
+        rows = [r for r in reader if r and r[0] != header[0] and int(float(r[0])) <= resume_at]
+    value = rows[-1][header.index(column)] if rows else ""
+    return float(value) if value else 0.0
 
 class StopAtStepEnd:
     """``with StopAtStepEnd() as stop:`` ... ``if stop.requested: save and raise``: the first Ctrl-C

@@ -31,7 +31,7 @@ from hgar_policy.data import TrainingData, camera_images, fit_normalizer, observ
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, HGARPolicy
 from hgar_policy.precision import autocast, autocast_dtype
 from hgar_policy.provenance import git_revision
-from hgar_policy.runs import StopAtStepEnd, open_log, replace_dir, start_run
+from hgar_policy.runs import StopAtStepEnd, logged_seconds, open_log, replace_dir, start_run
 from hgar_policy.vae import DiffusersVAE
 
 STATE = "train_state.pt"
@@ -70,6 +70,8 @@ class TrainArgs:
     """pixels: own (a KL-VAE trained as stage 1) or diffusers:<dir> (a local pretrained AutoencoderKL)"""
     text_encoder: str = "learned"
     """instruction encoder: learned, minilm, minilm:<dir> or clip:<dir> (local directories only)"""
+    init: str | None = None
+    """start from this checkpoint's weights (a PushT policy for PushT-M in the goal frame, say) instead of a random initialisation: each weight of the same shape is copied; one that is wider here (more observation dimensions) gets the checkpoint's values in its leading block and zeros beyond; the normaliser is fitted to --data"""
     steps: int = 7000
     """optimiser steps"""
     minutes: float | None = None
@@ -361,6 +363,40 @@ def _env_kwargs(args: TrainArgs, env_id: str, data: dict) -> dict:
     return kwargs
 
 
+def init_weights(policy: HGARPolicy, checkpoint: str | Path) -> None:
+    """Copy the weights of ``checkpoint`` into ``policy`` (``--init``). A weight of the same shape is copied;
+    one that is as large or larger in every dimension here (an input or output layer over more observation
+    dimensions: PushT-M's goal keypoints beside PushT's) gets the checkpoint's values in its leading block and
+    zeros beyond, so the extra inputs start ignored and the extra outputs at zero. Any other difference (a
+    weight only one side has, a smaller one, another observation mode or action size) is refused, named."""
+    from safetensors.torch import load_file
+
+    source = Path(checkpoint)
+    if not (source / WEIGHTS).exists():
+        raise FileNotFoundError(f"--init {checkpoint}: not an H-GAR checkpoint (no {WEIGHTS})")
+    try:
+        theirs = load_file(str(source / WEIGHTS))
+    except Exception as err:
+        raise ValueError(f"--init {source / WEIGHTS}: unreadable weights ({err})") from err
+    ours = policy.state_dict()
+    only = sorted(set(ours) ^ set(theirs))
+    if only:
+        raise ValueError(f"--init {checkpoint}: its weights do not match this model's ({len(only)} named by one side "
+                         f"only, e.g. {only[:3]}); give a checkpoint of the same preset, ablation and observation mode")
+    merged = {}
+    for name, mine in ours.items():
+        other = theirs[name]
+        if other.shape == mine.shape:
+            merged[name] = other.to(mine.dtype)
+        elif other.dim() == mine.dim() and all(o <= m for o, m in zip(other.shape, mine.shape)):
+            wide = torch.zeros_like(mine)
+            wide[tuple(slice(0, o) for o in other.shape)] = other.to(mine.dtype)
+            merged[name] = wide
+        else:
+            raise ValueError(f"--init {checkpoint}: {name} is {tuple(other.shape)} there and {tuple(mine.shape)} here; "
+                             "only a weight wider here (more observation dimensions) can be widened")
+    policy.load_state_dict(merged)
+
 def _setup(args: TrainArgs, device: str) -> _Trainer:
     """Dataset, split, config, normaliser, policy (and its VAE stage for pixels), EMA, optimiser; the
     trainer state of the run being resumed."""
@@ -381,7 +417,8 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
                  instructions=(hgar_env.task_instruction(env_id),), vae=args.vae, text_encoder=args.text_encoder,
                  env_kwargs=_env_kwargs(args, env_id, demos.data),
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
-                 extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())]})
+                 extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())],
+                        **({"init": str(args.init)} if args.init else {})})
     pretrained_vae = None
     if cfg.obs_mode == "pixels" and cfg.vae != "own":  # its architecture goes into the config, its weights
         pretrained_vae = DiffusersVAE(cfg.vae.partition(":")[2])  # into the checkpoint: self-contained
@@ -391,6 +428,8 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     policy = HGARPolicy(cfg, normalizer).to(device)
     if pretrained_vae is not None:
         policy.vae.load_state_dict(pretrained_vae.state_dict())
+    if args.init is not None and not args.resume:
+        init_weights(policy, args.init)
     state, stage1 = None, {}
     resume_dir = Path(args.out) / "checkpoint"
     if args.resume:
@@ -432,6 +471,7 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
     from tqdm import tqdm
 
     resumed_at = t.step if args.resume else None
+    clock = start - (logged_seconds(out / "log.csv", resumed_at) if args.resume else 0.0)  # the log's time goes on
     log_file, log = open_log(out / "log.csv", LOG_COLUMNS, resumed_at)
     writer = SummaryWriter(out / "tb", purge_step=resumed_at)
     bar = tqdm(total=args.steps, initial=t.step, desc="pretrain", disable=not args.progress, file=sys.stderr)
@@ -451,7 +491,7 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
                 if t.step % 50 == 0 or val != "":
                     losses = [info.get(f"loss_{k}", torch.tensor(float("nan"))).item()
                               for k in ("goal", "coarse", "inter", "fine")]
-                    log.writerow([t.step, round(time.perf_counter() - start, 1), loss.item(), *losses,
+                    log.writerow([t.step, round(time.perf_counter() - clock, 1), loss.item(), *losses,
                                   t.sched.get_last_lr()[0], val])
                     log_file.flush()
                     writer.add_scalar("train/loss", loss.item(), t.step)

@@ -1,5 +1,6 @@
 """RL fine-tuning: the chunk env, exact chain log-probabilities, frozen parts, the loop end to end."""
 
+import csv
 import math
 
 import numpy as np
@@ -310,6 +311,9 @@ def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
     # --resume continues from the saved iteration
     result = train(FinetuneArgs(**{**vars(args), "iterations": 3, "resume": True}))
     assert result["iterations"] == 3
+    with open(tmp_path / "ft" / "log.csv", newline="") as f:  # the resumed run's clock goes on
+        elapsed = [float(r["time/elapsed_s"]) for r in csv.DictReader(f)]
+    assert len(elapsed) == 4 and elapsed == sorted(elapsed)
 
 
 def test_same_seed_gives_the_same_fine_tuned_weights(tmp_path):

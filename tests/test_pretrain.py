@@ -128,6 +128,64 @@ def test_log_keeps_one_header_and_drops_rows_after_the_resumed_checkpoint(tmp_pa
     assert log.read_text().splitlines() == ["step,loss"]
 
 
+
+def test_a_resumed_run_s_clock_goes_on_from_its_last_kept_row(demo_path, tmp_path):
+    from hgar_policy.runs import logged_seconds
+
+    log = tmp_path / "log.csv"
+    log.write_text("step,time/elapsed_s,loss\n50,12.5,1.0\n100,30.0,0.9\n150,41.0,0.8\n")
+    assert logged_seconds(log, 100) == 30.0  # the row of the checkpoint being resumed, not the later one
+    assert logged_seconds(log, 10) == 0.0 and logged_seconds(tmp_path / "none.csv", 100) == 0.0
+    args = dict(data=str(demo_path), out=str(tmp_path / "run"), **SMALL)
+    train(TrainArgs(steps=4, **args))
+    rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    first = rows[1].split(",")
+    first[1] = "1000.0"  # as if the first 4 steps had taken 1000 s
+    (tmp_path / "run" / "log.csv").write_text("\n".join([rows[0], ",".join(first)]) + "\n")
+    train(TrainArgs(steps=8, resume=True, **args))
+    elapsed = [float(r.split(",")[1]) for r in (tmp_path / "run" / "log.csv").read_text().splitlines()[1:]]
+    assert elapsed[0] == 1000.0 and elapsed[1] > 1000.0
+
+
+def test_init_copies_a_checkpoint_and_widens_its_observation_layers(tmp_path):
+    """A PushT policy (20 observation dims) started into a PushT-M one (38: the goal's keypoints too): the
+    extra inputs start at zero weight, so with them at 0 after normalising, the new policy acts as the old."""
+    from hgar_policy.config import preset
+    from hgar_policy.normalize import Normalizer
+    from hgar_policy.train import init_weights
+
+    def policy(dim, env_id):
+        cfg = preset("tiny", obs_mode="lowdim", width=32, depth=1, heads=2, head_width=32, head_depth=1, sample_steps=4,
+                     bank_size=4, instructions=("push",), lowdim_dim=dim, env_id=env_id)
+        obs = np.stack([np.zeros(dim), np.r_[np.full(20, 512.0), np.zeros(dim - 20)]])  # the extra dims constant
+        stats = {"action": np.array([[0.0, 0.0], [512.0, 512.0]]), "agent_pos": np.array([[0.0, 0.0], [512.0, 512.0]]),
+                 "obs": obs}
+        return HGARPolicy(cfg, Normalizer.fit(stats)).eval()
+
+    torch.manual_seed(0)
+    old = policy(20, "HGAR-PushT-v0")
+    old.save_pretrained(tmp_path / "pusht")
+    torch.manual_seed(1)
+    new = policy(38, "HGAR-PushT-M-v0")
+    init_weights(new, tmp_path / "pusht")
+    w_old, w_new = old.net.obs_proj.weight, new.net.obs_proj.weight
+    assert torch.equal(w_new[:, :20], w_old) and not w_new[:, 20:].any()
+    obs = np.random.default_rng(0).uniform(0, 512, 20)
+    torch.manual_seed(2)
+    a = old.predict_action_chunk(obs)
+    torch.manual_seed(2)
+    b = new.predict_action_chunk(np.r_[obs, np.zeros(18)])
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    with pytest.raises(ValueError, match=r"is \(32, 38\) there and \(32, 20\) here"):
+        init_weights(policy(20, "HGAR-PushT-v0"), _saved(new, tmp_path / "pushtm"))
+    with pytest.raises(FileNotFoundError, match="not an H-GAR checkpoint"):
+        init_weights(new, tmp_path / "nothing")
+
+
+def _saved(policy, path):
+    policy.save_pretrained(path)
+    return path
+
 def test_ddp_two_processes_on_cpu(demo_path, tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "hgar_app.cli", "pretrain", "--data", str(demo_path), "--out", str(tmp_path / "ddp"), "--steps", "2",
