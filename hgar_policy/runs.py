@@ -58,10 +58,7 @@ def open_log(path: Path, header: list[str], resume_at: int | None):
     """A CSV log (file, writer) to append rows to. Without ``resume_at`` a new log; with it, the rows of
     an existing one whose first column is at most ``resume_at`` are kept (one header, whatever the file
     held before)."""
-    rows: list[list[str]] = []
-    if resume_at is not None and path.exists():
-        with open(path, newline="") as f:
-            rows = [r for r in csv.reader(f) if r and r[0] != header[0] and int(float(r[0])) <= resume_at]
+    rows = _rows_up_to(path, header[0], resume_at) if resume_at is not None else []
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as f:
         csv.writer(f).writerows([header, *rows])
@@ -70,20 +67,26 @@ def open_log(path: Path, header: list[str], resume_at: int | None):
     return f, csv.writer(f)
 
 
-
 def logged_seconds(path: Path, resume_at: int, column: str = "time/elapsed_s") -> float:
     """The ``column`` of the last row of the CSV log at ``path`` whose first column is at most
     ``resume_at`` (the seconds a resumed run had already spent); 0 without such a row."""
     if not path.exists():
         return 0.0
     with open(path, newline="") as f:
-        reader = csv.reader(f)
-        header = next(reader, [])
-        if column not in header:
-            return 0.0
-        rows = [r for r in reader if r and r[0] != header[0] and int(float(r[0])) <= resume_at]
+        header = next(csv.reader(f), [])
+    rows = _rows_up_to(path, header[0], resume_at) if column in header else []
     value = rows[-1][header.index(column)] if rows else ""
     return float(value) if value else 0.0
+
+
+def _rows_up_to(path: Path, first_column: str, resume_at: int) -> list[list[str]]:
+    """The data rows of the CSV log at ``path`` (any header row skipped) whose first column is at most
+    ``resume_at``; none if there is no log."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return [r for r in csv.reader(f) if r and r[0] != first_column and int(float(r[0])) <= resume_at]
+
 
 class StopAtStepEnd:
     """``with StopAtStepEnd() as stop:`` ... ``if stop.requested: save and raise``: the first Ctrl-C
