@@ -357,15 +357,15 @@ class _Log:
         """One iteration's row: the training rollouts' episodes, the losses, the evaluation if one ran, and
         the seconds spent collecting, updating and evaluating."""
         run = self.run
-        nxt = batch["next"]
-        done = nxt["done"].reshape(-1)
+        after = batch["next"]  # the state after each chunk: its reward, flags and running episode sums
+        done = after["done"].reshape(-1)
         episodes = int(done.sum())
-        success = float(nxt["is_success"].reshape(-1)[done].float().mean()) if episodes else float("nan")
-        ret = float(nxt["episode_reward"].reshape(-1)[done].mean()) if episodes else float("nan")
+        success = float(after["is_success"].reshape(-1)[done].float().mean()) if episodes else float("nan")
+        ret = float(after["episode_reward"].reshape(-1)[done].mean()) if episodes else float("nan")
         keys = ("kl_approx", "clip_fraction", "value_mse", "value_explained_variance")
         losses = [float(stats[k]) for k in keys] if stats is not None else [""] * 4
         self._write([run.iteration, round(time.perf_counter() - self.start, 1), run.frames, len(batch), episodes,
-                     success, ret, float(nxt["reward"].mean()), *losses, ev.get("success_rate", ""), ev.get("score", ""),
+                     success, ret, float(after["reward"].mean()), *losses, ev.get("success_rate", ""), ev.get("score", ""),
                      *(round(x, 2) for x in seconds)])
         if ev:
             plot_curve(run.out / "log.csv", run.out / "curve.png")
