@@ -151,9 +151,10 @@ def variants_of(args: StudyArgs) -> list[Variant]:
     return variants + ([DIFFUSION_POLICY] if args.lerobot_steps else [])
 
 
-def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
-    """LeRobot's own training script on the exported demonstrations, into ``out`` (its output directory;
-    a run interrupted before the end is started again: lerobot-train resumes only from its own config)."""
+def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], log: Path, log_freq: int = 200) -> None:
+    """LeRobot's own training script (``lerobot-train``) for ``steps`` steps of its Diffusion Policy on the
+    LeRobotDataset in ``data``, into ``out`` (its output directory, removed first), with ``options`` for the
+    policy's size; its output goes to ``log``. Used by the study's stage and ``benchmarks/train_rate.py``."""
     import os
     import shutil
     import subprocess
@@ -168,15 +169,20 @@ def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
     shutil.rmtree(out, ignore_errors=True)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     cmd = [train, f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", "--policy.type=diffusion",
-           f"--policy.device={device}", "--policy.push_to_hub=false", f"--steps={args.lerobot_steps}",
-           f"--save_freq={args.lerobot_steps}", "--eval_freq=0", "--num_workers=0", "--wandb.enable=false",
-           "--seed=0", *BUDGETS[args.budget].lerobot, f"--output_dir={out}"]
-    log = out.with_name(out.name + ".log")
+           f"--policy.device={device}", "--policy.push_to_hub=false", f"--steps={steps}",
+           f"--save_freq={steps}", "--eval_freq=0", "--num_workers=0", "--wandb.enable=false",
+           "--seed=0", f"--log_freq={log_freq}", *options, f"--output_dir={out}"]
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as f:
         done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     if done.returncode != 0:
         raise ValueError(f"lerobot-train failed (exit {done.returncode}); its output is in {log}")
+
+
+def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
+    """The study's Diffusion Policy row: ``lerobot_train`` for ``--lerobot-steps`` at the budget's size (a run
+    interrupted before the end is started again: lerobot-train resumes only from its own config)."""
+    lerobot_train(data, out, args.lerobot_steps, BUDGETS[args.budget].lerobot, out.with_name(out.name + ".log"))
 
 
 def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:

@@ -37,7 +37,7 @@ from hgar_policy.vae import DiffusersVAE
 STATE = "train_state.pt"
 # settings a resumed run may change: budgets, display and where the run lives (a copied run resumes), never
 # what shapes the model or its data
-RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "steps", "val_every", "progress"}
+RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "steps", "val_every", "log_every", "progress"}
 # the optimiser's settings per preset: ours for the CPU presets; for "paper", those of UVA, whose code
 # H-GAR's extends (AdamW, lr 1e-4, weight decay 0.02, 1000 warm-up steps; docs/reference.md, section 4)
 OPTIMIZERS = {"tiny": dict(lr=3e-4, weight_decay=1e-6, warmup=500), "small": dict(lr=3e-4, weight_decay=1e-6, warmup=500),
@@ -96,6 +96,8 @@ class TrainArgs:
     """pixels: images per VAE step"""
     val_every: int = 500
     """steps between validations, each followed by a checkpoint"""
+    log_every: int = 50
+    """steps between rows of log.csv (and TensorBoard's train/loss); a validation adds its own row"""
     val_episodes: float = 0.05
     """share of the dataset's episodes held out for validation"""
     seed: int = 0
@@ -120,6 +122,7 @@ class TrainArgs:
             ("steps", self.steps >= 1, "at least 1"), ("batch_size", self.batch_size >= 1, "at least 1"),
             ("lr", self.lr > 0, "positive"), ("warmup", self.warmup >= 0, "0 or more"),
             ("ema_decay", 0 <= self.ema_decay < 1, "in [0, 1)"), ("val_every", self.val_every >= 1, "at least 1"),
+            ("log_every", self.log_every >= 1, "at least 1"),
             ("val_episodes", 0 < self.val_episodes < 1, "in (0, 1)"), ("vae_steps", self.vae_steps >= 0, "0 or more"),
             ("vae_batch_size", self.vae_batch_size >= 1, "at least 1"), ("patch_size", self.patch_size >= 0, "0 or more"),
             ("minutes", self.minutes is None or self.minutes > 0, "positive"),
@@ -488,7 +491,7 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
                     writer.add_scalar("val/action_l2", val, t.step)
                     last_val = {"step": t.step, "val/action_l2": val}
                     t.validated(out, val)
-                if t.step % 50 == 0 or val != "":
+                if t.step % args.log_every == 0 or val != "":
                     losses = [info.get(f"loss_{k}", torch.tensor(float("nan"))).item()
                               for k in ("goal", "coarse", "inter", "fine")]
                     log.writerow([t.step, round(time.perf_counter() - clock, 1), loss.item(), *losses,

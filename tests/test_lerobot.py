@@ -173,3 +173,26 @@ def test_table1_with_lerobot_s_diffusion_policy_row_runs_every_stage(tmp_path):
     results = json.loads((tmp_path / "s" / "diffusion-policy-lerobot" / "eval" / "results.json").read_text())
     assert results["policy"]["kind"] == "lerobot:diffusion" and results["metrics"]["episodes"] == 2
     assert results["policy"]["inputs"] == ["observation.state", "observation.environment_state"]  # low-dim
+
+
+def test_the_train_rate_benchmark_gives_both_rates_and_the_lerobot_steps_that_match_h_gar_s(collected):
+    """``benchmarks/train_rate.py``: H-GAR's and LeRobot's Diffusion Policy's training rates on the same
+    demonstrations, and the Diffusion Policy steps that take as long as ``--match-steps`` H-GAR steps."""
+    import os
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "train_rate.py"), "--data",
+                           str(collected / "pusht.zarr"), "--steps", "12", "--match-steps", "6600"],
+                          capture_output=True, text=True, cwd=root, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    hgar = float(re.search(r"H-GAR tiny \(low-dim, float32\) +([\d.]+) steps/s", done.stdout)[1])
+    dp, loading = re.search(r"LeRobot Diffusion Policy \(64-128-256\) +([\d.]+) steps/s \((\d+)% of each step loading",
+                            done.stdout).groups()
+    matched = int(re.search(r"Diffusion Policy steps in the time of 6600 H-GAR steps: (\d+)", done.stdout)[1])
+    assert hgar > 0 and float(dp) > 0 and 0 <= int(loading) <= 100
+    expected = float(dp) * 6600 / hgar  # from the printed (rounded) rates: 1 % of slack
+    assert matched % 100 == 0 and abs(matched - expected) <= 50 + 0.01 * expected
+    too_few = subprocess.run([sys.executable, str(root / "benchmarks" / "train_rate.py"), "--data",
+                              str(collected / "pusht.zarr"), "--steps", "5"], capture_output=True, text=True, cwd=root)
+    assert too_few.returncode == 2 and "--steps must be at least 12, got 5" in too_few.stderr

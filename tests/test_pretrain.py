@@ -221,3 +221,12 @@ def test_the_ema_starts_at_the_trained_weights_and_warms_up_to_its_decay(demo_pa
     ema = load_file(tmp_path / "run" / "checkpoint" / "model.safetensors")
     for name, weight in ema.items():  # after one step the average is the trained weights, nothing of the initialisation
         torch.testing.assert_close(weight, trained[name], rtol=0, atol=0, msg=name)
+
+
+def test_log_every_sets_the_rows_of_the_log_and_a_validation_adds_its_own(demo_path, tmp_path):
+    train(TrainArgs(data=str(demo_path), out=str(tmp_path / "run"), **{**SMALL, "steps": 7, "val_every": 3,
+                                                                        "log_every": 2}))
+    rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows] == ["step", "2", "3", "4", "6", "7"]
+    with pytest.raises(ValueError, match="--log-every must be at least 1, got 0"):
+        TrainArgs(data=str(demo_path), log_every=0)

@@ -1,0 +1,82 @@
+"""Training rate, H-GAR's tiny preset against LeRobot's Diffusion Policy, on the same demonstrations, in one run.
+
+    python benchmarks/train_rate.py --data runs/demos/pusht1000.zarr [--steps 300] [--match-steps 6600]
+
+Run it in LeRobot's venv (README, LeRobot). It trains each for ``--steps`` steps at batch 64 on the CPU:
+``hgar pretrain`` (low-dim, float32, as ``hgar study`` trains its rows) and ``lerobot-train`` with the size
+``hgar study`` gives its Diffusion Policy row (a (64, 128, 256) U-Net, 10 inference steps), on the same
+demonstrations exported to LeRobot's format (low-dim: agent and block state). Each rate leaves out the
+first third of the steps (start-up, first allocations): H-GAR's from its log's clock, LeRobot's from its
+own per-step timers (``updt_s``, the update, and ``data_s``, its data loading). It prints both rates,
+their ratio, LeRobot's data-loading share, and how many Diffusion Policy steps take the wall time of
+``--match-steps`` H-GAR steps: the ``--lerobot-steps`` that gives both rows of ``hgar study table1`` the
+same budget.
+"""
+
+import argparse
+import csv
+import re
+import tempfile
+from pathlib import Path
+
+
+def hgar_rate(data: str, task: str, steps: int, out: Path) -> float:
+    """Steps/s of ``hgar pretrain`` (low-dim, float32) from its log's clock, between the first row at a third of
+    ``steps`` or later and the last row before the end (whose clock includes the run's one validation)."""
+    from hgar_policy.train import TrainArgs, train
+
+    train(TrainArgs(task=task, data=data, out=str(out), obs_mode="lowdim", steps=steps, val_every=steps,
+                    log_every=max(1, steps // 12), amp=False, progress=False))
+    clock = {int(r["step"]): float(r["time/elapsed_s"]) for r in csv.DictReader(open(out / "log.csv"))}
+    first, last = min(s for s in clock if s >= steps // 3), max(s for s in clock if s < steps)
+    return (last - first) / (clock[last] - clock[first])
+
+
+def lerobot_rate(data: Path, steps: int, out: Path) -> tuple[float, float]:
+    """Steps/s of ``lerobot-train`` over the log intervals after the first, and the share of each step
+    spent loading data."""
+    from hgar_app.study import BUDGETS, lerobot_train
+
+    log = out.with_name("lerobot-train.log")
+    lerobot_train(data, out, steps, BUDGETS["default"].lerobot, log, log_freq=max(1, steps // 3))
+    rows = [(float(re.search(r"updt_s:([\d.]+)", line)[1]), float(re.search(r"data_s:([\d.]+)", line)[1]))
+            for line in log.read_text().splitlines() if "updt_s:" in line and "data_s:" in line]
+    if len(rows) < 2:
+        raise SystemExit(f"lerobot-train logged {len(rows)} timing line(s) (updt_s, data_s) in {log}: give more --steps")
+    update, loading = (sum(x) / (len(rows) - 1) for x in zip(*rows[1:]))
+    return 1 / (update + loading), loading / (update + loading)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", required=True, help="demonstrations written by hgar collect (a .zarr)")
+    parser.add_argument("--steps", type=int, default=300, help="training steps for each (at least 12)")
+    parser.add_argument("--match-steps", type=int, default=6600,
+                        help="H-GAR steps whose wall time the Diffusion Policy steps should match (hgar study's budget)")
+    parser.add_argument("--lerobot-data", default=None,
+                        help="an export of --data made before (hgar export --format lerobot --no-images --env-state)")
+    args = parser.parse_args()
+    if args.steps < 12:
+        parser.error(f"--steps must be at least 12, got {args.steps}")
+    from hgar_env import dataset
+    from hgar_env.export import ExportArgs
+    from hgar_env.lerobot_format import export_lerobot
+
+    task = dataset.open_arrays(args.data)[0]["task"]  # the attributes only: nothing is read yet
+    with tempfile.TemporaryDirectory(prefix="train-rate-") as tmp:
+        tmp = Path(tmp)
+        hgar = hgar_rate(args.data, task, args.steps, tmp / "hgar")
+        demos = Path(args.lerobot_data) if args.lerobot_data else tmp / "demos"
+        if not args.lerobot_data:
+            export_lerobot(ExportArgs(data=args.data, format="lerobot", out=str(demos), images=False, env_state=True,
+                                      progress=False))
+        dp, loading = lerobot_rate(demos, args.steps, tmp / "lerobot")
+    print(f"{task}, batch 64, {args.steps} steps each, the CPU:")
+    print(f"  H-GAR tiny (low-dim, float32)          {hgar:.3f} steps/s")
+    print(f"  LeRobot Diffusion Policy (64-128-256)  {dp:.3f} steps/s ({loading:.0%} of each step loading data)")
+    print(f"  ratio H-GAR / Diffusion Policy         {hgar / dp:.2f}x")
+    print(f"  Diffusion Policy steps in the time of {args.match_steps} H-GAR steps: {round(dp * args.match_steps / hgar, -2):.0f}")
+
+
+if __name__ == "__main__":
+    main()
