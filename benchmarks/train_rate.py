@@ -38,7 +38,10 @@ def lerobot_rate(data: Path, steps: int, out: Path) -> tuple[float, float]:
     from hgar_app.study import BUDGETS, lerobot_train
 
     log = out.with_name("lerobot-train.log")
-    lerobot_train(data, out, steps, BUDGETS["default"].lerobot, log, log_freq=max(1, steps // 3))
+    try:
+        lerobot_train(data, out, steps, BUDGETS["default"].lerobot, log, log_freq=max(1, steps // 3))
+    except ValueError as err:  # the log lies in a temporary directory that is about to go: show its end
+        raise SystemExit(f"{err.args[0].split(';')[0]}; the end of its output:\n{log.read_text()[-3000:]}") from None
     rows = [(float(re.search(r"updt_s:([\d.]+)", line)[1]), float(re.search(r"data_s:([\d.]+)", line)[1]))
             for line in log.read_text().splitlines() if "updt_s:" in line and "data_s:" in line]
     if len(rows) < 2:
@@ -62,7 +65,10 @@ def main():
     from hgar_env.export import ExportArgs
     from hgar_env.lerobot_format import export_lerobot
 
-    task = dataset.open_arrays(args.data)[0]["task"]  # the attributes only: nothing is read yet
+    try:
+        task = dataset.open_arrays(args.data)[0]["task"]  # the attributes only: nothing is read yet
+    except (OSError, ValueError) as err:
+        parser.error(f"--data {args.data}: {err}")
     with tempfile.TemporaryDirectory(prefix="train-rate-") as tmp:
         tmp = Path(tmp)
         hgar = hgar_rate(args.data, task, args.steps, tmp / "hgar")
