@@ -38,7 +38,8 @@ def start_run(out: Path, args: dict, state_file: str, resume: bool, overwrite: b
             raise ValueError(f"nothing to resume in {out} (no {out / 'checkpoint' / state_file}); "
                              "run without --resume to start it")
         saved = json.loads((out / "run.json").read_text()).get("args", {}) if (out / "run.json").exists() else {}
-        changed = {k: (saved[k], v) for k, v in args.items() if k in saved and k not in ignore and saved[k] != v}
+        changed = {k: (saved[k], v) for k, v in args.items()
+                   if k in saved and k not in ignore and not _same_setting(saved[k], v)}
         if changed:
             diff = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items())
             raise ValueError(f"{out} was started with other settings ({diff}); resume with the run's own, "
@@ -52,6 +53,15 @@ def start_run(out: Path, args: dict, state_file: str, resume: bool, overwrite: b
                 shutil.rmtree(path)
             elif path.exists():
                 path.unlink()
+
+
+def _same_setting(saved, value) -> bool:
+    """Whether a saved setting and this run's are the same: equal, or two spellings of one existing path
+    (a run started with ``--data runs/x.zarr`` resumes with ``--data /abs/runs/x.zarr``)."""
+    if saved == value:
+        return True
+    return (isinstance(saved, str) and isinstance(value, str) and os.path.exists(saved) and os.path.exists(value)
+            and os.path.samefile(saved, value))
 
 
 def open_log(path: Path, header: list[str], resume_at: int | None):

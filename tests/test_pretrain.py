@@ -1,5 +1,6 @@
 """``hgar pretrain``: a short run writes a loadable checkpoint, resume is exact, DDP runs on 2 CPUs."""
 
+import json
 import os
 import subprocess
 import sys
@@ -96,6 +97,20 @@ def test_ctrl_c_saves_a_resumable_state_and_resume_equals_an_uninterrupted_run(d
     steps = {run: [r.split(",")[0] for r in (tmp_path / run / "log.csv").read_text().splitlines()]
              for run in ("straight", "resumed")}
     assert steps["resumed"] == steps["straight"] == ["step", "4", "8"]
+
+
+def test_a_resume_accepts_another_spelling_of_the_same_data_path_and_refuses_another_file(tmp_path, monkeypatch):
+    from hgar_policy.runs import start_run
+
+    (tmp_path / "a.zarr").mkdir()
+    (tmp_path / "b.zarr").mkdir()
+    (tmp_path / "run" / "checkpoint").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoint" / "state.pt").write_bytes(b"")
+    (tmp_path / "run" / "run.json").write_text(json.dumps({"args": {"data": "a.zarr", "steps": 4}}))
+    monkeypatch.chdir(tmp_path)  # the run was started here with a relative path
+    start_run(tmp_path / "run", {"data": str(tmp_path / "a.zarr"), "steps": 4}, "state.pt", True, False, set())
+    with pytest.raises(ValueError, match="other settings .*data 'a.zarr' -> '.*b.zarr'"):
+        start_run(tmp_path / "run", {"data": str(tmp_path / "b.zarr"), "steps": 4}, "state.pt", True, False, set())
 
 
 def test_a_run_directory_is_continued_or_replaced_never_silently_restarted(demo_path, tmp_path):
