@@ -2,6 +2,7 @@
 
     hgar study table4 --task pusht-m                  # runs/study/table4-pusht-m: Table 4's rows
     hgar study table1 --task pusht --steps 6600       # H-GAR against a UVA-like model and the scale's ends
+    hgar study ablations --task pusht-m               # Tables 4, 5 and 6 in one run: each ablation trained once
     hgar study table6 --budget smoke                  # every stage on a tiny budget (its numbers mean nothing)
 
 A study is the paper's table as a list of variants (``STUDIES``): H-GAR ablations (``hgar pretrain
@@ -11,7 +12,12 @@ evaluation are stages of the run directory's ``study.json``: a stage done under 
 skipped, an interrupted pretraining resumes from its checkpoint, and a directory made with other
 settings is refused (``--overwrite`` starts it again). The last stage writes ``table.md`` (success with
 its 95 % Wilson interval, score with a 95 % bootstrap interval, each variant's commands) and
-``table.png``.
+``table.png``. ``ablations`` runs Tables 4, 5 and 6 as one study: the full model, which is a row of
+each, is trained and evaluated once, and ``table.md`` holds the three tables.
+
+On PushT-M the low-dim variants train in the goal frame (``hgar pretrain --goal-frame``) unless
+``--no-goal-frame``: there the same 2,000 demonstrations gave 32 % success in 6,600 steps against 9 % in
+13,000 steps in the table frame (README, Results), and ablations measured near 0 % tell nothing apart.
 """
 
 from __future__ import annotations
@@ -62,7 +68,9 @@ STUDIES = {
         Variant("similarity, 32", "full"), Variant("FIFO, 32", "bank-fifo"), Variant("random, 32", "bank-random"),
         Variant("similarity, 8", "bank-8"), Variant("similarity, 16", "bank-16"), Variant("similarity, 64", "bank-64")]),
 }
-StudyName = Literal[tuple(STUDIES)]
+# several tables run as one study (their shared rows trained once): name -> the tables
+COMBINED = {"ablations": ("table4", "table5", "table6")}
+StudyName = Literal[tuple(STUDIES) + tuple(COMBINED)]
 
 
 class Budget(NamedTuple):
@@ -88,7 +96,7 @@ class StudyArgs:
     """``hgar study``'s options."""
 
     name: StudyName = field(metadata={"positional": True})
-    """the study: table1 (H-GAR, UVA-like, expert, random), table4 (components), table5 (GOS's conditioning frame), table6 (the memory bank)"""
+    """the study: table1 (H-GAR, UVA-like, expert, random), table4 (components), table5 (GOS's conditioning frame), table6 (the memory bank), ablations (tables 4, 5 and 6 in one run, each ablation trained once)"""
     task: str = "pusht-m"
     """task name or env id"""
     budget: Literal["default", "smoke"] = "default"
@@ -103,6 +111,8 @@ class StudyArgs:
     """first evaluation seed"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """what the policies observe"""
+    goal_frame: bool | None = None
+    """train PushT-M's low-dim variants in the goal frame (hgar pretrain --goal-frame; default: on for pusht-m low-dim, where it is the measured best; --no-goal-frame: the table frame)"""
     num_envs: int = 2
     """envs per evaluation"""
     lerobot_steps: int = 0
@@ -125,6 +135,10 @@ class StudyArgs:
         if self.lerobot_steps < 0 or (self.lerobot_steps and self.name != "table1"):
             raise ValueError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 only "
                              f"(got {self.lerobot_steps} for {self.name})")
+        pusht_m_lowdim = hgar_env.env_id(self.task) == hgar_env.TASKS["pusht-m"] and self.obs_mode == "lowdim"
+        if self.goal_frame and not pusht_m_lowdim:
+            raise ValueError("--goal-frame is for --obs-mode lowdim on pusht-m")
+        self.goal_frame = pusht_m_lowdim if self.goal_frame is None else self.goal_frame
         if self.out is None:
             suffix = "" if self.budget == "default" else f"-{self.budget}"
             self.out = f"runs/study/{self.name}-{self.task}{suffix}"
@@ -142,13 +156,25 @@ def stage_args(args: StudyArgs, variant: Variant):
     out = Path(args.out)
     # float32, as the README's pretraining rows, so that a step budget reproduces a figure anywhere
     return TrainArgs(task=args.task, data=str(out / "demos.zarr"), out=str(out / _slug(variant.name) / "pretrain"),
-                     obs_mode=args.obs_mode, ablation=variant.ablation, steps=args.steps,
+                     obs_mode=args.obs_mode, goal_frame=args.goal_frame, ablation=variant.ablation, steps=args.steps,
                      val_every=max(1, args.steps // 4), amp=False, progress=False)
 
 
+def title_of(name: str) -> str:
+    if name in COMBINED:
+        return "; ".join(STUDIES[t][0] for t in COMBINED[name]) + " (each ablation trained once)"
+    return STUDIES[name][0]
+
+
 def variants_of(args: StudyArgs) -> list[Variant]:
-    title, variants = STUDIES[args.name]
-    return variants + ([DIFFUSION_POLICY] if args.lerobot_steps else [])
+    """The study's variants; for a combined study, each ablation once, under the name its first table gives it."""
+    if args.name in COMBINED:
+        seen = {}
+        for table in COMBINED[args.name]:
+            for v in STUDIES[table][1]:
+                seen.setdefault(v.ablation or v.policy, v)
+        return list(seen.values())
+    return STUDIES[args.name][1] + ([DIFFUSION_POLICY] if args.lerobot_steps else [])
 
 
 def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], log: Path, log_freq: int = 200) -> None:
@@ -203,13 +229,15 @@ def run(args: StudyArgs) -> Path:
     import hgar_env
 
     name, out = args.name, Path(args.out)
-    title, _ = STUDIES[name]
+    title = title_of(name)
     variants = variants_of(args)
     b = BUDGETS[args.budget]
     ev_kw = dict(episodes=args.episodes, seed_start=args.seed_start, num_envs=args.num_envs, videos=0,
                  progress=False, max_episode_steps=b.max_steps)
-    settings = {"study": name, "env_id": hgar_env.env_id(args.task), **{k: v for k, v in asdict(args).items()
-                                                                          if k not in ("out", "overwrite", "name")},
+    # the goal frame is a setting on PushT-M's low-dim observations only (elsewhere there is nothing to map)
+    skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",))
+    settings = {"study": name, "env_id": hgar_env.env_id(args.task),
+                **{k: v for k, v in asdict(args).items() if k not in skip},
                 "eval": ev_kw, "variants": [v._asdict() for v in variants]}
     state = RunState(out, settings, args.overwrite, STATE_FILE, "study")
     print(f"hgar study {name}: {title}; {len(variants)} variants on {settings['env_id']} "
@@ -244,46 +272,68 @@ def bootstrap_ci(values, n: int = 2000, seed: int = 0) -> tuple[float, float]:
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def rows(args: StudyArgs, out: Path) -> list[dict]:
-    """Each variant's figures from its evaluation's results.json."""
+def _key(v: Variant) -> str:
+    return v.ablation or v.policy or f"lerobot:{v.lerobot}"
+
+
+def rows(args: StudyArgs, out: Path, variants: list[Variant] | None = None) -> list[dict]:
+    """The figures of ``variants`` (default: the study's) from their evaluations' results.json; a table of a
+    combined study reads each row from the study's variant of the same ablation."""
+    trained = {_key(v): v for v in variants_of(args)}
     table = []
-    for v in variants_of(args):
-        results = json.loads((out / _slug(v.name) / "eval" / "results.json").read_text())
+    for v in variants or variants_of(args):
+        results = json.loads((out / _slug(trained[_key(v)].name) / "eval" / "results.json").read_text())
         m = results["metrics"]
         scores = [e["score"] for e in results["episodes"]] if "score" in m else None
-        table.append({"variant": v.name, "ablation": v.ablation or v.policy or f"lerobot:{v.lerobot}",
-                      "episodes": m["episodes"],
+        table.append({"variant": v.name, "ablation": _key(v), "episodes": m["episodes"],
                       "success": m["success_rate"], "success_ci95": m["success_ci95"],
                       "score": m.get("score"), "score_ci95": bootstrap_ci(scores) if scores else None,
                       "paper": v.paper})
     return table
 
 
-def write_table(args: StudyArgs, out: Path) -> Path:
-    """``table.md`` and ``table.png``: every variant's success and score with their intervals."""
-    from hgar_policy.report import figure
-
-    title, _ = STUDIES[args.name]
-    table = rows(args, out)
-    lines = [f"# hgar study {args.name}: {title}", "",
-             f"{args.task}, {args.obs_mode}; {args.demos} demonstrations, {args.steps} pretraining steps per trained "
-             f"variant (tiny preset, float32), {args.episodes} evaluation seeds from {args.seed_start}.", ""]
-    if args.budget == "smoke":
-        lines += ["**A smoke run**: it checks that every stage runs; its numbers mean nothing.", ""]
-    lines += ["| variant | ablation | success (95 % CI) | score (95 % CI) | the paper |", "|---|---|---|---|---|"]
+def _markdown(table: list[dict]) -> list[str]:
+    lines = ["| variant | ablation | success (95 % CI) | score (95 % CI) | the paper |", "|---|---|---|---|---|"]
     for r in table:
         lo, hi = r["success_ci95"]
         score = f"{r['score']:.3f} ({r['score_ci95'][0]:.3f}-{r['score_ci95'][1]:.3f})" if r["score"] is not None else "-"
         lines.append(f"| {r['variant']} | `{r['ablation']}` | {r['success']:.0%} ({lo:.0%}-{hi:.0%}) | {score} | "
                      f"{r['paper'] or '-'} |")
-    lines += ["", "Two rows whose intervals overlap are not told apart by these seeds.", "",
-              f"Reproduce: `hgar study {args.name} --task {args.task} --budget {args.budget} --steps {args.steps} "
-              f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}"
-              + (f" --lerobot-steps {args.lerobot_steps}" if args.lerobot_steps else "") + "`", "",
-              "![table](table.png)"]
+    return lines
+
+
+def command(args: StudyArgs) -> str:
+    """The command that reproduces ``args``'s study."""
+    import hgar_env
+
+    default_frame = hgar_env.env_id(args.task) == hgar_env.TASKS["pusht-m"] and args.obs_mode == "lowdim"
+    return (f"hgar study {args.name} --task {args.task} --budget {args.budget} --steps {args.steps} "
+            f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}"
+            + (" --no-goal-frame" if default_frame and not args.goal_frame else "")
+            + (f" --lerobot-steps {args.lerobot_steps}" if args.lerobot_steps else ""))
+
+
+def write_table(args: StudyArgs, out: Path) -> Path:
+    """``table.md`` and ``table.png``: every variant's success and score with their intervals."""
+    from hgar_policy.report import figure
+
+    table = rows(args, out)
+    frame = ", in the goal frame" if args.goal_frame else ""
+    lines = [f"# hgar study {args.name}: {title_of(args.name)}", "",
+             f"{args.task}, {args.obs_mode}{frame}; {args.demos} demonstrations, {args.steps} pretraining steps per "
+             f"trained variant (tiny preset, float32), {args.episodes} evaluation seeds from {args.seed_start}.", ""]
+    if args.budget == "smoke":
+        lines += ["**A smoke run**: it checks that every stage runs; its numbers mean nothing.", ""]
     if args.lerobot_steps:
-        lines[4:4] = [f"LeRobot's Diffusion Policy: {args.lerobot_steps} steps of `lerobot-train` with "
-                      f"{' '.join(BUDGETS[args.budget].lerobot)} (its output in `{_slug(DIFFUSION_POLICY.name)}/`).", ""]
+        lines += [f"LeRobot's Diffusion Policy: {args.lerobot_steps} steps of `lerobot-train` with "
+                  f"{' '.join(BUDGETS[args.budget].lerobot)} (its output in `{_slug(DIFFUSION_POLICY.name)}/`).", ""]
+    if args.name in COMBINED:
+        for name in COMBINED[args.name]:
+            lines += [f"## {STUDIES[name][0]}", "", *_markdown(rows(args, out, STUDIES[name][1])), ""]
+    else:
+        lines += [*_markdown(table), ""]
+    lines += ["Two rows whose intervals overlap are not told apart by these seeds.", "",
+              f"Reproduce: `{command(args)}`", "", "![table](table.png)"]
     with figure(out / "table.png") as (_, ax):
         y = list(range(len(table)))[::-1]
         for yi, r in zip(y, table):

@@ -51,3 +51,29 @@ def test_a_study_directory_with_other_settings_is_refused(tmp_path):
     run(StudyArgs("table5", task="pusht", budget="smoke", out=str(tmp_path / "s")))
     with pytest.raises(ValueError, match="holds a study with other settings .*steps 4 -> 5"):
         run(StudyArgs("table5", task="pusht", budget="smoke", steps=5, out=str(tmp_path / "s")))
+
+
+def test_the_combined_study_trains_each_ablation_once_and_writes_each_table(tmp_path, monkeypatch):
+    for name in ("table4", "table6"):  # the full model and one other row of each: enough here
+        title, variants = study.STUDIES[name]
+        monkeypatch.setitem(study.STUDIES, name, (title, variants[:2]))
+    table = run(StudyArgs("ablations", task="pusht", budget="smoke", out=str(tmp_path / "s"))).read_text()
+    trained = sorted(p.parent.name for p in (tmp_path / "s").glob("*/pretrain"))
+    assert trained == sorted(["h-gar-gos-iaar-with-the-bank", "no-gos-no-iaar", "a-random-intermediate-frame",
+                              "uniform-intermediate-frames", "fifo-32"])
+    for name in study.COMBINED["ablations"]:
+        assert f"## {study.STUDIES[name][0]}" in table
+    # the full model's row is the same evaluation in each of the three tables
+    full = [line.split("|")[3:5] for line in table.splitlines() if "| `full` |" in line]
+    assert len(full) == 3 and full[0] == full[1] == full[2]
+
+
+def test_pusht_m_low_dim_studies_train_in_the_goal_frame_unless_told_otherwise():
+    assert study.stage_args(StudyArgs("table4", task="pusht-m"), study.STUDIES["table4"][1][0]).goal_frame is True
+    args = StudyArgs("table4", task="pusht-m", goal_frame=False)
+    assert study.stage_args(args, study.STUDIES["table4"][1][0]).goal_frame is False
+    assert "--no-goal-frame" in study.command(args)
+    assert StudyArgs("table4", task="pusht").goal_frame is False
+    assert StudyArgs("table4", task="pusht-m", obs_mode="pixels").goal_frame is False
+    with pytest.raises(ValueError, match="--goal-frame is for --obs-mode lowdim on pusht-m"):
+        StudyArgs("table4", task="pusht", goal_frame=True)
