@@ -177,10 +177,16 @@ def variants_of(args: StudyArgs) -> list[Variant]:
     return STUDIES[args.name][1] + ([DIFFUSION_POLICY] if args.lerobot_steps else [])
 
 
-def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], log: Path, log_freq: int = 200) -> None:
+def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], log: Path, log_freq: int = 200,
+                  save_every: int | None = None) -> None:
     """LeRobot's own training script (``lerobot-train``) for ``steps`` steps of its Diffusion Policy on the
-    LeRobotDataset in ``data``, into ``out`` (its output directory, removed first), with ``options`` for the
-    policy's size; its output goes to ``log``. Used by the study's stage and ``benchmarks/train_rate.py``."""
+    LeRobotDataset in ``data``, into ``out`` (its output directory), with ``options`` for the policy's size;
+    its output goes to ``log``. Used by the study's stage and ``benchmarks/train_rate.py``.
+
+    Without ``save_every``, ``out`` is removed first and the run saves once, at its end. With it, the run
+    saves every ``save_every`` steps, and one interrupted after a save resumes from its last (LeRobot's own
+    ``--resume``: its step, optimiser, schedule and random state; the batches drawn after it are not the
+    uninterrupted run's); once it is done, only the last checkpoint is kept."""
     import os
     import shutil
     import subprocess
@@ -192,23 +198,33 @@ def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], l
 
     lerobot_dataset_class()  # a missing LeRobot is said before anything runs
     train = shutil.which("lerobot-train", path=str(Path(sys.executable).parent)) or shutil.which("lerobot-train")
-    shutil.rmtree(out, ignore_errors=True)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    cmd = [train, f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}", "--policy.type=diffusion",
-           f"--policy.device={device}", "--policy.push_to_hub=false", f"--steps={steps}",
-           f"--save_freq={steps}", "--eval_freq=0", "--num_workers=0", "--wandb.enable=false",
-           "--seed=0", f"--log_freq={log_freq}", *options, f"--output_dir={out}"]
+    saved = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if save_every and saved.exists():
+        cmd, mode = [train, f"--config_path={saved}", "--resume=true"], "a"
+    else:
+        shutil.rmtree(out, ignore_errors=True)
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+        cmd, mode = [train, f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}",
+                     "--policy.type=diffusion", f"--policy.device={device}", "--policy.push_to_hub=false",
+                     f"--steps={steps}", f"--save_freq={save_every or steps}", "--eval_freq=0", "--num_workers=0",
+                     "--wandb.enable=false", "--seed=0", f"--log_freq={log_freq}", *options,
+                     f"--output_dir={out}"], "w"
     out.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as f:
+    with open(log, mode) as f:
         done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     if done.returncode != 0:
         raise ValueError(f"lerobot-train failed (exit {done.returncode}); its output is in {log}")
+    last = (out / "checkpoints" / "last").resolve()
+    for old in (out / "checkpoints").iterdir():
+        if old.is_dir() and not old.is_symlink() and old.resolve() != last:
+            shutil.rmtree(old)
 
 
 def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
-    """The study's Diffusion Policy row: ``lerobot_train`` for ``--lerobot-steps`` at the budget's size (a run
-    interrupted before the end is started again: lerobot-train resumes only from its own config)."""
-    lerobot_train(data, out, args.lerobot_steps, BUDGETS[args.budget].lerobot, out.with_name(out.name + ".log"))
+    """The study's Diffusion Policy row: ``lerobot_train`` for ``--lerobot-steps`` at the budget's size,
+    saved every tenth of its steps, so that an interrupted run resumes from its last save."""
+    lerobot_train(data, out, args.lerobot_steps, BUDGETS[args.budget].lerobot, out.with_name(out.name + ".log"),
+                  save_every=max(1, args.lerobot_steps // 10))
 
 
 def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:

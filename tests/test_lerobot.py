@@ -5,6 +5,7 @@ They need the ``lerobot`` package, which lives in a venv of its own (README, LeR
 ``.ci/run`` makes one and runs this file there)."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -158,6 +159,25 @@ def test_a_lerobot_diffusion_policy_trained_by_lerobot_train_is_evaluated_by_hga
         evaluate(f"lerobot:{model}", "aloha-mouse", episodes=1, videos=0, progress=False)
     with pytest.raises(FileNotFoundError, match="no LeRobot policy at"):
         evaluate(f"lerobot:{tmp_path}", "pusht", episodes=1, videos=0, progress=False)
+
+
+def test_an_interrupted_lerobot_train_resumes_from_its_last_save_and_keeps_only_the_last(collected, tmp_path):
+    """The study's Diffusion Policy stage saves as it goes: a 4-step run stopped after its save at step 2
+    (made here as a 2-step run whose saved config asks for 4) goes on from step 2, not from the start."""
+    from hgar_app.study import BUDGETS, lerobot_train
+
+    _export(collected / "pusht.zarr", tmp_path / "lr", images=False, env_state=True)
+    out, log, smoke = tmp_path / "dp", tmp_path / "dp.log", BUDGETS["smoke"].lerobot
+    lerobot_train(tmp_path / "lr", out, 2, smoke, log, log_freq=1, save_every=2)
+    config = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "steps": 4}))
+    lerobot_train(tmp_path / "lr", out, 4, smoke, log, log_freq=1, save_every=2)
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["000004", "last"]  # step 2's is gone
+    state = json.loads((out / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
+    assert state["step"] == 4
+    first, resumed = log.read_text().split("Output dir:")[1:]  # the log holds both runs, one after the other
+    assert [int(m) for m in re.findall(r"step:(\d+)", first)] == [1, 2]
+    assert [int(m) for m in re.findall(r"step:(\d+)", resumed)] == [3, 4]  # steps 3 and 4 only
 
 
 def test_table1_with_lerobot_s_diffusion_policy_row_runs_every_stage(tmp_path):
