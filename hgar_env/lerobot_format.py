@@ -12,7 +12,7 @@ reads. The keys are LeRobot's PushT and ALOHA ones:
 | ``img`` | ``observation.image`` (PushT), ``observation.images.top`` (ALOHA) | PNG frames, or AV1 video with ``--video`` |
 | ``img_left_wrist`` | ``observation.images.left_wrist`` | |
 | agent position | ``observation.state`` (float32) | PushT: ``state[:, :2]``; ALOHA: ``agent_pos`` |
-| object state | ``observation.environment_state`` (float32) | with ``--env-state`` only: LeRobot policies read every ``observation.*`` key as an input |
+| object state | ``observation.environment_state`` (float32) | with ``--env-state`` only: LeRobot policies read every ``observation.*`` key as an input; PushT-M: the block pose, then the goal pose (``goal_state``), which is the episode's |
 | ``action`` | ``action`` | |
 | ``reward`` | ``next.reward``; ``next.done`` and ``next.success`` on each episode's last frame | |
 | the instruction | the frame's task | |
@@ -87,7 +87,8 @@ def features(demos: dataset.Demos, aloha: bool, video: bool, env_state: bool, im
     agent = data["agent_pos"].shape[1] if aloha else 2
     feats[STATE] = {"dtype": "float32", "shape": (agent,), "names": None}
     if env_state:
-        feats[ENV_STATE] = {"dtype": "float32", "shape": (data["state"].shape[1] - agent,), "names": None}
+        goal = 3 if _goal_in_env_state(data, aloha) else 0
+        feats[ENV_STATE] = {"dtype": "float32", "shape": (data["state"].shape[1] - agent + goal,), "names": None}
     if aloha:
         columns["agent_pos"] = (STATE, data["agent_pos"].shape[1:])
     for ours, key in (("action", ACTION), ("reward", "next.reward")):
@@ -104,6 +105,11 @@ def features(demos: dataset.Demos, aloha: bool, video: bool, env_state: bool, im
     return feats, columns
 
 
+def _goal_in_env_state(data: dict, aloha: bool) -> bool:
+    """PushT-M: the environment state holds the goal pose after the block's (a policy must see the goal)."""
+    return not aloha and "goal_state" in data
+
+
 def _frames(demos: dataset.Demos, i: int, feats: dict, columns: dict, aloha: bool, env_state: bool, success: bool):
     """Episode ``i``'s frames as LeRobot's ``add_frame`` takes them."""
     ep = demos.episode(i)
@@ -116,7 +122,8 @@ def _frames(demos: dataset.Demos, i: int, feats: dict, columns: dict, aloha: boo
                  else ep[ours][t] for ours, (key, _) in columns.items()}
         frame[STATE] = np.asarray(agent[t], dtype=np.float32)
         if env_state:
-            frame[ENV_STATE] = np.asarray(ep["state"][t, agent.shape[1]:], dtype=np.float32)
+            parts = [ep["state"][t, agent.shape[1]:]] + ([ep["goal_state"][t]] if _goal_in_env_state(ep, aloha) else [])
+            frame[ENV_STATE] = np.concatenate(parts).astype(np.float32)
         frame["next.done"] = np.array([t == n - 1])
         frame["next.success"] = np.array([t == n - 1 and success])
         frame["task"] = task
@@ -304,13 +311,16 @@ def import_lerobot(args: ImportArgs) -> Path:
 def _our_state(data: dict, env_id: str) -> None:
     """A foreign dataset's arrays in our conventions: data/state is the agent position then the object
     state where it has one (the agent position alone where not), PushT's keypoints follow from the block
-    pose, and a missing reward is 0."""
+    pose, a PushT-M environment state of 6 is the block pose then the goal's, and a missing reward is 0."""
     from hgar_env import pusht_geometry as geom
     from hgar_env.collect import is_aloha
 
     aloha = is_aloha(env_id)
     agent = data["agent_pos"] if aloha else data.pop("state")
-    parts = [agent] + ([data.pop(THEIR_ENV_STATE)] if THEIR_ENV_STATE in data else [])
+    theirs = data.pop(THEIR_ENV_STATE) if THEIR_ENV_STATE in data else None
+    if theirs is not None and not aloha and theirs.shape[1] == 6:  # PushT-M's: the block pose, then the goal's
+        theirs, data["goal_state"] = theirs[:, :3], theirs[:, 3:].astype(np.float64)
+    parts = [agent] + ([theirs] if theirs is not None else [])
     data["state"] = np.concatenate(parts, axis=1).astype(np.float32 if aloha else np.float64)
     if not aloha and data["state"].shape[1] == 5:
         data["keypoint"] = np.stack([geom.keypoints(tuple(pose)) for pose in data["state"][:, 2:5]])

@@ -10,7 +10,8 @@ queue: the policy predicts a chunk and plays ``n_action_steps`` of it) and the p
 Our observations map to its input keys as ``hgar export --format lerobot`` writes them:
 ``observation.image`` (PushT; ALOHA ``observation.images.top`` and ``.left_wrist``), ``observation.state``
 (the agent position: PushT's ``agent_pos``, ALOHA's joints) and ``observation.environment_state`` (the
-object state: PushT's block pose from ``info``, ALOHA's ``environment_state``). A policy that reads any
+object state: PushT's block pose from ``info``, on PushT-M followed by the goal pose where the policy's
+environment state has 6 values, as the export writes it; ALOHA's ``environment_state``). A policy that reads any
 other key, or images of another number or size than the task renders, is refused with the keys named.
 
 Each env slot holds its own copy of the policy (its action queue) and its own torch random stream, seeded
@@ -77,9 +78,10 @@ def plan(env_id: str, inputs: dict) -> tuple[str, dict, dict]:
                          f"{IMAGE if not aloha else 'observation.images.' + '/'.join(scene.CAMERAS)} (square), "
                          f"{STATE} and {ENV_STATE}; the policy reads {', '.join(inputs)}")
     size = next(iter(shapes))[1] if shapes else 96
-    if not aloha:  # images and agent_pos from the observation, the block pose from info
+    if not aloha:  # images and agent_pos from the observation, the block (and goal) pose from info
+        with_goal = ENV_STATE in inputs and tuple(inputs[ENV_STATE].shape) == (6,)
         return "pixels_agent_pos", {"observation_width": size, "observation_height": size}, \
-            {k: "pixels" for k in cameras} | {STATE: "agent_pos", ENV_STATE: "block_pose"}
+            {k: "pixels" for k in cameras} | {STATE: "agent_pos", ENV_STATE: "block_goal_pose" if with_goal else "block_pose"}
     sources = {k: f"pixels_{cam}" for k, cam in cameras.items()} | {STATE: "agent_pos", ENV_STATE: "environment_state"}
     if not cameras:
         return "state", {}, sources
@@ -124,7 +126,10 @@ class LeRobotAgent(Agent):
         batch = {}
         for key in self.inputs:
             source = self.sources[key]
-            value = np.asarray(info[source] if source == "block_pose" else obs[source][i])
+            if source == "block_goal_pose":
+                value = np.concatenate([info["block_pose"], info["goal_pose"]])
+            else:
+                value = np.asarray(info[source] if source == "block_pose" else obs[source][i])
             if source.startswith("pixels"):
                 batch[key] = torch.from_numpy(value).permute(2, 0, 1)[None].float() / 255
             else:

@@ -30,6 +30,7 @@ def collected(tmp_path_factory):
     root = tmp_path_factory.mktemp("demos")
     collect("pusht", 2, root / "pusht.zarr", progress=False)
     collect("aloha-mouse", 2, root / "mouse.zarr", progress=False)
+    collect("pusht-m", 2, root / "pusht-m.zarr", progress=False)
     return root
 
 
@@ -108,6 +109,27 @@ def test_a_foreign_dataset_imports_for_its_task_and_a_mismatch_names_the_keys(co
     np.testing.assert_array_equal(back.meta["episode_success"], ours.meta["episode_success"])
     with pytest.raises(FileNotFoundError, match="not a LeRobotDataset"):
         import_lerobot(ImportArgs(data=str(tmp_path), out=str(tmp_path / "y.zarr"), task="pusht"))
+
+
+def test_pusht_m_s_environment_state_holds_the_goal_pose_after_the_block_s_and_imports_back(collected, tmp_path):
+    """A LeRobot policy must see PushT-M's goal: the export's environment state is the block pose, then the
+    goal pose; our import gives the dataset back exactly, and a foreign one splits the goal off again."""
+    ours = dataset.load(collected / "pusht-m.zarr")
+    ds = _export(collected / "pusht-m.zarr", tmp_path / "lr", env_state=True)
+    assert list(ds.meta.features["observation.environment_state"]["shape"]) == [6]
+    for i in (0, ours.n_steps - 1):
+        np.testing.assert_array_equal(ds[i]["observation.environment_state"].numpy(), np.concatenate(
+            [ours.data["state"][i, 2:], ours.data["goal_state"][i]]).astype(np.float32))
+    import_lerobot(ImportArgs(data=str(tmp_path / "lr"), out=str(tmp_path / "back.zarr"), progress=False))
+    back = dataset.load(tmp_path / "back.zarr")
+    for key in ours.data:
+        np.testing.assert_array_equal(back.data[key], ours.data[key], err_msg=key)
+    for f in (tmp_path / "lr" / "meta").glob("hgar*"):  # as someone else's dataset
+        f.unlink()
+    import_lerobot(ImportArgs(data=str(tmp_path / "lr"), out=str(tmp_path / "theirs.zarr"), task="pusht-m"))
+    theirs = dataset.load(tmp_path / "theirs.zarr")
+    np.testing.assert_array_equal(theirs.data["goal_state"], ours.data["goal_state"].astype(np.float32))
+    np.testing.assert_array_equal(theirs.data["state"], ours.data["state"].astype(np.float32))
 
 
 def test_a_foreign_pusht_dataset_without_the_block_pose_trains_pixels_and_says_what_low_dim_lacks(collected, tmp_path):
