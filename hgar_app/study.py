@@ -112,7 +112,7 @@ class StudyArgs:
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """what the policies observe"""
     goal_frame: bool | None = None
-    """train PushT-M's low-dim variants in the goal frame (hgar pretrain --goal-frame; default: on for pusht-m low-dim, where it is the measured best; --no-goal-frame: the table frame)"""
+    """train PushT-M's low-dim variants in the goal frame (hgar pretrain's default there; --no-goal-frame: the table frame)"""
     num_envs: int = 2
     """envs per evaluation"""
     lerobot_steps: int = 0
@@ -135,10 +135,12 @@ class StudyArgs:
         if self.lerobot_steps < 0 or (self.lerobot_steps and self.name != "table1"):
             raise ValueError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 only "
                              f"(got {self.lerobot_steps} for {self.name})")
-        pusht_m_lowdim = hgar_env.env_id(self.task) == hgar_env.TASKS["pusht-m"] and self.obs_mode == "lowdim"
-        if self.goal_frame and not pusht_m_lowdim:
+        from hgar_policy.train import goal_frame_applies
+
+        if self.goal_frame and not goal_frame_applies(self.task, self.obs_mode):
             raise ValueError("--goal-frame is for --obs-mode lowdim on pusht-m")
-        self.goal_frame = pusht_m_lowdim if self.goal_frame is None else self.goal_frame
+        if self.goal_frame is None:
+            self.goal_frame = goal_frame_applies(self.task, self.obs_mode)
         if self.out is None:
             suffix = "" if self.budget == "default" else f"-{self.budget}"
             self.out = f"runs/study/{self.name}-{self.task}{suffix}"
@@ -320,9 +322,9 @@ def _markdown(table: list[dict]) -> list[str]:
 
 def command(args: StudyArgs) -> str:
     """The command that reproduces ``args``'s study."""
-    import hgar_env
+    from hgar_policy.train import goal_frame_applies
 
-    default_frame = hgar_env.env_id(args.task) == hgar_env.TASKS["pusht-m"] and args.obs_mode == "lowdim"
+    default_frame = goal_frame_applies(args.task, args.obs_mode)
     return (f"hgar study {args.name} --task {args.task} --budget {args.budget} --steps {args.steps} "
             f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}"
             + (" --no-goal-frame" if default_frame and not args.goal_frame else "")

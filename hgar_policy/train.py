@@ -46,6 +46,12 @@ LOG_COLUMNS = ["step", "time/elapsed_s", "train/loss", "train/loss_goal", "train
                "train/loss_fine", "train/lr", "val/action_l2"]
 
 
+def goal_frame_applies(task: str, obs_mode: str) -> bool:
+    """Whether PushT-M's goal frame applies to ``task`` in ``obs_mode`` (it maps low-dim PushT-M only); where
+    it does, it is the default."""
+    return obs_mode == "lowdim" and hgar_env.env_id(task) == hgar_env.TASKS["pusht-m"]
+
+
 @dataclass
 class TrainArgs:
     """The settings of one pretraining run: ``hgar pretrain``'s options, saved in the run's ``run.json``."""
@@ -64,8 +70,8 @@ class TrainArgs:
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
     goal_image: bool = False
     """pixels on PushT-M: also read the goal image (the env's goal_pixels: the T at the goal pose alone) as a second camera, beside the frame that already draws the goal"""
-    goal_frame: bool = False
-    """low-dim on PushT-M: observe and act in the goal's frame (the env's frame='goal': the episode's goal T mapped onto PushT's goal pose), the dataset's table-frame arrays mapped the same way"""
+    goal_frame: bool | None = None
+    """low-dim on PushT-M: observe and act in the goal's frame (the env's frame='goal': the episode's goal T mapped onto PushT's goal pose), the dataset's table-frame arrays mapped the same way (default: on for low-dim PushT-M, where it learned with half the steps what the table frame did not: README, Results; --no-goal-frame: the table frame)"""
     vae: str = "own"
     """pixels: own (a KL-VAE trained as stage 1) or diffusers:<dir> (a local pretrained AutoencoderKL)"""
     text_encoder: str = "learned"
@@ -132,9 +138,11 @@ class TrainArgs:
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
             raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
                              "keypoints already)")
-        if self.goal_frame and (self.obs_mode != "lowdim" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
+        if self.goal_frame and not goal_frame_applies(self.task, self.obs_mode):
             raise ValueError("--goal-frame is for --obs-mode lowdim on pusht-m (the frame maps PushT-M's low-dim "
                              "observations and actions; images stay in the table frame)")
+        if self.goal_frame is None:
+            self.goal_frame = goal_frame_applies(self.task, self.obs_mode)
         if self.vae != "own" and not self.vae.startswith("diffusers:"):
             raise ValueError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
         kind, _, directory = self.text_encoder.partition(":")

@@ -101,3 +101,12 @@ def test_the_config_carries_what_the_env_must_be_made_with():
         {"image_size": 64}
     assert _env_kwargs(TrainArgs(task="pusht-m", data="x", goal_frame=True), "HGAR-PushT-M-v0", {}) == {"frame": "goal"}
     assert _env_kwargs(TrainArgs(task="pusht", data="x"), "HGAR-PushT-v0", {}) == {}
+
+
+def test_low_dim_pusht_m_trains_in_the_goal_frame_unless_told_otherwise():
+    assert TrainArgs(task="pusht-m", data="m.zarr").goal_frame is True
+    assert TrainArgs(task="pusht-m", data="m.zarr", goal_frame=False).goal_frame is False
+    assert TrainArgs(task="pusht", data="p.zarr").goal_frame is False  # nothing to map
+    assert TrainArgs(task="pusht-m", data="m.zarr", obs_mode="pixels").goal_frame is False  # images stay
+    with pytest.raises(ValueError, match="--goal-frame is for --obs-mode lowdim on pusht-m"):
+        TrainArgs(task="pusht", data="p.zarr", goal_frame=True)
