@@ -356,11 +356,12 @@ def write_table(args: StudyArgs, out: Path) -> Path:
         y = list(range(len(table)))[::-1]
         for yi, r in zip(y, table):
             lo, hi = r["success_ci95"]
-            ax.errorbar(r["success"], yi, xerr=[[r["success"] - lo], [hi - r["success"]]], fmt="o", color="C0",
+            # clipped at 0: an interval saved before wilson() was exact at 1 ends at 1 - 1e-16
+            ax.errorbar(r["success"], yi, xerr=[[max(0, r["success"] - lo)], [max(0, hi - r["success"])]], fmt="o", color="C0",
                         capsize=3, label="success (95 % CI)" if yi == y[0] else None)
             if r["score"] is not None:
                 slo, shi = r["score_ci95"]
-                ax.errorbar(r["score"], yi - 0.2, xerr=[[r["score"] - slo], [shi - r["score"]]], fmt="s", color="C1",
+                ax.errorbar(r["score"], yi - 0.2, xerr=[[max(0, r["score"] - slo)], [max(0, shi - r["score"])]], fmt="s", color="C1",
                             capsize=3, label="score (95 % CI)" if yi == y[0] else None)
         ax.set_yticks(y, [r["variant"] for r in table], fontsize=7)
         ax.set_xlim(0, 1)

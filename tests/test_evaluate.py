@@ -30,6 +30,9 @@ def test_wilson_interval_matches_the_textbook_values():
     np.testing.assert_allclose(wilson(5, 10), (0.2366, 0.7634), atol=1e-4)
     np.testing.assert_allclose(wilson(0, 10), (0.0, 0.2775), atol=1e-4)
     np.testing.assert_allclose(wilson(10, 10), (0.7225, 1.0), atol=1e-4)
+    for n in (2, 10, 50, 100, 1000):  # the interval holds its proportion, exactly at the ends (a plot's error bars)
+        assert wilson(n, n)[1] == 1.0 and wilson(0, n)[0] == 0.0
+        assert all(lo <= k / n <= hi for k in range(n + 1) for lo, hi in [wilson(k, n)])
 
 
 def test_same_metrics_with_1_or_4_envs_sync_async_or_process():
