@@ -81,13 +81,19 @@ class Budget(NamedTuple):
     lerobot: tuple[str, ...] = ()  # lerobot-train's options for the size of its Diffusion Policy
 
 
+# LeRobot's Diffusion Policy leaves an ENV feature (observation.environment_state: the block pose in px and
+# rad) unnormalised by default; so trained, its 4,200-step PushT policy ignored its inputs (0 %, score 0.162,
+# about random's). Every feature is scaled to [-1, 1] here, as its state and actions are by default.
+LEROBOT_NORMALIZATION = ('--policy.normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ENV": "MIN_MAX", '
+                         '"ACTION": "MIN_MAX"}')
 BUDGETS = {
     # 1,000 demonstrations and 6,600 steps: PushT's 30-minute low-dim row (70 %); 100 seeds, as the issue asks.
     # LeRobot's Diffusion Policy at a CPU's size: a 3-level U-Net of (64, 128, 256), 10 inference steps
     "default": Budget(1000, 6600, 100, None, ("--policy.down_dims=[64,128,256]", "--policy.num_inference_steps=10",
-                                               "--batch_size=64")),
+                                               "--batch_size=64", LEROBOT_NORMALIZATION)),
     "smoke": Budget(3, 4, 2, 24, ("--policy.down_dims=[32,64]", "--policy.diffusion_step_embed_dim=32",
-                                  "--policy.num_inference_steps=4", "--batch_size=4")),  # its numbers mean nothing
+                                  "--policy.num_inference_steps=4", "--batch_size=4",
+                                  LEROBOT_NORMALIZATION)),  # its numbers mean nothing
 }
 
 
@@ -256,6 +262,7 @@ def run(args: StudyArgs) -> Path:
     skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",))
     settings = {"study": name, "env_id": hgar_env.env_id(args.task),
                 **{k: v for k, v in asdict(args).items() if k not in skip},
+                **({"lerobot_options": list(b.lerobot)} if args.lerobot_steps else {}),
                 "eval": ev_kw, "variants": [v._asdict() for v in variants]}
     state = RunState(out, settings, args.overwrite, STATE_FILE, "study")
     print(f"hgar study {name}: {title}; {len(variants)} variants on {settings['env_id']} "

@@ -215,6 +215,9 @@ def test_table1_with_lerobot_s_diffusion_policy_row_runs_every_stage(tmp_path):
     results = json.loads((tmp_path / "s" / "diffusion-policy-lerobot" / "eval" / "results.json").read_text())
     assert results["policy"]["kind"] == "lerobot:diffusion" and results["metrics"]["episodes"] == 2
     assert results["policy"]["inputs"] == ["observation.state", "observation.environment_state"]  # low-dim
+    config = json.loads((tmp_path / "s" / "diffusion-policy-lerobot" / "lerobot-train" / "checkpoints" / "last" /
+                         "pretrained_model" / "config.json").read_text())
+    assert config["normalization_mapping"]["ENV"] == "MIN_MAX"  # LeRobot's default leaves the block pose raw
 
 
 def test_the_train_rate_benchmark_gives_both_rates_and_the_lerobot_steps_that_match_h_gar_s(collected):
