@@ -180,7 +180,7 @@ def variants_of(args: StudyArgs) -> list[Variant]:
         seen = {}
         for table in COMBINED[args.name]:
             for v in STUDIES[table][1]:
-                seen.setdefault(v.ablation or v.policy, v)
+                seen.setdefault(_key(v), v)
         return list(seen.values())
     return STUDIES[args.name][1] + ([DIFFUSION_POLICY] if args.lerobot_steps else [])
 
