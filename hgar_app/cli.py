@@ -7,7 +7,7 @@ kind, its ``Literal`` values the choices, its default the default (a field witho
 the string literal under it (its attribute docstring) the help. It imports a subcommand's module only
 when that subcommand runs, so ``hgar collect`` never loads torch, and it owns what every command does
 alike: a mistake on the command line or in the inputs ends in one line on stderr and exit status 2;
-Ctrl-C ends in one line saying what was kept, exit status 130.
+Ctrl-C, or SIGTERM (a job scheduler's notice), ends in one line saying what was kept, exit status 130.
 
     python -m hgar_app.cli pretrain ...     # the same as ``hgar pretrain ...`` (torchrun runs it so)
 """
@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import functools
 import importlib
 import inspect
+import signal
 import sys
 import textwrap
 import types
@@ -129,6 +131,24 @@ def _usage() -> str:
     return "\n".join(lines + ["", "`hgar <command> --help` describes a command's options."])
 
 
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c():
+    """SIGTERM (a scheduler's notice, ``kill``) stops a command as Ctrl-C does, so it keeps what Ctrl-C
+    keeps, instead of dying with nothing saved. Outside the main thread, signals are left alone."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, interrupt)
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
@@ -146,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
             args = parse(getattr(module, cls_name), argv[1:], prog, text[0].upper() + text[1:] + ".")
         except SystemExit as done:  # --help, or a bad option (already reported on one line)
             return int(done.code or 0)
-        return getattr(module, func_name)(args) or 0
+        with _sigterm_as_ctrl_c():
+            return getattr(module, func_name)(args) or 0
     except KeyboardInterrupt as stop:  # the command's own message says what it kept
         print(f"\n{prog}: interrupted; {stop or 'nothing was kept'}", file=sys.stderr)
         return 130

@@ -5,8 +5,9 @@
 - ``open_log``: a CSV log with exactly one header; on resume, the rows logged after the checkpoint being
   resumed are dropped, so the log reads as one uninterrupted run; ``logged_seconds`` is the wall time its
   kept rows reached, where a resumed run's clock goes on.
-- ``StopAtStepEnd``: Ctrl-C is taken at the end of the current step, so the state saved on the way out
-  is a consistent, resumable one; a second Ctrl-C stops at once.
+- ``StopAtStepEnd``: Ctrl-C (or SIGTERM, a scheduler's notice before it kills a job) is taken at the end
+  of the current step, so the state saved on the way out is a consistent, resumable one; a second one
+  stops at once.
 - ``replace_dir``: a directory (a checkpoint, a report) put into place in one rename.
 - ``run_name``: a checkpoint's run, as a name for the directories made from it.
 """
@@ -99,31 +100,35 @@ def _rows_up_to(path: Path, first_column: str, resume_at: int) -> list[list[str]
 
 
 class StopAtStepEnd:
-    """``with StopAtStepEnd() as stop:`` ... ``if stop.requested: save and raise``: the first Ctrl-C
-    only asks the loop to stop after its current step; a second one raises KeyboardInterrupt at once.
-    Outside the main thread (where signals cannot be caught) Ctrl-C behaves as usual."""
+    """``with StopAtStepEnd() as stop:`` ... ``if stop.requested: save and raise``: the first Ctrl-C or
+    SIGTERM only asks the loop to stop after its current step; a second one raises KeyboardInterrupt at
+    once. Outside the main thread (where signals cannot be caught) both behave as they did before."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self, note: str = ""):
         self.requested = False
         self.note = note
-        self._previous = None
+        self._previous: dict = {}
 
     def _handle(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        print(f"\nstopping after this step{self.note} (Ctrl-C again to stop at once)", file=sys.stderr, flush=True)
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        print(f"\n{name}: stopping after this step{self.note} (Ctrl-C again to stop at once)", file=sys.stderr,
+              flush=True)
 
     def __enter__(self):
         try:
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
         except ValueError:  # not the main thread
-            self._previous = None
+            self._previous = {}
         return self
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for s, previous in self._previous.items():
+            signal.signal(s, previous)
         return False
 
 

@@ -79,7 +79,8 @@ def test_the_installed_command_reports_a_bad_dataset_without_a_traceback(tmp_pat
     assert done.stderr.strip().splitlines() == [done.stderr.strip()]
 
 
-def test_ctrl_c_saves_a_resumable_run_and_says_so_in_one_line(tmp_path):
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])  # Ctrl-C, and a job scheduler's notice
+def test_ctrl_c_saves_a_resumable_run_and_says_so_in_one_line(tmp_path, sig):
     from hgar_env.collect import collect
 
     data = collect("pusht", 2, tmp_path / "d.zarr", progress=False)
@@ -94,7 +95,7 @@ def test_ctrl_c_saves_a_resumable_run_and_says_so_in_one_line(tmp_path):
     # the loop has begun (a step's row is logged, so the Ctrl-C handler is in place), however slow the machine
     while not (log.exists() and len(log.read_text().splitlines()) > 1) and time.time() < deadline:
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, sig))
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "Traceback" not in err, err
     last = err.strip().splitlines()[-1]
@@ -109,3 +110,13 @@ def test_ctrl_c_saves_a_resumable_run_and_says_so_in_one_line(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     assert f"{step + 2} steps" in resumed.stdout and "next: hgar eval --policy" in resumed.stdout
 
+
+
+def test_sigterm_stops_any_command_as_ctrl_c_does_and_the_old_handler_comes_back():
+    from hgar_app.cli import _sigterm_as_ctrl_c
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):  # what fine-tuning and collection catch to say what they kept
+        with _sigterm_as_ctrl_c():
+            signal.raise_signal(signal.SIGTERM)
+    assert signal.getsignal(signal.SIGTERM) is before
