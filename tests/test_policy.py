@@ -95,6 +95,22 @@ def test_forward_shapes_losses_and_gradients_reach_every_module(obs_mode):
     assert out["frames"].shape == (2, F, N, Dt)
 
 
+def test_the_chunk_heads_temporal_mixing_is_its_conv1d_on_the_same_weights():
+    from hgar_policy.model import ChunkDenoiser, _temporal_conv
+
+    torch.manual_seed(0)
+    head = ChunkDenoiser(action_dim=2, cond_dim=24, width=32, depth=2)
+    h = torch.randn(3, 16, 32, requires_grad=True)
+    for conv in head.mix:
+        want = conv(h.transpose(1, 2)).transpose(1, 2)
+        got = _temporal_conv(h, conv)
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
+        g_want = torch.autograd.grad(want.square().sum(), (h, conv.weight))
+        g_got = torch.autograd.grad(got.square().sum(), (h, conv.weight))
+        for a, b in zip(g_got, g_want):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-4)
+
+
 @pytest.mark.parametrize("cross", [False, True])
 def test_attention_is_torchs_multihead_attention_on_the_same_parameters(cross):
     from hgar_policy.model import Attention
