@@ -3,6 +3,7 @@
     hgar study table4 --task pusht-m                  # runs/study/table4-pusht-m: Table 4's rows
     hgar study table1 --task pusht --steps 6600       # H-GAR against a UVA-like model and the scale's ends
     hgar study ablations --task pusht-m               # Tables 4, 5 and 6 in one run: each ablation trained once
+    hgar study paper --task pusht-m --lerobot-steps 4200   # Tables 1, 4, 5 and 6 in one run (LeRobot's venv)
     hgar study table6 --budget smoke                  # every stage on a tiny budget (its numbers mean nothing)
 
 A study is the paper's table as a list of variants (``STUDIES``): H-GAR ablations (``hgar pretrain
@@ -13,7 +14,8 @@ skipped, an interrupted pretraining resumes from its checkpoint, and a directory
 settings is refused (``--overwrite`` starts it again). The last stage writes ``table.md`` (success with
 its 95 % Wilson interval, score with a 95 % bootstrap interval, each variant's commands) and
 ``table.png``. ``ablations`` runs Tables 4, 5 and 6 as one study: the full model, which is a row of
-each, is trained and evaluated once, and ``table.md`` holds the three tables.
+each, is trained and evaluated once, and ``table.md`` holds the three tables; ``paper`` adds Table 1,
+whose UVA-like row is Table 4's model without GOS and IAAR, also trained once.
 
 On PushT-M the low-dim variants train in the goal frame (``hgar pretrain --goal-frame``) unless
 ``--no-goal-frame``: there the same 2,000 demonstrations gave 32 % success in 6,600 steps against 9 % in
@@ -69,7 +71,7 @@ STUDIES = {
         Variant("similarity, 8", "bank-8"), Variant("similarity, 16", "bank-16"), Variant("similarity, 64", "bank-64")]),
 }
 # several tables run as one study (their shared rows trained once): name -> the tables
-COMBINED = {"ablations": ("table4", "table5", "table6")}
+COMBINED = {"ablations": ("table4", "table5", "table6"), "paper": ("table1", "table4", "table5", "table6")}
 StudyName = Literal[tuple(STUDIES) + tuple(COMBINED)]
 
 
@@ -102,7 +104,7 @@ class StudyArgs:
     """``hgar study``'s options."""
 
     name: StudyName = field(metadata={"positional": True})
-    """the study: table1 (H-GAR, UVA-like, expert, random), table4 (components), table5 (GOS's conditioning frame), table6 (the memory bank), ablations (tables 4, 5 and 6 in one run, each ablation trained once)"""
+    """the study: table1 (H-GAR, UVA-like, expert, random), table4 (components), table5 (GOS's conditioning frame), table6 (the memory bank), ablations (tables 4, 5 and 6 in one run, each ablation trained once), paper (tables 1, 4, 5 and 6 in one run)"""
     task: str = "pusht-m"
     """task name or env id"""
     budget: Literal["default", "smoke"] = "default"
@@ -138,9 +140,9 @@ class StudyArgs:
         for name in ("steps", "demos", "episodes", "num_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
-        if self.lerobot_steps < 0 or (self.lerobot_steps and self.name != "table1"):
-            raise ValueError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 only "
-                             f"(got {self.lerobot_steps} for {self.name})")
+        if self.lerobot_steps < 0 or (self.lerobot_steps and "table1" not in COMBINED.get(self.name, (self.name,))):
+            raise ValueError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 and paper "
+                             f"only (got {self.lerobot_steps} for {self.name})")
         from hgar_policy.train import goal_frame_applies
 
         if self.goal_frame and not goal_frame_applies(self.task, self.obs_mode):
@@ -174,15 +176,18 @@ def title_of(name: str) -> str:
     return STUDIES[name][0]
 
 
+def table_variants(args: StudyArgs, table: str) -> list[Variant]:
+    """One table's rows: Table 1's with the Diffusion Policy's when ``--lerobot-steps`` asks for it."""
+    return STUDIES[table][1] + ([DIFFUSION_POLICY] if table == "table1" and args.lerobot_steps else [])
+
+
 def variants_of(args: StudyArgs) -> list[Variant]:
     """The study's variants; for a combined study, each ablation once, under the name its first table gives it."""
-    if args.name in COMBINED:
-        seen = {}
-        for table in COMBINED[args.name]:
-            for v in STUDIES[table][1]:
-                seen.setdefault(_key(v), v)
-        return list(seen.values())
-    return STUDIES[args.name][1] + ([DIFFUSION_POLICY] if args.lerobot_steps else [])
+    seen = {}
+    for table in COMBINED.get(args.name, (args.name,)):
+        for v in table_variants(args, table):
+            seen.setdefault(_key(v), v)
+    return list(seen.values())
 
 
 def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], log: Path, log_freq: int = 200,
@@ -354,7 +359,7 @@ def write_table(args: StudyArgs, out: Path) -> Path:
                   f"{' '.join(BUDGETS[args.budget].lerobot)} (its output in `{_slug(DIFFUSION_POLICY.name)}/`).", ""]
     if args.name in COMBINED:
         for name in COMBINED[args.name]:
-            lines += [f"## {STUDIES[name][0]}", "", *_markdown(rows(args, out, STUDIES[name][1])), ""]
+            lines += [f"## {STUDIES[name][0]}", "", *_markdown(rows(args, out, table_variants(args, name))), ""]
     else:
         lines += [*_markdown(table), ""]
     lines += ["Two rows whose intervals overlap are not told apart by these seeds.", "",

@@ -68,6 +68,20 @@ def test_the_combined_study_trains_each_ablation_once_and_writes_each_table(tmp_
     assert len(full) == 3 and full[0] == full[1] == full[2]
 
 
+def test_the_paper_study_shares_table1_s_two_trained_rows_with_table4():
+    args = StudyArgs("paper", task="pusht-m", lerobot_steps=10)
+    variants = study.variants_of(args)
+    keys = [study._key(v) for v in variants]
+    assert len(keys) == len(set(keys)) == 14  # 11 ablations (2 of them Table 1's), DP, expert, random
+    assert sum(v.ablation is not None for v in variants) == 11
+    assert [v.name for v in variants[:5]] == ["scripted expert", "H-GAR", "UVA-like (no GOS, no IAAR)", "random",
+                                              "Diffusion Policy (LeRobot)"]  # Table 1 first, under its names
+    assert study.DIFFUSION_POLICY in study.table_variants(args, "table1")
+    assert study.DIFFUSION_POLICY not in study.table_variants(args, "table4")
+    with pytest.raises(ValueError, match="for table1 and paper only"):
+        StudyArgs("ablations", lerobot_steps=10)
+
+
 def test_pusht_m_low_dim_studies_train_in_the_goal_frame_unless_told_otherwise():
     assert study.stage_args(StudyArgs("table4", task="pusht-m"), study.STUDIES["table4"][1][0]).goal_frame is True
     args = StudyArgs("table4", task="pusht-m", goal_frame=False)
