@@ -153,8 +153,8 @@ def _temporal_conv(h: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
     ``[h[t-1], h[t], h[t+1]]`` (zeros beyond the ends): (B, H, W) -> (B, H, W). The same map as
     ``conv(h.transpose(1, 2)).transpose(1, 2)`` with the same weights (so checkpoints are unchanged), in
     about 30 % less training time on a CPU, where a 1-d convolution's backward pass is slow."""
-    edge = torch.zeros_like(h[:, :1])
-    neighbours = torch.cat([torch.cat([edge, h[:, :-1]], 1), h, torch.cat([h[:, 1:], edge], 1)], -1)
+    padded = F.pad(h, (0, 0, 1, 1))  # a zero step before the first and after the last
+    neighbours = torch.cat([padded[:, :-2], h, padded[:, 2:]], -1)
     w = conv.weight  # (W_out, W_in, 3): tap k reads step t + k - 1
     return F.linear(neighbours, w.permute(0, 2, 1).reshape(w.shape[0], -1), conv.bias)
 
