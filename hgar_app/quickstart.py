@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage, write_text
+from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 
 class Budget(NamedTuple):
@@ -128,15 +128,19 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path | None = N
     print(f"hgar quickstart: {env_id}, budget {budget!r}: {expect} on a 2-core CPU "
           f"(more on PushT-M, whose episodes are longer); results in {out}", flush=True)
     iterations = f"{b.ft_iterations} iteration{'s' if b.ft_iterations != 1 else ''}"
+    pre_ckpt, ft_ckpt = out / "pretrain" / "checkpoint", out / "finetune" / "checkpoint"
     work = [
-        ("collect", f"collect {b.demos} expert demonstrations", lambda: collect_stage(task, b.demos, out / "demos.zarr")),
-        ("pretrain", f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)", lambda: train_stage(pre)),
-        ("eval_pretrained", f"evaluate the pretrained policy ({b.eval_episodes} seeds)",
-         lambda: evaluate_stage(out / "pretrain" / "checkpoint", task, out / "eval_pretrained", ev_kw)),
-        ("finetune", f"fine-tune the refiner with DPPO ({iterations} of {b.ft_chunks} chunks)", lambda: train_stage(ft)),
-        ("eval_finetuned", f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)",
-         lambda: evaluate_stage(out / "finetune" / "checkpoint", task, out / "eval_finetuned", ev_kw)),
-        ("report", "write the report", lambda: write_report(out, task, budget)),
+        Stage("collect", f"collect {b.demos} expert demonstrations", lambda: collect_stage(task, b.demos, out / "demos.zarr"),
+              out / "demos.zarr", ("pretrain",)),
+        Stage("pretrain", f"pretrain H-GAR (tiny, low-dim, {b.pretrain_steps} steps)", lambda: train_stage(pre),
+              pre_ckpt, ("eval_pretrained", "finetune")),
+        Stage("eval_pretrained", f"evaluate the pretrained policy ({b.eval_episodes} seeds)",
+              lambda: evaluate_stage(pre_ckpt, task, out / "eval_pretrained", ev_kw), out / "eval_pretrained" / "results.json"),
+        Stage("finetune", f"fine-tune the refiner with DPPO ({iterations} of {b.ft_chunks} chunks)", lambda: train_stage(ft),
+              ft_ckpt, ("eval_finetuned",)),
+        Stage("eval_finetuned", f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)",
+              lambda: evaluate_stage(ft_ckpt, task, out / "eval_finetuned", ev_kw), out / "eval_finetuned" / "results.json"),
+        Stage("report", "write the report", lambda: write_report(out, task, budget)),
     ]
     minutes = run_stages(state, work, always=("report",))
     report = out / "report.md"

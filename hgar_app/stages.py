@@ -10,7 +10,7 @@ import json
 import shutil
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 
 class RunState:
@@ -54,17 +54,47 @@ def write_text(path: Path, text: str) -> Path:
     return path
 
 
-def run_stages(state: RunState, work: list[tuple[str, str, Callable[[], object]]], always: tuple[str, ...] = ()) -> float:
-    """Run each (name, description, function) of ``work`` in order, skipping those done before (but not
-    those in ``always``), each announced in one line; returns the minutes taken. Ctrl-C raises
+class Stage(NamedTuple):
+    """One stage of a pipeline: ``do`` makes ``result`` (a path; None: nothing to check). A stage done
+    before is reused while its result is still there, or while every stage in ``feeds`` (the later
+    stages that read it) is reused: a run directory moved to a new machine without its large files
+    (demonstrations, checkpoints) keeps its finished results and re-makes only what a stage still to
+    run reads."""
+
+    name: str
+    text: str
+    do: Callable[[], object]
+    result: Path | None = None
+    feeds: tuple[str, ...] = ()
+
+
+def reused_stages(done: dict, work: list[Stage], always: tuple[str, ...] = ()) -> set[str]:
+    """The names of the stages of ``work`` that ``run_stages`` reuses."""
+    by_name = {s.name: s for s in work}
+    memo: dict[str, bool] = {}
+
+    def reused(name: str) -> bool:
+        if name not in memo:
+            s = by_name[name]
+            memo[name] = name in done and name not in always and (
+                s.result is None or s.result.exists() or (bool(s.feeds) and all(reused(f) for f in s.feeds)))
+        return memo[name]
+
+    return {s.name for s in work if reused(s.name)}
+
+
+def run_stages(state: RunState, work: list[Stage], always: tuple[str, ...] = ()) -> float:
+    """Run each stage of ``work`` in order, skipping those done before (``reused_stages``; never those
+    in ``always``), each announced in one line; returns the minutes taken. Ctrl-C raises
     KeyboardInterrupt naming the stage and what it kept."""
     start = time.perf_counter()
-    for k, (name, text, do) in enumerate(work, 1):
-        reused = name in state.done and name not in always
+    reused = reused_stages(state.done, work, always)
+    for k, (name, text, do, *_) in enumerate(work, 1):
         so_far = (time.perf_counter() - start) / 60
-        print(f"[{k}/{len(work)}] {text}: {'done before, reused' if reused else 'running'} ({so_far:.1f} min so far)",
-              flush=True)
-        if reused:
+        again = "" if name in reused or name not in state.done or name in always else ", its result gone: again"
+        print(f"[{k}/{len(work)}] {text}: {'done before, reused' if name in reused else 'running' + again} "
+              f"({so_far:.1f} min so far)", flush=True)
+        if name in reused:
             continue
         began = time.perf_counter()
         try:

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
 
-from hgar_app.stages import RunState, collect_stage, evaluate_stage, run_stages, train_stage, write_text
+from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 STATE_FILE = "study.json"
 
@@ -247,10 +247,12 @@ def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:
     data, train_dir = out / "demos-lerobot", out / slug / "lerobot-train"
     export = ExportArgs(data=str(out / "demos.zarr"), format="lerobot", out=str(data), overwrite=True,
                         images=args.obs_mode == "pixels", env_state=args.obs_mode == "lowdim", progress=False)
-    return [("export lerobot", "export the demonstrations to LeRobot's format", lambda: export_lerobot(export)),
-            (f"pretrain {slug}", f"train {v.name} ({args.lerobot_steps} lerobot-train steps)",
-             lambda: lerobot_train_stage(args, data, train_dir)),
-            f"lerobot:{train_dir / 'checkpoints' / 'last' / 'pretrained_model'}"]
+    model = train_dir / "checkpoints" / "last" / "pretrained_model"
+    return [Stage("export lerobot", "export the demonstrations to LeRobot's format", lambda: export_lerobot(export),
+                  data, (f"pretrain {slug}",)),
+            Stage(f"pretrain {slug}", f"train {v.name} ({args.lerobot_steps} lerobot-train steps)",
+                  lambda: lerobot_train_stage(args, data, train_dir), model, (f"eval {slug}",)),
+            f"lerobot:{model}"]
 
 
 def run(args: StudyArgs) -> Path:
@@ -273,21 +275,24 @@ def run(args: StudyArgs) -> Path:
     print(f"hgar study {name}: {title}; {len(variants)} variants on {settings['env_id']} "
           f"({args.demos} demonstrations, {args.steps} pretraining steps each, {args.episodes} seeds); in {out}",
           flush=True)
-    work = [("collect", f"collect {args.demos} expert demonstrations",
-             lambda: collect_stage(args.task, args.demos, out / "demos.zarr"))]
+    work = []
     for v in variants:
         slug = _slug(v.name)
         policy = v.policy or str(out / slug / "pretrain" / "checkpoint")
         if v.ablation is not None:
             pre = stage_args(args, v)
-            work.append((f"pretrain {slug}", f"pretrain {v.name} ({v.ablation}, {args.steps} steps)",
-                         lambda pre=pre: train_stage(pre)))
+            work.append(Stage(f"pretrain {slug}", f"pretrain {v.name} ({v.ablation}, {args.steps} steps)",
+                              lambda pre=pre: train_stage(pre), Path(policy), (f"eval {slug}",)))
         elif v.lerobot is not None:
             *stages, policy = _lerobot_stages(args, out, v, slug)
             work += stages
-        work.append((f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
-                     lambda p=policy, s=slug: evaluate_stage(p, args.task, out / s / "eval", ev_kw)))
-    work.append(("table", "write the table", lambda: write_table(args, out)))
+        work.append(Stage(f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
+                          lambda p=policy, s=slug: evaluate_stage(p, args.task, out / s / "eval", ev_kw),
+                          out / slug / "eval" / "results.json"))
+    readers = tuple(s.name for s in work if s.name.startswith("pretrain ") or s.name == "export lerobot")
+    work = [Stage("collect", f"collect {args.demos} expert demonstrations",
+                  lambda: collect_stage(args.task, args.demos, out / "demos.zarr"), out / "demos.zarr", readers),
+            *work, Stage("table", "write the table", lambda: write_table(args, out))]
     minutes = run_stages(state, work, always=("table",))
     print(f"hgar study {name}: done in {minutes:.1f} min; wrote {out / 'table.md'} and {out / 'table.png'}")
     return out / "table.md"

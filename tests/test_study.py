@@ -2,6 +2,7 @@
 unchanged; each ablation name changes only what it names."""
 
 import json
+import re
 
 import pytest
 
@@ -45,6 +46,35 @@ def test_a_killed_study_resumes_at_the_next_variant_and_keeps_the_finished_ones(
     # the resumed study's table is the uninterrupted one's
     assert json.loads((out / "table.json").read_text()) == json.loads((tmp_path / "straight" / "table.json").read_text())
     assert (out / "table.png").exists() and "| goal frame | `full` |" in straight.read_text()
+
+
+def test_a_study_moved_without_its_data_and_checkpoints_reruns_only_what_its_unfinished_stages_read(tmp_path, capsys):
+    """A study carried to another machine with its results but not its demonstrations or checkpoints (they
+    are large): the finished variants' evaluations are kept as they are, a variant trained but not yet
+    evaluated is trained again from re-collected demonstrations, and the table is the uninterrupted one's."""
+    import shutil
+
+    kw = dict(task="pusht", budget="smoke")
+    straight = tmp_path / "straight"
+    run(StudyArgs("table5", out=str(straight), **kw))
+    moved = tmp_path / "moved"
+    shutil.copytree(straight, moved, ignore=shutil.ignore_patterns("demos.zarr", "checkpoint"))
+    first = (moved / "goal-frame" / "eval" / "results.json").read_bytes()
+    capsys.readouterr()
+    run(StudyArgs("table5", out=str(moved), **kw))  # everything evaluated: nothing runs again
+    said = capsys.readouterr().out
+    assert said.count("done before, reused") == 7 and not (moved / "demos.zarr").exists()
+    # the second variant's evaluation lost too: it needs its checkpoint, which needs the demonstrations
+    shutil.rmtree(moved / "a-random-intermediate-frame" / "eval")
+    run(StudyArgs("table5", out=str(moved), **kw))
+    said = capsys.readouterr().out
+    assert "[1/8] collect 3 expert demonstrations: running, its result gone: again" in said
+    assert re.search(r"\[2/8\] pretrain goal frame \(.*\): done before, reused", said)
+    assert re.search(r"\[4/8\] pretrain a random intermediate frame \(.*\): running, its result gone: again", said)
+    assert re.search(r"\[5/8\] evaluate a random intermediate frame \(.*\): running, its result gone: again", said)
+    assert re.search(r"\[6/8\] pretrain uniform intermediate frames \(.*\): done before, reused", said)
+    assert (moved / "goal-frame" / "eval" / "results.json").read_bytes() == first
+    assert json.loads((moved / "table.json").read_text()) == json.loads((straight / "table.json").read_text())
 
 
 def test_a_study_directory_with_other_settings_is_refused(tmp_path):
