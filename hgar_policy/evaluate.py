@@ -168,6 +168,7 @@ class Episode:
     truncated: bool = False
     stages: dict = field(default_factory=dict)  # stage -> completed at any step
     first_success: int | None = None
+    stage_steps: dict = field(default_factory=dict)  # stage -> the step it was first completed at
 
     def add(self, reward: float, info: dict, terminated: bool, truncated: bool) -> None:
         self.length += 1
@@ -178,6 +179,8 @@ class Episode:
             self.score = max(self.score or 0.0, float(info["reward_coverage"]))
         for name, done in (info.get("stages") or {}).items():
             self.stages[name] = bool(self.stages.get(name, False) or done)
+            if done and name not in self.stage_steps:
+                self.stage_steps[name] = self.length
         self.terminated, self.truncated = bool(terminated), bool(truncated)
 
 
@@ -314,6 +317,10 @@ def metrics(episodes: list[Episode]) -> dict:
         done = {name: sum(bool(e.stages.get(name, False)) for e in episodes) for name in names}
         out["stage_rates"] = {name: k / n for name, k in done.items()}
         out["stage_ci95"] = {name: list(wilson(k, n)) for name, k in done.items()}
+        # when each stage was first done, in the episodes that did it: a stage done late points at time,
+        # one never done at skill
+        out["stage_median_step"] = {name: float(np.median(steps)) if steps else None for name in names
+                                    for steps in [[e.stage_steps[name] for e in episodes if name in e.stage_steps]]}
     return out
 
 

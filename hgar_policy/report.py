@@ -45,10 +45,11 @@ def write_run(results: dict, recordings: dict, out: Path, cfg=None, i3d: str | P
         stage_names = list(dict.fromkeys(k for r in rows for k in r["stages"]))
         writer = csv.writer(f)
         writer.writerow(["seed", "success", "score", "return", "length", "terminated", "truncated", "first_success",
-                         *[f"stage_{k}" for k in stage_names]])
+                         *[f"stage_{k}" for k in stage_names], *[f"stage_{k}_step" for k in stage_names]])
         for r in rows:
             writer.writerow([r["seed"], int(r["success"]), r["score"], r["ret"], r["length"], int(r["terminated"]),
-                             int(r["truncated"]), r["first_success"], *[int(r["stages"].get(k, False)) for k in stage_names]])
+                             int(r["truncated"]), r["first_success"], *[int(r["stages"].get(k, False)) for k in stage_names],
+                             *[r.get("stage_steps", {}).get(k) for k in stage_names]])
     (tmp / "summary.md").write_text(summary_markdown(results))
     replace_dir(tmp, out)
     return out
@@ -96,8 +97,10 @@ def summary_markdown(results: dict) -> str:
     n = m["episodes"]
     for i, (name, rate) in enumerate(m.get("stage_rates", {}).items(), 1):
         lo, hi = m.get("stage_ci95", {}).get(name, (0.0, 1.0))
+        step = m.get("stage_median_step", {}).get(name)
+        when = f"; first done at step {step:.0f} (median)" if step is not None else ""
         lines.append(f"| stage {i}, {name}: completed (with every earlier stage) | {round(rate * n)}/{n}, "
-                     f"{rate:.1%} (95% Wilson CI {lo:.1%} to {hi:.1%}) |")
+                     f"{rate:.1%} (95% Wilson CI {lo:.1%} to {hi:.1%}){when} |")
     lines += [f"| mean return | {m['mean_return']:.2f} |",
               f"| episode length, mean / median | {m['mean_length']:.1f} / {m['median_length']:.0f} |",
               f"| ended by termination / by time limit | {m['terminated']} / {m['truncated']} |"]

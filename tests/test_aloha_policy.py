@@ -1,6 +1,8 @@
 """H-GAR on the ALOHA tasks: both observation modes train from a collected dataset, read the env's own
 observations (keys and shapes as the dataset has them), and name a mismatch in one clear error."""
 
+import csv
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -78,11 +80,18 @@ def test_eval_reports_stage_wise_completion_with_intervals(lowdim, tmp_path):
     expert = evaluate("expert", task="aloha-mouse", episodes=2, seed_start=100_000, videos=0, progress=False)
     m = expert["metrics"]
     assert m["stage_rates"] == {"mouse_on_pad": 1.0} and m["stage_ci95"]["mouse_on_pad"] == list(wilson(2, 2))
+    # the step each stage was first done at: the expert's one stage is its success, which ends the episode
+    steps = [e["stage_steps"]["mouse_on_pad"] for e in expert["episodes"]]
+    assert steps == [e["first_success"] for e in expert["episodes"]] == [e["length"] for e in expert["episodes"]]
+    assert m["stage_median_step"] == {"mouse_on_pad": float(np.median(steps))}
     out = tmp_path / "eval"
     res = evaluate(lowdim, episodes=2, seed_start=100_000, videos=0, progress=False, max_episode_steps=16, out=out)
     k = sum(e["stages"]["mouse_on_pad"] for e in res["episodes"])
     assert res["metrics"]["stage_ci95"]["mouse_on_pad"] == list(wilson(k, 2))
     assert f"| stage 1, mouse_on_pad: completed (with every earlier stage) | {k}/2" in (out / "summary.md").read_text()
+    with (out / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["stage_mouse_on_pad_step"] for r in rows] == [str(e["stage_steps"].get("mouse_on_pad", "")) for e in res["episodes"]]
 
 
 @pytest.mark.parametrize("task", ["aloha-placement", "aloha-drawer", "aloha-towel"])
