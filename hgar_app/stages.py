@@ -91,9 +91,13 @@ def run_stages(state: RunState, work: list[Stage], always: tuple[str, ...] = ())
     reused = reused_stages(state.done, work, always)
     for k, (name, text, do, *_) in enumerate(work, 1):
         so_far = (time.perf_counter() - start) / 60
-        again = "" if name in reused or name not in state.done or name in always else ", its result gone: again"
-        print(f"[{k}/{len(work)}] {text}: {'done before, reused' if name in reused else 'running' + again} "
-              f"({so_far:.1f} min so far)", flush=True)
+        if name in reused:
+            how = "done before, reused"
+        elif name in state.done and name not in always:
+            how = "running, its result gone: again"
+        else:
+            how = "running"
+        print(f"[{k}/{len(work)}] {text}: {how} ({so_far:.1f} min so far)", flush=True)
         if name in reused:
             continue
         began = time.perf_counter()

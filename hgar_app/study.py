@@ -275,7 +275,7 @@ def run(args: StudyArgs) -> Path:
     print(f"hgar study {name}: {title}; {len(variants)} variants on {settings['env_id']} "
           f"({args.demos} demonstrations, {args.steps} pretraining steps each, {args.episodes} seeds); in {out}",
           flush=True)
-    work = []
+    work, readers = [], []  # readers: the stages that read the demonstrations
     for v in variants:
         slug = _slug(v.name)
         policy = v.policy or str(out / slug / "pretrain" / "checkpoint")
@@ -283,15 +283,16 @@ def run(args: StudyArgs) -> Path:
             pre = stage_args(args, v)
             work.append(Stage(f"pretrain {slug}", f"pretrain {v.name} ({v.ablation}, {args.steps} steps)",
                               lambda pre=pre: train_stage(pre), Path(policy), (f"eval {slug}",)))
+            readers.append(f"pretrain {slug}")
         elif v.lerobot is not None:
             *stages, policy = _lerobot_stages(args, out, v, slug)
             work += stages
+            readers.append(stages[0].name)  # the export; lerobot-train reads what it wrote
         work.append(Stage(f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
                           lambda p=policy, s=slug: evaluate_stage(p, args.task, out / s / "eval", ev_kw),
                           out / slug / "eval" / "results.json"))
-    readers = tuple(s.name for s in work if s.name.startswith("pretrain ") or s.name == "export lerobot")
     work = [Stage("collect", f"collect {args.demos} expert demonstrations",
-                  lambda: collect_stage(args.task, args.demos, out / "demos.zarr"), out / "demos.zarr", readers),
+                  lambda: collect_stage(args.task, args.demos, out / "demos.zarr"), out / "demos.zarr", tuple(readers)),
             *work, Stage("table", "write the table", lambda: write_table(args, out))]
     minutes = run_stages(state, work, always=("table",))
     print(f"hgar study {name}: done in {minutes:.1f} min; wrote {out / 'table.md'} and {out / 'table.png'}")

@@ -319,8 +319,10 @@ def metrics(episodes: list[Episode]) -> dict:
         out["stage_ci95"] = {name: list(wilson(k, n)) for name, k in done.items()}
         # when each stage was first done, in the episodes that did it: a stage done late points at time,
         # one never done at skill
-        out["stage_median_step"] = {name: float(np.median(steps)) if steps else None for name in names
-                                    for steps in [[e.stage_steps[name] for e in episodes if name in e.stage_steps]]}
+        out["stage_median_step"] = {}
+        for name in names:
+            steps = [e.stage_steps[name] for e in episodes if name in e.stage_steps]
+            out["stage_median_step"][name] = float(np.median(steps)) if steps else None
     return out
 
 
