@@ -116,3 +116,10 @@ def test_ppo_step_size(tmp_path):
     still, moved = [line for line in out.splitlines() if line.startswith("actor lr")]
     assert still.startswith("actor lr 0: 0% of the ratios outside the clip range after the iteration, median |ratio - 1| 0.000")
     assert "actor lr 0.01:" in moved and float(moved.split("median |ratio - 1| ")[1].split(",")[0]) > 0.01
+
+
+def test_pick_failures_finds_every_pick_of_the_expert_placed():
+    out = run_example("pick_failures.py", "expert", "--task", "aloha-placement", "--episodes", "1")
+    assert out.splitlines()[0].startswith("seed 100000: cube_in_plate: placed (reached at step ")
+    assert "cube_in_plate (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
+    assert "toy_in_bowl (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out

@@ -1,0 +1,129 @@
+"""Where an ALOHA policy's pick-and-place stage fails: it never reaches the object, reaches it and never
+lifts it, lifts it and lets it fall outside the target, or finishes the stage.
+
+    python examples/pick_failures.py runs/pretrain/aloha_drawer_lowdim/checkpoint --episodes 20
+    python examples/pick_failures.py expert --task aloha-drawer --episodes 5   # the expert: all placed
+
+Each episode runs to the env's limit with the policy's deterministic chain; the object and the stage are
+the task's pick (drawer: the toy into the drawer; placement: the cube into the plate and the toy into the
+bowl). "Reached" means the grip site came within ``--reach`` of the object's centre, "lifted" that the
+object rose ``--lift`` above where it lay at the start. ``--seed-start 0`` plays the demonstrations'
+own seeds: a failure there is one of fitting, not of generalisation.
+"""
+
+import argparse
+from collections import Counter
+
+import gymnasium as gym
+import numpy as np
+
+import hgar_env
+from hgar_policy.policy import HGARPolicy
+
+PICKS = {  # env id -> [(object, the stage it is placed for)], in the task's order
+    "HGAR-AlohaDrawer-v0": [("toy", "toy_in_drawer")],
+    "HGAR-AlohaPlacement-v0": [("cube", "cube_in_plate"), ("toy", "toy_in_bowl")],
+}
+OUTCOMES = ("never reached", "reached, not lifted", "lifted, not placed", "placed")
+
+
+class PolicyActor:
+    def __init__(self, policy: HGARPolicy):
+        self.policy = policy
+
+    def start(self, seed: int) -> None:
+        self.policy.reset(1)
+        self.policy.seed_env(0, seed)
+
+    def __call__(self, obs, info, first: bool) -> np.ndarray:
+        return self.policy.select_action(obs, episode_start=first)
+
+
+class ExpertActor:
+    def __init__(self, task: str):
+        self.expert = hgar_env.make_expert(task)
+
+    def start(self, seed: int) -> None:
+        self.expert.reset()
+
+    def __call__(self, obs, info, first: bool) -> np.ndarray:
+        return self.expert.act(info)
+
+
+def play(actor, env: gym.Env, seed: int, reach: float, lift: float) -> dict:
+    """One episode -> {stage: (outcome, first step it was reached or None)} and the stage steps."""
+    picks = PICKS[env.spec.id]
+    obs, info = env.reset(seed=seed)
+    actor.start(seed)
+    sim = env.unwrapped
+    rest = {obj: sim.data.body(obj).xpos[2].copy() for obj, _ in picks}
+    reached, lifted, stage_steps = {}, set(), {}
+    step, start, done = 0, True, False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(actor(obs, info, start))
+        start, step, done = False, step + 1, terminated or truncated
+        grip = sim.data.site("grip").xpos
+        for obj, stage in picks:
+            p = sim.data.body(obj).xpos
+            if obj not in reached and np.linalg.norm(grip - p) < reach:
+                reached[obj] = step
+            if p[2] > rest[obj] + lift:
+                lifted.add(obj)
+        for name, ok in info["stages"].items():
+            if ok and name not in stage_steps:
+                stage_steps[name] = step
+    result = {}
+    for obj, stage in picks:
+        if info["stages"][stage] or stage in stage_steps:
+            outcome = OUTCOMES[3]
+        elif obj in lifted:
+            outcome = OUTCOMES[2]
+        elif obj in reached:
+            outcome = OUTCOMES[1]
+        else:
+            outcome = OUTCOMES[0]
+        result[stage] = (outcome, reached.get(obj))
+    return {"picks": result, "stage_steps": stage_steps, "length": step}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", help="an H-GAR checkpoint of an ALOHA drawer or placement task, or expert")
+    parser.add_argument("--task", help="the task, for the expert (a checkpoint knows its own)")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed-start", type=int, default=100000)
+    parser.add_argument("--reach", type=float, default=0.02, help="grip site to object centre, m")
+    parser.add_argument("--lift", type=float, default=0.02, help="height above the object's start, m")
+    args = parser.parse_args()
+    if args.checkpoint == "expert":
+        if not args.task:
+            parser.error("the expert needs --task")
+        env_id, actor, kwargs = hgar_env.env_id(args.task), ExpertActor(args.task), {"obs_type": "state"}
+    else:
+        policy = HGARPolicy.from_pretrained(args.checkpoint)
+        env_id, actor = policy.cfg.env_id, PolicyActor(policy)
+        kwargs = {"obs_type": policy.obs_type, **dict(policy.cfg.env_kwargs)}
+    if env_id not in PICKS:
+        parser.error(f"{env_id} has no pick to diagnose; this reads {', '.join(PICKS)}")
+    if args.episodes < 1:
+        parser.error("--episodes must be at least 1")
+    env = gym.make(env_id, **kwargs)
+    counts = {stage: Counter() for _, stage in PICKS[env_id]}
+    try:
+        for seed in range(args.seed_start, args.seed_start + args.episodes):
+            ep = play(actor, env, seed, args.reach, args.lift)
+            line = ", ".join(f"{stage}: {outcome}" + (f" (reached at step {at})" if at else "")
+                             for stage, (outcome, at) in ep["picks"].items())
+            steps = ", ".join(f"{k} {v}" for k, v in ep["stage_steps"].items()) or "none"
+            print(f"seed {seed}: {line}; stages first done at: {steps}; {ep['length']} steps", flush=True)
+            for stage, (outcome, _) in ep["picks"].items():
+                counts[stage][outcome] += 1
+    finally:
+        env.close()
+    seeds = f"seeds {args.seed_start}-{args.seed_start + args.episodes - 1}"
+    for stage, c in counts.items():
+        print(f"{stage} ({seeds}): " + ", ".join(f"{o} {c[o]}" for o in OUTCOMES))
+
+
+if __name__ == "__main__":
+    main()
