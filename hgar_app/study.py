@@ -11,9 +11,9 @@ A study is the paper's table as a list of variants (``STUDIES``): H-GAR ablation
 (the scripted expert, the random policy) evaluated on the same seeds. Each variant's pretraining and
 evaluation are stages of the run directory's ``study.json``: a stage done under the same settings is
 skipped, an interrupted pretraining resumes from its checkpoint, and a directory made with other
-settings is refused (``--overwrite`` starts it again). The last stage writes ``table.md`` (success with
-its 95 % Wilson interval, score with a 95 % bootstrap interval, each variant's commands) and
-``table.png``. ``ablations`` runs Tables 4, 5 and 6 as one study: the full model, which is a row of
+settings is refused (``--overwrite`` starts it again). Each evaluation, and the last stage, write
+``table.md`` (success with its 95 % Wilson interval, score with a 95 % bootstrap interval and its paired
+difference from H-GAR's on the same seeds; the rows not evaluated yet say so) and ``table.png``. ``ablations`` runs Tables 4, 5 and 6 as one study: the full model, which is a row of
 each, is trained and evaluated once, and ``table.md`` holds the three tables; ``paper`` adds Table 1,
 whose UVA-like row is Table 4's model without GOS and IAAR, also trained once.
 
@@ -69,6 +69,17 @@ STUDIES = {
     "table6": ("Table 6: the memory bank's strategy and size", [
         Variant("similarity, 32", "full"), Variant("FIFO, 32", "bank-fifo"), Variant("random, 32", "bank-random"),
         Variant("similarity, 8", "bank-8"), Variant("similarity, 16", "bank-16"), Variant("similarity, 64", "bank-64")]),
+}
+# The paper's PushT / PushT-M figures for the rows of Tables 4 to 6 (Table 1's rows carry theirs as
+# ``Variant.paper``); shown beside ours, never a setting of the study.
+PAPER_FIGURES = {
+    "table4": {"full": "PushT 0.99, PushT-M 0.90", "no-gos-no-iaar": "PushT 0.90, PushT-M 0.78",
+               "gos-only": "PushT 0.92, PushT-M 0.82", "iaar-no-bank": "PushT 0.96, PushT-M 0.87"},
+    "table5": {"full": "PushT 0.99, PushT-M 0.90", "goal-random-frame": "PushT 0.95, PushT-M 0.86",
+               "goal-uniform-frames": "PushT 0.96, PushT-M 0.83"},
+    "table6": {"full": "PushT 0.99, PushT-M 0.90 (size 32: 0.98, 0.90)", "bank-fifo": "PushT 0.97, PushT-M 0.88",
+               "bank-random": "PushT 0.95, PushT-M 0.86", "bank-8": "PushT 0.96, PushT-M 0.88",
+               "bank-16": "PushT 0.97, PushT-M 0.88", "bank-64": "PushT 0.99, PushT-M 0.89"},
 }
 # several tables run as one study (their shared rows trained once): name -> the tables
 COMBINED = {"ablations": ("table4", "table5", "table6"), "paper": ("table1", "table4", "table5", "table6")}
@@ -255,6 +266,13 @@ def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:
             f"lerobot:{model}"]
 
 
+def _evaluate_and_tabulate(policy: str, args: StudyArgs, eval_dir: Path, ev_kw: dict, out: Path) -> None:
+    """One variant's evaluation, then the table of every variant evaluated so far: a study of many hours
+    shows where it stands after each row."""
+    evaluate_stage(policy, args.task, eval_dir, ev_kw)
+    write_table(args, out)
+
+
 def run(args: StudyArgs) -> Path:
     """Run (or resume) the study; returns the table's path."""
     import hgar_env
@@ -289,7 +307,7 @@ def run(args: StudyArgs) -> Path:
             work += stages
             readers.append(stages[0].name)  # the export; lerobot-train reads what it wrote
         work.append(Stage(f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
-                          lambda p=policy, s=slug: evaluate_stage(p, args.task, out / s / "eval", ev_kw),
+                          lambda p=policy, s=slug: _evaluate_and_tabulate(p, args, out / s / "eval", ev_kw, out),
                           out / slug / "eval" / "results.json"))
     work = [Stage("collect", f"collect {args.demos} expert demonstrations",
                   lambda: collect_stage(args.task, args.demos, out / "demos.zarr"), out / "demos.zarr", tuple(readers)),
@@ -312,29 +330,57 @@ def _key(v: Variant) -> str:
     return v.ablation or v.policy or f"lerobot:{v.lerobot}"
 
 
-def rows(args: StudyArgs, out: Path, variants: list[Variant] | None = None) -> list[dict]:
-    """The figures of ``variants`` (default: the study's) from their evaluations' results.json; a table of a
-    combined study reads each row from the study's variant of the same ablation."""
+def rows(args: StudyArgs, out: Path, table: str | None = None) -> list[dict]:
+    """The figures of ``table``'s rows (default: every variant of the study) from their evaluations'
+    results.json; a table of a combined study reads each row from the study's variant of the same ablation. A variant not evaluated
+    yet is a row without figures. Each evaluated row's score is also compared with H-GAR's (the ``full``
+    row) seed by seed: the mean of the paired differences over their common seeds, with a 95 % bootstrap
+    interval (the variants share their evaluation seeds, so this tells apart rows whose own intervals
+    overlap)."""
     trained = {_key(v): v for v in variants_of(args)}
+    variants = table_variants(args, table) if table else variants_of(args)
+    paper = PAPER_FIGURES.get(table or args.name, {})
+    results = {}
+    for v in variants:
+        path = out / _slug(trained[_key(v)].name) / "eval" / "results.json"
+        results[_key(v)] = json.loads(path.read_text()) if path.exists() else None
+    by_seed = {k: {e["seed"]: e["score"] for e in r["episodes"]} for k, r in results.items()
+               if r is not None and "score" in r["metrics"]}
     table = []
-    for v in variants or variants_of(args):
-        results = json.loads((out / _slug(trained[_key(v)].name) / "eval" / "results.json").read_text())
-        m = results["metrics"]
-        scores = [e["score"] for e in results["episodes"]] if "score" in m else None
-        table.append({"variant": v.name, "ablation": _key(v), "episodes": m["episodes"],
-                      "success": m["success_rate"], "success_ci95": m["success_ci95"],
-                      "score": m.get("score"), "score_ci95": bootstrap_ci(scores) if scores else None,
-                      "paper": v.paper})
+    for v in variants:
+        row = {"variant": v.name, "ablation": _key(v), "episodes": 0, "success": None, "success_ci95": None,
+               "score": None, "score_ci95": None, "score_minus_full": None, "score_minus_full_ci95": None,
+               "paper": paper.get(_key(v), v.paper)}
+        r = results[_key(v)]
+        if r is not None:
+            m = r["metrics"]
+            row.update(episodes=m["episodes"], success=m["success_rate"], success_ci95=m["success_ci95"])
+            if _key(v) in by_seed:
+                scores = by_seed[_key(v)]
+                row.update(score=m["score"], score_ci95=bootstrap_ci(list(scores.values())))
+                full = by_seed.get("full")
+                common = sorted(set(scores) & set(full)) if full is not None and _key(v) != "full" else []
+                if common:
+                    diffs = [scores[s] - full[s] for s in common]
+                    row.update(score_minus_full=sum(diffs) / len(diffs), score_minus_full_ci95=bootstrap_ci(diffs))
+        table.append(row)
     return table
 
 
 def _markdown(table: list[dict]) -> list[str]:
-    lines = ["| variant | ablation | success (95 % CI) | score (95 % CI) | the paper |", "|---|---|---|---|---|"]
+    lines = ["| variant | ablation | success (95 % CI) | score (95 % CI) | score minus H-GAR's, paired (95 % CI) "
+             "| the paper |", "|---|---|---|---|---|---|"]
     for r in table:
+        if r["success"] is None:
+            lines.append(f"| {r['variant']} | `{r['ablation']}` | not evaluated yet | - | - | {r['paper'] or '-'} |")
+            continue
         lo, hi = r["success_ci95"]
         score = f"{r['score']:.3f} ({r['score_ci95'][0]:.3f}-{r['score_ci95'][1]:.3f})" if r["score"] is not None else "-"
+        d = r["score_minus_full"]
+        paired = (f"{d:+.3f} ({r['score_minus_full_ci95'][0]:+.3f} to {r['score_minus_full_ci95'][1]:+.3f})"
+                  if d is not None else "-")
         lines.append(f"| {r['variant']} | `{r['ablation']}` | {r['success']:.0%} ({lo:.0%}-{hi:.0%}) | {score} | "
-                     f"{r['paper'] or '-'} |")
+                     f"{paired} | {r['paper'] or '-'} |")
     return lines
 
 
@@ -354,6 +400,7 @@ def write_table(args: StudyArgs, out: Path) -> Path:
     from hgar_policy.report import figure
 
     table = rows(args, out)
+    done = [r for r in table if r["success"] is not None]
     frame = ", in the goal frame" if args.goal_frame else ""
     lines = [f"# hgar study {args.name}: {title_of(args.name)}", "",
              f"{args.task}, {args.obs_mode}{frame}; {args.demos} demonstrations, {args.steps} pretraining steps per "
@@ -365,14 +412,15 @@ def write_table(args: StudyArgs, out: Path) -> Path:
                   f"{' '.join(BUDGETS[args.budget].lerobot)} (its output in `{_slug(DIFFUSION_POLICY.name)}/`).", ""]
     if args.name in COMBINED:
         for name in COMBINED[args.name]:
-            lines += [f"## {STUDIES[name][0]}", "", *_markdown(rows(args, out, table_variants(args, name))), ""]
+            lines += [f"## {STUDIES[name][0]}", "", *_markdown(rows(args, out, name)), ""]
     else:
         lines += [*_markdown(table), ""]
-    lines += ["Two rows whose intervals overlap are not told apart by these seeds.", "",
+    lines += ["Two rows whose own intervals overlap are not told apart by them; the paired difference from H-GAR's "
+              "score, seed by seed on the same seeds, tells more: an interval that excludes 0 does.", "",
               f"Reproduce: `{command(args)}`", "", "![table](table.png)"]
     with figure(out / "table.png") as (_, ax):
-        y = list(range(len(table)))[::-1]
-        for yi, r in zip(y, table):
+        y = list(range(len(done)))[::-1]
+        for yi, r in zip(y, done):
             lo, hi = r["success_ci95"]
             # clipped at 0: an interval saved before wilson() was exact at 1 ends at 1 - 1e-16
             ax.errorbar(r["success"], yi, xerr=[[max(0, r["success"] - lo)], [max(0, hi - r["success"])]], fmt="o", color="C0",
@@ -381,10 +429,11 @@ def write_table(args: StudyArgs, out: Path) -> Path:
                 slo, shi = r["score_ci95"]
                 ax.errorbar(r["score"], yi - 0.2, xerr=[[max(0, r["score"] - slo)], [max(0, shi - r["score"])]], fmt="s", color="C1",
                             capsize=3, label="score (95 % CI)" if yi == y[0] else None)
-        ax.set_yticks(y, [r["variant"] for r in table], fontsize=7)
+        ax.set_yticks(y, [r["variant"] for r in done], fontsize=7)
         ax.set_xlim(0, 1)
         ax.set_xlabel(f"{args.task}, {args.episodes} seeds")
-        ax.legend(fontsize=7)
+        if done:
+            ax.legend(fontsize=7)
     write_text(out / "table.json", json.dumps(table, indent=1))
     return write_text(out / "table.md", "\n".join(lines) + "\n")
 

@@ -36,6 +36,10 @@ def test_a_killed_study_resumes_at_the_next_variant_and_keeps_the_finished_ones(
     with pytest.raises(KeyboardInterrupt, match=r"stage 5/8 \(eval a-random-intermediate-frame\)"):
         run(StudyArgs("table5", out=str(out), **kw))
     first = (out / "goal-frame" / "eval" / "results.json").read_bytes()
+    # the table the first evaluation wrote: its row, and the rows still to come
+    partial = (out / "table.md").read_text()
+    assert re.search(r"\| goal frame \| `full` \| \d+% \(", partial)
+    assert "| a random intermediate frame | `goal-random-frame` | not evaluated yet | - | - |" in partial
     monkeypatch.setattr(study, "evaluate_stage", evaluate_stage)
     capsys.readouterr()
     run(StudyArgs("table5", out=str(out), **kw))
@@ -121,3 +125,25 @@ def test_pusht_m_low_dim_studies_train_in_the_goal_frame_unless_told_otherwise()
     assert StudyArgs("table4", task="pusht-m", obs_mode="pixels").goal_frame is False
     with pytest.raises(ValueError, match="--goal-frame is for --obs-mode lowdim on pusht-m"):
         StudyArgs("table4", task="pusht", goal_frame=True)
+
+
+def test_the_table_compares_each_row_with_h_gar_seed_by_seed(tmp_path):
+    """The paired column is the mean of the per-seed score differences over the seeds both rows share, with
+    a bootstrap interval of those differences; the paper's figures of Tables 4 to 6 stand beside the rows."""
+    full = {100: 0.9, 101: 0.5, 102: 1.0, 103: 0.2}
+    other = {100: 0.7, 101: 0.6, 102: 0.4, 103: 0.2, 104: 1.0}  # seed 104: not H-GAR's, left out
+    for slug, scores in (("h-gar-gos-iaar-with-the-bank", full), ("gos-only", other)):
+        eps = [{"seed": s, "score": v, "success": v > 0.95} for s, v in scores.items()]
+        metrics = {"episodes": len(eps), "success_rate": sum(e["success"] for e in eps) / len(eps),
+                   "success_ci95": [0.0, 1.0], "score": sum(scores.values()) / len(eps)}
+        (tmp_path / slug / "eval").mkdir(parents=True)
+        (tmp_path / slug / "eval" / "results.json").write_text(json.dumps({"metrics": metrics, "episodes": eps}))
+    table = {r["ablation"]: r for r in study.rows(StudyArgs("table4", task="pusht-m"), tmp_path)}
+    assert table["full"]["score_minus_full"] is None and table["no-gos-no-iaar"]["success"] is None
+    diffs = [-0.2, 0.1, -0.6, 0.0]
+    assert table["gos-only"]["score_minus_full"] == pytest.approx(sum(diffs) / 4)
+    assert table["gos-only"]["score_minus_full_ci95"] == pytest.approx(study.bootstrap_ci(diffs))
+    assert table["gos-only"]["paper"] == "PushT 0.92, PushT-M 0.82"
+    lines = study._markdown(list(table.values()))
+    assert "| GOS only | `gos-only` | 20% (0%-100%) | 0.580 (" in lines[4] and "| -0.175 (" in lines[4]
+    assert "| no GOS, no IAAR | `no-gos-no-iaar` | not evaluated yet | - | - | PushT 0.90, PushT-M 0.78 |" in lines
