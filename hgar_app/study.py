@@ -13,9 +13,9 @@ evaluation are stages of the run directory's ``study.json``: a stage done under 
 skipped, an interrupted pretraining resumes from its checkpoint, and a directory made with other
 settings is refused (``--overwrite`` starts it again). Each evaluation, and the last stage, write
 ``table.md`` (success with its 95 % Wilson interval, score with a 95 % bootstrap interval and its paired
-difference from H-GAR's on the same seeds; the rows not evaluated yet say so) and ``table.png``. ``ablations`` runs Tables 4, 5 and 6 as one study: the full model, which is a row of
-each, is trained and evaluated once, and ``table.md`` holds the three tables; ``paper`` adds Table 1,
-whose UVA-like row is Table 4's model without GOS and IAAR, also trained once.
+difference from H-GAR's on the same seeds; the rows not evaluated yet say so) and ``table.png``.
+``ablations`` runs Tables 4, 5 and 6 as one study: the full model, which is a row of each, is trained
+and evaluated once, and ``table.md`` holds the three tables; ``paper`` adds Table 1, whose UVA-like row is Table 4's model without GOS and IAAR, also trained once.
 
 On PushT-M the low-dim variants train in the goal frame (``hgar pretrain --goal-frame``) unless
 ``--no-goal-frame``: there the same 2,000 demonstrations gave 32 % success in 6,600 steps against 9 % in
@@ -332,8 +332,8 @@ def _key(v: Variant) -> str:
 
 def rows(args: StudyArgs, out: Path, table: str | None = None) -> list[dict]:
     """The figures of ``table``'s rows (default: every variant of the study) from their evaluations'
-    results.json; a table of a combined study reads each row from the study's variant of the same ablation. A variant not evaluated
-    yet is a row without figures. Each evaluated row's score is also compared with H-GAR's (the ``full``
+    results.json; a table of a combined study reads each row from the study's variant of the same
+    ablation. A variant not evaluated yet is a row without figures. Each evaluated row's score is also compared with H-GAR's (the ``full``
     row) seed by seed: the mean of the paired differences over their common seeds, with a 95 % bootstrap
     interval (the variants share their evaluation seeds, so this tells apart rows whose own intervals
     overlap)."""
@@ -346,7 +346,7 @@ def rows(args: StudyArgs, out: Path, table: str | None = None) -> list[dict]:
         results[_key(v)] = json.loads(path.read_text()) if path.exists() else None
     by_seed = {k: {e["seed"]: e["score"] for e in r["episodes"]} for k, r in results.items()
                if r is not None and "score" in r["metrics"]}
-    table = []
+    found = []
     for v in variants:
         row = {"variant": v.name, "ablation": _key(v), "episodes": 0, "success": None, "success_ci95": None,
                "score": None, "score_ci95": None, "score_minus_full": None, "score_minus_full_ci95": None,
@@ -363,8 +363,8 @@ def rows(args: StudyArgs, out: Path, table: str | None = None) -> list[dict]:
                 if common:
                     diffs = [scores[s] - full[s] for s in common]
                     row.update(score_minus_full=sum(diffs) / len(diffs), score_minus_full_ci95=bootstrap_ci(diffs))
-        table.append(row)
-    return table
+        found.append(row)
+    return found
 
 
 def _markdown(table: list[dict]) -> list[str]:
