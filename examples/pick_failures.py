@@ -95,14 +95,17 @@ def main():
     parser.add_argument("--reach", type=float, default=0.02, help="grip site to object centre, m")
     parser.add_argument("--lift", type=float, default=0.02, help="height above the object's start, m")
     args = parser.parse_args()
-    if args.checkpoint == "expert":
-        if not args.task:
-            parser.error("the expert needs --task")
-        env_id, actor, kwargs = hgar_env.env_id(args.task), ExpertActor(args.task), {"obs_type": "state"}
-    else:
-        policy = HGARPolicy.from_pretrained(args.checkpoint)
-        env_id, actor = policy.cfg.env_id, PolicyActor(policy)
-        kwargs = {"obs_type": policy.obs_type, **dict(policy.cfg.env_kwargs)}
+    try:
+        if args.checkpoint == "expert":
+            if not args.task:
+                parser.error("the expert needs --task")
+            env_id, actor, kwargs = hgar_env.env_id(args.task), ExpertActor(args.task), {"obs_type": "state"}
+        else:
+            policy = HGARPolicy.from_pretrained(args.checkpoint)
+            env_id, actor = policy.cfg.env_id, PolicyActor(policy)
+            kwargs = {"obs_type": policy.obs_type, **dict(policy.cfg.env_kwargs)}
+    except (FileNotFoundError, ValueError) as err:  # a bad checkpoint path or task name
+        parser.error(str(err))
     if env_id not in PICKS:
         parser.error(f"{env_id} has no pick to diagnose; this reads {', '.join(PICKS)}")
     if args.episodes < 1:
