@@ -84,6 +84,10 @@ class HGARConfig:
     bank_size: int = 32
     bank_strategy: str = "similarity"
     bank_history: int = 40  # past chunks (of Ta actions) replayed into the bank for each training window
+    # share of training windows whose bank is emptied (past-motion dropout, as ChauffeurNet's against the
+    # copycat problem: a bank of the demonstrator's own past actions predicts the next ones so well that
+    # the policy learns to continue its history rather than read the observation; 0: the paper's training)
+    bank_dropout: float = 0.0
     goal_strategy: str = "goal"
     # what the env is made with for this policy, beside obs_type (hgar eval, fine-tuning): PushT-M's
     # frame="goal" for a policy that observes and acts in the goal's frame (hgar_env.pusht_m)
@@ -107,6 +111,9 @@ class HGARConfig:
         need(0.0 < self.mask_ratio_min <= 1.0, "mask_ratio_min must lie in (0, 1]")
         need(1 <= self.sample_steps <= self.diffusion_steps, "sample_steps must lie in [1, diffusion_steps]")
         need(self.bank_size >= 2, "bank_size must be at least 2")
+        need(0.0 <= self.bank_dropout < 1.0, f"bank_dropout must lie in [0, 1), got {self.bank_dropout} "
+             "(a bank that is always empty is the iaar-no-bank ablation)")
+        need(not self.bank_dropout or (self.use_iaar and self.use_bank), "bank_dropout needs the memory bank (use_iaar, use_bank)")
         need(0 <= self.frozen_refiner_steps < self.sample_steps and (self.use_iaar or not self.frozen_refiner_steps),
              "frozen_refiner_steps must lie in [0, sample_steps) and needs the refiner (use_iaar)")
         need(self.vae == "own" or self.vae.startswith("diffusers:"), f"vae {self.vae!r} is not 'own' or 'diffusers:<dir>'")

@@ -368,7 +368,10 @@ class HGARModel(nn.Module):
         losses = {}
         losses["goal"] = self._obs_loss(fut[:, -1], z[:, -1], future_mask)
         losses["coarse"] = self._action_loss(self.coarse_head, action, a_coarse, act_weight)
-        bank = self.bank_from_history(batch["past_action"], batch["past_action_is_pad"])
+        past_is_pad = batch["past_action_is_pad"]
+        if cfg.bank_dropout > 0 and self.training:  # these windows see the empty bank of an episode's start
+            past_is_pad = past_is_pad | (torch.rand(B, 1, device=dev) < cfg.bank_dropout)
+        bank = self.bank_from_history(batch["past_action"], past_is_pad)
         z_inter, a_fine = self.refine(z, a_coarse, bank)
         if z_inter is not None:
             losses["inter"] = self._obs_loss(fut[:, :-1], z_inter, future_mask)

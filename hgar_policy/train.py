@@ -26,7 +26,7 @@ import torch
 
 import hgar_env
 from hgar_env import dataset
-from hgar_policy.config import AblationName, PresetName, preset
+from hgar_policy.config import ABLATIONS, AblationName, PresetName, preset
 from hgar_policy.data import TrainingData, camera_images, fit_normalizer, observation_spec, required_arrays
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, HGARPolicy
 from hgar_policy.precision import autocast, autocast_dtype
@@ -66,6 +66,8 @@ class TrainArgs:
     """model size"""
     ablation: AblationName = "full"
     """one of the paper's ablations (Tables 4 to 6); full is H-GAR as published"""
+    bank_dropout: float = 0.0
+    """share of training windows whose memory bank is emptied, so that the policy cannot learn to continue the demonstrator's past actions instead of reading the observation (past-motion dropout; 0: the paper's training)"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
     goal_image: bool = False
@@ -132,9 +134,13 @@ class TrainArgs:
             ("val_episodes", 0 < self.val_episodes < 1, "in (0, 1)"), ("vae_steps", self.vae_steps >= 0, "0 or more"),
             ("vae_batch_size", self.vae_batch_size >= 1, "at least 1"), ("patch_size", self.patch_size >= 0, "0 or more"),
             ("minutes", self.minutes is None or self.minutes > 0, "positive"),
+            ("bank_dropout", 0 <= self.bank_dropout < 1, "in [0, 1)"),
         ):
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
+        if self.bank_dropout and not {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}.items() >= {
+                ("use_iaar", True), ("use_bank", True)}:
+            raise ValueError(f"--bank-dropout needs a memory bank, which --ablation {self.ablation} has not")
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
             raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
                              "keypoints already)")
@@ -428,7 +434,7 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id,
                  **observation_spec(demos.data, args.obs_mode, args.goal_image),
                  instructions=(hgar_env.task_instruction(env_id),), vae=args.vae, text_encoder=args.text_encoder,
-                 env_kwargs=_env_kwargs(args, env_id, demos.data),
+                 env_kwargs=_env_kwargs(args, env_id, demos.data), bank_dropout=args.bank_dropout,
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())],
                         **({"init": str(args.init)} if args.init else {})})

@@ -118,6 +118,22 @@ def test_ppo_step_size(tmp_path):
     assert "actor lr 0.01:" in moved and float(moved.split("median |ratio - 1| ")[1].split(",")[0]) > 0.01
 
 
+def test_empty_bank_evaluates_the_same_seeds_with_and_without_the_bank(tmp_path):
+    ckpt = tiny_checkpoint(tmp_path / "ckpt")
+    out = run_example("empty_bank.py", ckpt, "--episodes", "2", "--max-steps", "16").splitlines()
+    assert out[0].startswith("with the bank:      HGAR-PushT-v0, 2 seeds from 100000: success")
+    assert out[1].startswith("bank kept empty:    HGAR-PushT-v0, 2 seeds from 100000: success")
+    assert out[2].startswith("success, empty minus as trained, seed by seed: ") and out[3].startswith("score, empty minus")
+    spec = importlib.util.spec_from_file_location("empty_bank", ROOT / "examples" / "empty_bank.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    import torch
+
+    bank = module.EmptyBank(2, 4, 3)
+    bank.insert(torch.ones(2, 3))
+    assert bank.count.tolist() == [0, 0]
+
+
 def test_pick_failures_finds_every_pick_of_the_expert_placed():
     out = run_example("pick_failures.py", "expert", "--task", "aloha-placement", "--episodes", "1")
     assert out.splitlines()[0].startswith("seed 100000: cube_in_plate: placed (reached at step ")

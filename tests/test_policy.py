@@ -167,6 +167,35 @@ def test_ablation_switches(kw, losses):
     assert (policy.net.chunk_encoder is None) == (not cfg.use_bank or not cfg.use_iaar)
 
 
+def test_bank_dropout_empties_the_bank_of_that_share_of_training_windows_only():
+    torch.manual_seed(0)
+    cfg = tiny_cfg(bank_dropout=0.5)
+    B, L = 400, cfg.bank_history * cfg.n_action_steps
+    batch = {
+        "obs_tokens": torch.randn(B, cfg.n_obs_steps, 1, cfg.token_dim), "future_tokens": torch.randn(B, cfg.n_future_frames, 1, cfg.token_dim),
+        "agent_pos": torch.randn(B, cfg.n_obs_steps, 2), "action": torch.rand(B, cfg.horizon, 2) * 2 - 1,
+        "action_is_pad": torch.zeros(B, cfg.horizon, dtype=torch.bool), "text": torch.randn(B, 8),
+        "past_action": torch.randn(B, L, 2), "past_action_is_pad": torch.zeros(B, L, dtype=torch.bool),
+    }
+    batch["past_action_is_pad"][:100, : L // 2] = True  # windows near their episode's start
+    model = HGARModel(cfg, text_dim=8)
+    banks = []
+    real = model.bank_from_history
+    model.bank_from_history = lambda past, is_pad: banks.append(real(past, is_pad)) or banks[-1]
+    model.train()
+    model(batch)
+    model.eval()
+    model(batch)
+    dropped, kept = banks[0].count == 0, banks[1].count
+    assert 0.43 < float(dropped.float().mean()) < 0.57  # 0.5 of 400 windows, within 3 sigma
+    assert torch.equal(banks[0].count[~dropped], kept[~dropped])  # the others keep their whole history
+    assert int((kept == 0).sum()) == 0  # no dropout outside training
+    with pytest.raises(ValueError, match="bank_dropout must lie in"):
+        tiny_cfg(bank_dropout=1.0)
+    with pytest.raises(ValueError, match="bank_dropout needs the memory bank"):
+        tiny_cfg(bank_dropout=0.5, use_bank=False)
+
+
 def test_bank_similarity_merges_the_most_similar_adjacent_pair():
     bank = MemoryBank(1, 3, 2, "similarity")
     for v in ([1.0, 0.0], [0.0, 1.0], [0.1, 1.0]):

@@ -225,6 +225,17 @@ def test_each_preset_brings_its_optimiser_settings_and_flags_override_them():
     assert TrainArgs(data="d.zarr", preset="paper", lr=5e-5).lr == 5e-5
 
 
+def test_bank_dropout_reaches_the_checkpoint_s_config_and_refuses_an_ablation_without_a_bank(demo_path, tmp_path):
+    for ablation in ("iaar-no-bank", "gos-only", "no-gos-no-iaar"):
+        with pytest.raises(ValueError, match=f"--bank-dropout needs a memory bank, which --ablation {ablation} has not"):
+            TrainArgs(data="d.zarr", ablation=ablation, bank_dropout=0.5)
+    with pytest.raises(ValueError, match=r"--bank-dropout must be in \[0, 1\), got 1.0"):
+        TrainArgs(data="d.zarr", bank_dropout=1.0)
+    out = tmp_path / "run"
+    train(TrainArgs(data=str(demo_path), out=str(out), steps=2, bank_dropout=0.25, **SMALL))
+    assert HGARPolicy.from_pretrained(out / "checkpoint").cfg.bank_dropout == 0.25
+
+
 def test_the_ema_starts_at_the_trained_weights_and_warms_up_to_its_decay(demo_path, tmp_path):
     from safetensors.torch import load_file
 
