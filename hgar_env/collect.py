@@ -28,10 +28,36 @@ def is_aloha(env_id: str) -> bool:
     return env_id in hgar_env.ALOHA_IDS
 
 
-def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarray], dict]:
-    """Play one expert episode; return per-step arrays and a summary (success, score, goal image)."""
+class ActionNoise:
+    """DART's noise injection (Laskey et al., 2017): the env executes the expert's action plus noise, the
+    dataset records the expert's own action, so the demonstrations visit states off the expert's path and
+    label each with the expert's correction back to it (what a cloned policy's drift needs and clean
+    demonstrations never show). The noise is Gaussian and correlated in time, an AR(1) process with
+    stationary std ``scale`` of each dimension's action-space range and correlation time ``steps``
+    control steps (i.i.d. noise on absolute targets is mostly filtered out by the controllers), drawn from
+    the episode's seed; the noisy action is clipped to the action space."""
+
+    def __init__(self, space: gym.spaces.Box, scale: float, steps: float, seed: int):
+        self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
+        self.std = scale * (self.high - self.low)
+        self.rho = math.exp(-1.0 / steps)
+        self.rng = np.random.default_rng([seed, 0xDA27])
+        self.state = self.std * self.rng.standard_normal(self.std.shape)  # stationary from the first step
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        executed = np.clip(action + self.state, self.low, self.high).astype(np.asarray(action).dtype)
+        self.state = self.rho * self.state + math.sqrt(1 - self.rho ** 2) * self.std * self.rng.standard_normal(self.std.shape)
+        return executed
+
+
+def record_episode(env: gym.Env, expert, seed: int, noise: tuple[float, float] | None = None
+                   ) -> tuple[dict[str, np.ndarray], dict]:
+    """Play one expert episode; return per-step arrays and a summary (success, score, goal image).
+    ``noise``: (scale, steps) of the ``ActionNoise`` the executed actions get; the recorded ones are the
+    expert's."""
+    perturb = ActionNoise(env.action_space, *noise, seed) if noise else (lambda a: a)
     if is_aloha(env.spec.id):
-        return record_aloha_episode(env, expert, seed)
+        return record_aloha_episode(env, expert, seed, perturb)
     obs, info = env.reset(seed=seed)
     instruction = info["instruction"]
     expert.reset()
@@ -49,7 +75,7 @@ def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarra
         steps["action"].append(action)
         if has_goal:
             steps["goal_state"].append(obs["goal_state"])
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(perturb(action))
         steps["reward"].append(reward)
         score, success = max(score, reward), success or info["is_success"]
         if terminated or truncated:
@@ -63,9 +89,9 @@ def record_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarra
     return arrays, summary
 
 
-def record_aloha_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.ndarray], dict]:
+def record_aloha_episode(env: gym.Env, expert, seed: int, perturb=lambda a: a) -> tuple[dict[str, np.ndarray], dict]:
     """An ALOHA task's episode: both cameras, joints, object state, the stage count; score = the share of
-    stages done."""
+    stages done. ``perturb`` maps the expert's action to the executed one."""
     obs, info = env.reset(seed=seed)
     expert.reset()
     steps: dict[str, list] = {k: [] for k in ("img", "img_left_wrist", "agent_pos", "state", "action", "reward",
@@ -79,7 +105,7 @@ def record_aloha_episode(env: gym.Env, expert, seed: int) -> tuple[dict[str, np.
         steps["state"].append(np.concatenate([obs["agent_pos"], obs["environment_state"]]))
         steps["stage"].append(info["stage"])
         steps["action"].append(action)
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(perturb(action))
         steps["reward"].append(reward)
         if terminated or truncated:
             break
@@ -166,8 +192,9 @@ class Staging:
 
 def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: int = 96,
             keep_failures: bool = False, overwrite: bool = False, progress: bool = True,
-            randomize: bool = False) -> dict:
+            randomize: bool = False, action_noise: float = 0.0, noise_steps: float = 10.0) -> dict:
     """Record ``episodes`` expert episodes of ``task`` into ``out``; returns the run's statistics.
+    ``action_noise`` > 0 perturbs the executed actions (``ActionNoise``; the recorded ones stay the expert's).
 
     Raises ValueError for an existing ``out`` (without ``overwrite``) or an interrupted collection with
     other settings, and KeyboardInterrupt, naming what was kept, on Ctrl-C."""
@@ -177,8 +204,11 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
     out = Path(out)
     if out.exists() and not overwrite:
         raise ValueError(f"{out} exists; pass --overwrite to replace it, or another --out")
+    if not (action_noise >= 0 and noise_steps > 0):
+        raise ValueError(f"--action-noise must be 0 or more and --noise-steps positive, got {action_noise} and {noise_steps}")
+    noise = {"scale": action_noise, "steps": noise_steps} if action_noise else None
     settings = {"env_id": env_id, "seed_start": seed_start, "obs_size": obs_size, "keep_failures": keep_failures,
-                "randomize": randomize}
+                "randomize": randomize, **({"action_noise": noise} if noise else {})}
     staging_dir = out.with_name(out.name + ".partial")
     if overwrite and staging_dir.exists():
         shutil.rmtree(staging_dir)
@@ -186,17 +216,19 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
     env = _make_env(env_id, obs_size, randomize)
     expert = hgar_env.make_expert(env_id)
     start = time.perf_counter()
-    done, kept = _play(env, expert, staging, episodes, seed_start, keep_failures, progress, task)
+    done, kept = _play(env, expert, staging, episodes, seed_start, keep_failures, progress, task,
+                       (action_noise, noise_steps) if noise else None)
     stats = _statistics([done[s] for s in sorted(done)], time.perf_counter() - start)
     expert_name = type(expert).__module__ + "." + type(expert).__qualname__
-    _write(out, env, {"task": task, "obs_size": obs_size, "randomize": randomize, "expert": expert_name},
+    _write(out, env, {"task": task, "obs_size": obs_size, "randomize": randomize, "expert": expert_name,
+                      "action_noise": noise},
            staging, done, kept[:episodes], stats)
     shutil.rmtree(staging.dir)
     return stats
 
 
 def _play(env, expert, staging: Staging, episodes: int, seed: int, keep_failures: bool, progress: bool,
-          task: str) -> tuple[dict[int, dict], list[int]]:
+          task: str, noise: tuple[float, float] | None = None) -> tuple[dict[int, dict], list[int]]:
     """Play expert episodes from ``seed`` on, skipping those already staged, until ``episodes`` are kept;
     returns every played episode's summary (seed -> summary) and the kept seeds."""
     from tqdm import tqdm
@@ -208,7 +240,7 @@ def _play(env, expert, staging: Staging, episodes: int, seed: int, keep_failures
     try:
         while len(kept) < episodes:
             if seed not in done:
-                arrays, summary = record_episode(env, expert, seed)
+                arrays, summary = record_episode(env, expert, seed, noise)
                 goal_img = summary.pop("goal_img", None)
                 summary["kept"] = summary["success"] or keep_failures
                 if summary["kept"] and goal_img is not None:
@@ -262,6 +294,7 @@ def _write(out: Path, env, run: dict, staging: Staging, done: dict, kept: list[i
         "task": run["task"],
         "obs_size": run["obs_size"],
         "randomize": run["randomize"],
+        **({"action_noise": run["action_noise"]} if run.get("action_noise") else {}),
         **_conventions(env, env_id),
         "instructions": instructions,  # meta/episode_instruction indexes this list
         "expert": run["expert"],
@@ -298,6 +331,10 @@ class CollectArgs:
     """keep the episodes the expert failed too"""
     randomize: bool = False
     """the augmented scenes (ALOHA placement and drawer: colours, sizes, toys, layouts)"""
+    action_noise: float = 0.0
+    """DART: the env executes the expert's action plus time-correlated Gaussian noise of this std, as a share of each action dimension's range (0.005: about 0.03 rad on an ALOHA joint, 2.6 px on PushT), while the dataset records the expert's own action, so the demonstrations show how to come back from a drift; 0: clean demonstrations"""
+    noise_steps: float = 10.0
+    """--action-noise's correlation time, control steps"""
     overwrite: bool = False
     """replace an existing dataset (it stays in place until the new one is complete)"""
     progress: bool = True
@@ -309,6 +346,9 @@ class CollectArgs:
             raise ValueError(f"--episodes must be at least 1, got {self.episodes}")
         if self.obs_size < 8:
             raise ValueError(f"--obs-size must be at least 8 px, got {self.obs_size}")
+        if not (self.action_noise >= 0 and self.noise_steps > 0):  # also refuses NaN
+            raise ValueError(f"--action-noise must be 0 or more and --noise-steps positive, got {self.action_noise} "
+                             f"and {self.noise_steps}")
         if self.out is None:
             self.out = str(Path("runs") / "demos" / f"{self.task}.zarr")
 
@@ -320,7 +360,8 @@ def cli(args: CollectArgs) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         stats = collect(args.task, args.episodes, out, args.seed_start, args.obs_size, args.keep_failures,
-                        args.overwrite, progress=args.progress, randomize=args.randomize)
+                        args.overwrite, progress=args.progress, randomize=args.randomize,
+                        action_noise=args.action_noise, noise_steps=args.noise_steps)
     except KeyboardInterrupt as stop:
         raise KeyboardInterrupt(f"{stop}; run the same command again to resume") from None
     print(f"wrote {out}: {args.episodes} episodes of {env_id}")

@@ -13,6 +13,8 @@ source at a time, so pooling datasets of images needs the memory of one source's
 
 from __future__ import annotations
 
+import json
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,7 +85,7 @@ class _Source:
 
     def summary(self) -> dict:
         return {"path": self.path, "env_id": self.env_id, "episodes": len(self.ends),
-                "expert_stats": self.attrs.get("expert_stats")}
+                "expert_stats": self.attrs.get("expert_stats"), "action_noise": self.attrs.get("action_noise")}
 
 
 def merge(paths: list[str], out: str | Path, task: str | None = None, overwrite: bool = False) -> dict:
@@ -112,6 +114,9 @@ def merge(paths: list[str], out: str | Path, task: str | None = None, overwrite:
     attrs = {**sources[0].attrs, "env_id": env_id, "task": hgar_env.task_name(env_id), "instructions": instructions,
              "env_version": gym.spec(env_id).version, "sources": [s.summary() for s in sources],
              "expert_stats": _pooled_stats(sources)}
+    attrs.pop("action_noise", None)  # clean and DART demonstrations pool; each source's is in "sources"
+    if any(s.attrs.get("action_noise") for s in sources) and len({json.dumps(s.attrs.get("action_noise")) for s in sources}) == 1:
+        attrs["action_noise"] = sources[0].attrs["action_noise"]
     dataset.write_parts(out, {k: [s.data[k] for s in sources] for k in keys}, ends, meta, attrs)
     return {"episodes": len(ends), "steps": int(ends[-1]), "arrays": keys, "dropped": dropped, "env_id": env_id}
 

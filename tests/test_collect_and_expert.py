@@ -49,11 +49,11 @@ def test_collect_resumes_after_interrupt(tmp_path, monkeypatch):
     played = []
     real = collect.record_episode
 
-    def flaky(env, expert, seed):
+    def flaky(env, expert, seed, noise=None):
         played.append(seed)
         if len(played) == 3:
             raise KeyboardInterrupt
-        return real(env, expert, seed)
+        return real(env, expert, seed, noise)
 
     monkeypatch.setattr(collect, "record_episode", flaky)
     with pytest.raises(KeyboardInterrupt):
@@ -66,6 +66,40 @@ def test_collect_resumes_after_interrupt(tmp_path, monkeypatch):
     collect.Staging(tmp_path / "e.zarr", {"env_id": "HGAR-PushT-v0"})  # an interrupted run's staging...
     with pytest.raises(ValueError, match="other settings"):  # ...is not resumed with other settings
         collect.Staging(tmp_path / "e.zarr", {"env_id": "HGAR-PushT-M-v0"})
+
+
+def test_action_noise_is_time_correlated_with_the_stationary_std_it_is_given():
+    space = gym.spaces.Box(-1.0, 1.0, (3,))
+    noise = collect.ActionNoise(space, scale=0.01, steps=10, seed=0)
+    draws = np.array([noise(np.zeros(3)) for _ in range(40000)])  # (T, 3): the noise itself
+    np.testing.assert_allclose(draws.std(0), 0.02, rtol=0.08)  # 0.01 of the range 2
+    lag1 = np.mean([np.corrcoef(draws[:-1, i], draws[1:, i])[0, 1] for i in range(3)])
+    assert abs(lag1 - np.exp(-1 / 10)) < 0.01
+    clipped = collect.ActionNoise(space, scale=0.5, steps=10, seed=0)
+    assert all(space.contains(clipped(np.ones(3, np.float32))) for _ in range(100))
+
+
+def test_dart_demonstrations_record_the_expert_s_actions_and_replay_with_the_same_noise(tmp_path, capsys):
+    out = tmp_path / "dart.zarr"
+    assert cli.main(["collect", "--task", "pusht", "--episodes", "2", "--action-noise", "0.01", "--out", str(out),
+                     "--no-progress"]) == 0
+    demos = dataset.load(out)
+    assert demos.attrs["action_noise"] == {"scale": 0.01, "steps": 10.0}
+    clean, _ = collect.record_episode(gym.make("HGAR-PushT-v0", obs_type="pixels_agent_pos"),
+                                      hgar_env.make_expert("HGAR-PushT-v0"), 0)
+    env = gym.make("HGAR-PushT-v0")
+    end = int(demos.episode_ends[0])
+    actions, states = demos.data["action"][:end], demos.data["state"][:end]
+    assert len(actions) != len(clean["action"]) or not np.allclose(states, clean["state"])  # another path
+    # what the env executed is the recorded (expert's) action plus the episode's noise: a replay with it
+    # gives the recorded states exactly
+    noise = collect.ActionNoise(env.action_space, 0.01, 10.0, seed=0)
+    obs, _ = env.reset(seed=0)
+    for t, action in enumerate(actions):
+        np.testing.assert_allclose(obs[:5], states[t], atol=1e-9)
+        obs, *_ = env.step(noise(action))
+    assert cli.main(["collect", "--task", "pusht", "--action-noise", "nan", "--out", str(tmp_path / "x.zarr")]) == 2
+    assert "--action-noise must be 0 or more" in capsys.readouterr().err
 
 
 def test_cli_rejects_unknown_task_and_command(capsys):
