@@ -81,3 +81,13 @@ def test_cli_reports_in_one_line(sources, tmp_path, capsys):
     assert main(["merge", "--data", str(sources / "m.zarr"), str(sources / "t.zarr"), "--out", str(tmp_path / "x.zarr")]) == 0
     out = capsys.readouterr().out
     assert "4 episodes" in out and "hgar pretrain --task pusht-m" in out
+
+
+def test_clean_and_dart_demonstrations_pool_with_each_source_s_noise_named(sources, tmp_path):
+    collect("pusht", 1, tmp_path / "dart.zarr", seed_start=9, obs_size=32, progress=False, action_noise=0.01)
+    merge([str(sources / "t.zarr"), str(tmp_path / "dart.zarr")], tmp_path / "p.zarr")
+    pooled = dataset.load(tmp_path / "p.zarr")
+    assert "action_noise" not in pooled.attrs  # the pool is neither clean nor DART
+    assert [s["action_noise"] for s in pooled.attrs["sources"]] == [None, {"scale": 0.01, "steps": 10.0}]
+    merge([str(tmp_path / "dart.zarr")], tmp_path / "q.zarr")
+    assert dataset.load(tmp_path / "q.zarr").attrs["action_noise"] == {"scale": 0.01, "steps": 10.0}
