@@ -138,8 +138,8 @@ class TrainArgs:
         ):
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
-        if self.bank_dropout and not {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}.items() >= {
-                ("use_iaar", True), ("use_bank", True)}:
+        modules = {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}
+        if self.bank_dropout and not (modules["use_iaar"] and modules["use_bank"]):
             raise ValueError(f"--bank-dropout needs a memory bank, which --ablation {self.ablation} has not")
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
             raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
