@@ -36,7 +36,12 @@ def main(argv=None) -> None:
     parser.add_argument("--num-envs", type=int, default=2)
     parser.add_argument("--max-steps", type=int, help="episode step limit (default: the env's)")
     args = parser.parse_args(argv)
-    policy = HGARPolicy.from_pretrained(args.checkpoint)
+    if args.episodes < 1:
+        parser.error("--episodes must be at least 1")
+    try:
+        policy = HGARPolicy.from_pretrained(args.checkpoint)
+    except (FileNotFoundError, ValueError) as err:  # a bad checkpoint path or a damaged checkpoint
+        parser.error(str(err))
     if not (policy.cfg.use_iaar and policy.cfg.use_bank):
         parser.error(f"{args.checkpoint} has no memory bank (use_iaar {policy.cfg.use_iaar}, use_bank {policy.cfg.use_bank})")
     kw = dict(episodes=args.episodes, seed_start=args.seed_start, num_envs=args.num_envs, videos=0, progress=False,
