@@ -156,6 +156,7 @@ class ChunkEnv(gym.Env):
             raise ValueError(f"reward 'progress' needs the task's progress (PushT's coverage, ALOHA's stages), "
                              f"which {env_id} does not give")
         self._phi = 0.0
+        self.stage_names = tuple(info.get("stages") or ())  # an ALOHA task's stages, in order; () elsewhere
         self.privileged = privileged_state(obs, info) is not None  # else the state is the time left alone
         obs_spaces["state"] = spaces.Box(-np.inf, np.inf, self._state(obs, info).shape, np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
@@ -228,9 +229,11 @@ class ChunkEnv(gym.Env):
         return self._obs(obs, info), reward, terminated, truncated, self._info(info, success, executed, total)
 
     def _info(self, info: dict, success: bool, executed: int, total: float) -> dict:
-        """The inner env's info, with the chunk's own entries as NumPy scalars (torchrl reads them)."""
+        """The inner env's info, with the chunk's own entries as NumPy scalars (torchrl reads them);
+        ``stages_done`` counts the stages done so far (they are done in order; 0 for a task without stages)."""
         return {**info, "is_success": np.bool_(success), "executed_steps": np.int64(executed),
-                "env_reward": np.float64(total), "episode_seed": np.int64(-1 if self._seed is None else self._seed)}
+                "env_reward": np.float64(total), "episode_seed": np.int64(-1 if self._seed is None else self._seed),
+                "stages_done": np.int64(info.get("stage", 0))}
 
     def close(self):
         self.env.close()

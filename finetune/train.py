@@ -168,7 +168,8 @@ def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[i
 
     def one(first: int):
         env = GymWrapper(ChunkEnv(encoder, task, reward, max_episode_steps, seeds=(first, stride)))
-        env.set_info_dict_reader(default_info_dict_reader(["is_success", "executed_steps", "env_reward", "episode_seed"]))
+        env.set_info_dict_reader(default_info_dict_reader(["is_success", "executed_steps", "env_reward", "episode_seed",
+                                                         "stages_done"]))
         return env
 
     return TransformedEnv(SerialEnv(len(first_seeds), [lambda f=f: one(f) for f in first_seeds]), RewardSum())
@@ -177,8 +178,9 @@ def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[i
 class _Run:
     """The fine-tuning run's parts (set up by ``_setup``), its counters, and its checkpoint."""
 
-    def __init__(self, args, out, source, policy, actor, critic, env_id, device):
+    def __init__(self, args, out, source, policy, actor, critic, env_id, device, stage_names=()):
         self.args, self.out, self.source, self.policy, self.env_id, self.device = args, out, source, policy, env_id, device
+        self.stage_names = tuple(stage_names)  # an ALOHA task's stages: each gets its columns in the log
         self.actor, self.critic = actor, critic
         self.actor_optim = torch.optim.AdamW(actor.trainable_parameters(), lr=args.actor_lr, weight_decay=0.0)
         self.critic_optim = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=0.0)
@@ -254,11 +256,11 @@ def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
     from finetune.chunk_env import ChunkEnv
 
     probe = ChunkEnv(policy, args.task, args.reward, args.max_episode_steps)  # one env, for the state's size
-    state_dim, privileged = probe.observation_space["state"].shape[-1], probe.privileged
+    state_dim, privileged, stage_names = probe.observation_space["state"].shape[-1], probe.privileged, probe.stage_names
     probe.close()
     critic = Critic(actor, state_dim, latents=not privileged).to(device)
     env_id = policy.cfg.env_id if args.task is None else __import__("hgar_env").env_id(args.task)
-    return _Run(args, out, source, policy, actor, critic, env_id, device)
+    return _Run(args, out, source, policy, actor, critic, env_id, device, stage_names)
 
 
 def _collector(args: FinetuneArgs, run: _Run):
@@ -343,7 +345,10 @@ class _Log:
 
         # the log's clock goes on from where a resumed run's kept rows stopped
         self.run, self.start = run, start - (logged_seconds(run.out / "log.csv", run.iteration) if args.resume else 0.0)
-        self.file, self.csv = open_log(run.out / "log.csv", LOG_COLUMNS, run.iteration if args.resume else None)
+        # an ALOHA task's stages, each done in the training rollouts' finished episodes and in the evaluations
+        self.stage_columns = [f"{part}/{name}" for part in ("train", "eval") for name in run.stage_names]
+        self.file, self.csv = open_log(run.out / "log.csv", LOG_COLUMNS + self.stage_columns,
+                                       run.iteration if args.resume else None)
         self.writer = SummaryWriter(run.out / "tb", purge_step=run.frames if args.resume else None)
         self.bar = tqdm(total=args.iterations, initial=run.iteration, desc="finetune", disable=not args.progress,
                         file=sys.stderr)
@@ -351,7 +356,12 @@ class _Log:
     def first_evaluation(self, m: dict) -> None:
         """The row of the evaluation before any update (iteration 0)."""
         self._write([0, round(time.perf_counter() - self.start, 1), 0, 0, 0, "", "", "", "", "", "", "",
-                     m["success_rate"], m.get("score", ""), "", "", ""])
+                     m["success_rate"], m.get("score", ""), "", "", "", *[""] * len(self.run.stage_names),
+                     *self._eval_stages(m)])
+
+    def _eval_stages(self, m: dict) -> list:
+        rates = m.get("stage_rates", {})
+        return [rates.get(name, "") for name in self.run.stage_names]
 
     def iteration(self, batch, stats, ev: dict, seconds: tuple[float, float, float]) -> None:
         """One iteration's row: the training rollouts' episodes, the losses, the evaluation if one ran, and
@@ -362,11 +372,15 @@ class _Log:
         episodes = int(done.sum())
         success = float(after["is_success"].reshape(-1)[done].float().mean()) if episodes else float("nan")
         ret = float(after["episode_reward"].reshape(-1)[done].mean()) if episodes else float("nan")
+        stages = after["stages_done"].reshape(-1)[done]
+        train_stages = [float((stages > k).float().mean()) if episodes else float("nan")
+                        for k in range(len(run.stage_names))]  # stage k+1 done: more than k done, in order
         keys = ("kl_approx", "clip_fraction", "value_mse", "value_explained_variance")
         losses = [float(stats[k]) for k in keys] if stats is not None else [""] * 4
         self._write([run.iteration, round(time.perf_counter() - self.start, 1), run.frames, len(batch), episodes,
                      success, ret, float(after["reward"].mean()), *losses, ev.get("success_rate", ""), ev.get("score", ""),
-                     *(round(x, 2) for x in seconds)])
+                     *(round(x, 2) for x in seconds), *train_stages, *(self._eval_stages(ev) if ev else
+                                                                       [""] * len(run.stage_names))])
         if ev:
             plot_curve(run.out / "log.csv", run.out / "curve.png")
         self.bar.update(1)
@@ -376,9 +390,10 @@ class _Log:
     def _write(self, row: list) -> None:
         self.csv.writerow(row)
         self.file.flush()
+        columns = LOG_COLUMNS + self.stage_columns
         for key in ("train/success_rate", "train/return", "train/kl", "train/clip_fraction", "train/value_mse",
-                    "train/value_ev", "eval/success_rate"):
-            value = row[LOG_COLUMNS.index(key)]
+                    "train/value_ev", "eval/success_rate", *self.stage_columns):
+            value = row[columns.index(key)]
             if value != "" and not math.isnan(value):
                 self.writer.add_scalar(key, value, self.run.frames)
 

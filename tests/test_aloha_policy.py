@@ -135,3 +135,21 @@ def test_an_aloha_policy_fine_tunes_with_the_stages_as_its_progress(lowdim, tmp_
     assert result["stopped"] == "done" and result["env_steps"] > 0
     rows = list(csv.DictReader(open(tmp_path / "ft" / "log.csv")))
     assert rows[-1]["eval/success_rate"] != ""  # evaluated through hgar eval's code on the ALOHA env
+
+
+def test_fine_tuning_logs_each_stage_of_the_training_rollouts_and_the_evaluations(lowdim, tmp_path):
+    from finetune.train import FinetuneArgs
+    from finetune.train import train as finetune
+
+    lowdim.save_pretrained(tmp_path / "pre")
+    finetune(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
+                          num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=2, eval_episodes=2,
+                          max_episode_steps=16, progress=False))
+    with open(tmp_path / "ft" / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[-2:] == ["train/mouse_on_pad", "eval/mouse_on_pad"]
+    first, last = rows[0], rows[-1]  # the evaluation before any update, then the last iteration (evaluated)
+    assert first["train/mouse_on_pad"] == "" and 0.0 <= float(first["eval/mouse_on_pad"]) <= 1.0
+    # the mouse's one stage is its success: the same share of the same finished episodes
+    assert float(last["train/mouse_on_pad"]) == float(last["train/success_rate"])
+    assert float(last["eval/mouse_on_pad"]) == float(last["eval/success_rate"])
