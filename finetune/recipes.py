@@ -35,23 +35,27 @@ PUSHT = Recipe(
     tasks=("HGAR-PushT-v0",),
 )
 
-# The ALOHA tasks: PushT's recipe with a std floor 4 x smaller. Joint targets tolerate far less noise than
-# PushT's agent target: on the mouse low-dim checkpoint (6,000 steps, 70 % on seeds 100000-100049),
-# examples/chain_noise_floor.py gives 5/10 episodes (seeds 300000-300009) for the deterministic chain, 5/10
-# at a floor of 0.002, 6/10 at 0.005, 1/10 at 0.01 and 0/10 at PushT's 0.02; a 20-minute run at 0.02
-# collected 0 % success and no reward at all. At 0.005, 10 minutes (20 iterations): the
-# rollouts succeed in about half the episodes, and 66 % (52-78) against 62 % (48-74) before on seeds 200000:
-# no gain measured yet. On placement (15 minutes) it harms the policy, with 58-85 % of the ratios clipped per
-# iteration: its actor rate is PushT's, too large at this floor (examples/ppo_step_size.py); a rate scaled by
-# the floor squared (1.25e-6) harmed less but did not help either. No ALOHA recipe is measured to gain yet.
+# The ALOHA tasks: PushT's recipe with a std floor 4 x smaller and an actor rate 8 x smaller. Joint targets
+# tolerate far less noise than PushT's agent target: on the mouse low-dim checkpoint (6,000 steps, 70 % on
+# seeds 100000-100049), examples/chain_noise_floor.py gives 5/10 episodes (seeds 300000-300009) for the
+# deterministic chain, 5/10 at a floor of 0.002, 6/10 at 0.005, 1/10 at 0.01 and 0/10 at PushT's 0.02; a
+# 20-minute run at 0.02 collected 0 % success and no reward at all. At that floor PushT's actor rate (2e-5)
+# moves the chain too far per iteration: on the drawer checkpoint of 200 clean and 200 DART demonstrations
+# (52 % drawer_closed on seeds 100000-100049) it clipped 61-85 % of the ratios per iteration and the
+# in-run evaluation fell to 30 % at iteration 20 (163k env steps); on placement (15 minutes) it took
+# cube / toy from 52 % / 12 % to 18 % / 2 % on seeds 200000-200049. At 2.5e-6 the same drawer run clipped
+# 17-43 %, its evaluations stayed at 52 % at iterations 20 and 40 (326k env steps), and its training
+# rollouts closed the drawer in 47 % of the episodes of iterations 1-20 and 58 % of 21-40: no harm, no gain
+# yet. The mouse's 10 minutes at 2e-5 (62 % -> 66 % on seeds 200000, inside the intervals) predate it.
 ALOHA = Recipe(
-    name="aloha-k3-floor0.005",
-    settings={**PUSHT.settings, "min_std": 0.005},
+    name="aloha-k3-floor0.005-lr2.5e-6",
+    settings={**PUSHT.settings, "min_std": 0.005, "actor_lr": 2.5e-6},
     evidence=("PushT's recipe (" + PUSHT.name + ") with the std floor at 0.005, the largest of 0.002 / 0.005 / 0.01 / "
               "0.02 at which the mouse policy's training rollouts keep its deterministic success (5/10: 5/10, 6/10, 1/10, "
-              "0/10 on seeds 300000-300009, examples/chain_noise_floor.py); mouse, 10 min: 62 % -> 66 % (inside the intervals); "
-              "placement, 15 min: cube 52 % -> 18 %, toy 12 % -> 2 % (it harms that policy; at actor lr 1.25e-6, 28 % / 4 %; "
-              "seeds 200000-200049, README, RL fine-tuning; issue 17)"),
+              "0/10 on seeds 300000-300009, examples/chain_noise_floor.py), and the actor rate at 2.5e-6: at PushT's 2e-5 "
+              "the drawer (DART checkpoint, 52 % closed on seeds 100000-100049) fell to 30 % in 20 iterations with 61-85 % "
+              "of the ratios clipped, at 2.5e-6 it stayed at 52 % through 40 (17-43 % clipped); placement at 2e-5, 15 min: "
+              "cube 52 % -> 18 %, toy 12 % -> 2 % (README, RL fine-tuning; issue 17)"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 

@@ -460,8 +460,9 @@ def test_each_task_gets_its_recipe_and_a_task_without_one_the_generic_recipe_whi
     from finetune.recipes import ALOHA, GENERIC, PUSHT, recipe_for
 
     assert recipe_for("HGAR-PushT-v0") is PUSHT and recipe_for("HGAR-AlohaMouse-v0") is ALOHA
-    assert ALOHA.settings["min_std"] == 0.005 and {k: v for k, v in ALOHA.settings.items() if k != "min_std"} == \
-        {k: v for k, v in PUSHT.settings.items() if k != "min_std"}
+    assert (ALOHA.settings["min_std"], ALOHA.settings["actor_lr"]) == (0.005, 2.5e-6)
+    assert {k: v for k, v in ALOHA.settings.items() if k not in ("min_std", "actor_lr")} == \
+        {k: v for k, v in PUSHT.settings.items() if k not in ("min_std", "actor_lr")}
     generic = recipe_for("HGAR-PushT-M-v0")
     assert generic is GENERIC and "not measured" in generic.name and generic.evidence.startswith("none on this task")
     filled, recipe = FinetuneArgs(checkpoint="c", out="o").with_recipe("HGAR-PushT-v0")
