@@ -42,11 +42,13 @@ PUSHT = Recipe(
 # 20-minute run at 0.02 collected 0 % success and no reward at all. At that floor PushT's actor rate (2e-5)
 # moves the chain too far per iteration: on the drawer checkpoint of 200 clean and 200 DART demonstrations
 # (52 % drawer_closed on seeds 100000-100049) it clipped 61-85 % of the ratios per iteration and the
-# in-run evaluation fell to 30 % at iteration 20 (163k env steps); on placement (15 minutes) it took
+# in-run evaluation fell to 30 % at iteration 20 (163k env steps; on seeds 200000-200049 the run's
+# iteration-23 checkpoint gave 48 % against the pretrained 46 %); on placement (15 minutes) it took
 # cube / toy from 52 % / 12 % to 18 % / 2 % on seeds 200000-200049. At 2.5e-6 the same drawer run clipped
 # 17-43 %, its evaluations stayed at 52 % at iterations 20 and 40 (326k env steps), and its training
-# rollouts closed the drawer in 47 % of the episodes of iterations 1-20 and 58 % of 21-40: no harm, no gain
-# yet. The mouse's 10 minutes at 2e-5 (62 % -> 66 % on seeds 200000, inside the intervals) predate it.
+# rollouts closed the drawer in 47 % of the episodes of iterations 1-20 and 58 % of 21-40; after 60 minutes
+# (59 iterations, 481k env steps) it closes 60 % (46-72) on seeds 200000-200049 against the pretrained
+# 46 % (33-60). The mouse's 10 minutes at 2e-5 (62 % -> 66 % on seeds 200000, inside the intervals) predate it.
 ALOHA = Recipe(
     name="aloha-k3-floor0.005-lr2.5e-6",
     settings={**PUSHT.settings, "min_std": 0.005, "actor_lr": 2.5e-6},
