@@ -139,3 +139,42 @@ def test_pick_failures_finds_every_pick_of_the_expert_placed():
     assert out.splitlines()[0].startswith("seed 100000: cube_in_plate: placed (reached at step ")
     assert "cube_in_plate (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
     assert "toy_in_bowl (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
+
+
+def tiny_aloha_checkpoint(path, env_id="HGAR-AlohaPlacement-v0"):
+    import numpy as np
+    import torch
+
+    from hgar_policy.config import preset
+    from hgar_policy.normalize import Normalizer
+    from hgar_policy.policy import HGARPolicy
+
+    cfg = preset("tiny", obs_mode="lowdim", width=32, depth=1, heads=2, head_width=32, head_depth=1, sample_steps=2,
+                 bank_size=4, instructions=("place",), env_id=env_id, lowdim_dim=21, agent_pos_dim=7, action_dim=7,
+                 state_keys=("agent_pos", "environment_state"))
+    stats = {"action": np.stack([np.full(7, -1.0), np.ones(7)]), "agent_pos": np.stack([np.full(7, -1.0), np.ones(7)]),
+             "obs": np.stack([np.full(21, -1.0), np.ones(21)])}
+    torch.manual_seed(0)
+    return HGARPolicy(cfg, Normalizer.fit(stats)).save_pretrained(path)
+
+
+def test_bank_reset_at_stage_empties_the_bank_when_the_stage_is_done(tmp_path):
+    import gymnasium as gym
+
+    spec = importlib.util.spec_from_file_location("bank_reset_at_stage", ROOT / "examples" / "bank_reset_at_stage.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    from hgar_policy.policy import HGARPolicy
+
+    policy = HGARPolicy.from_pretrained(tiny_aloha_checkpoint(tmp_path / "ckpt"))
+    env = gym.make("HGAR-AlohaPlacement-v0", obs_type="state", max_episode_steps=232)
+    # the expert has placed the cube by step 200; the policy takes over there and empties its bank at once
+    stages, emptied = module.play(policy, env, 100000, "cube_in_plate", handover=200, task="aloha-placement")
+    assert stages["cube_in_plate"] and emptied == 200
+    assert int(policy._bank.count[0]) == 3  # the chunks executed since: steps 208, 216, 224 (8 actions each)
+    stages, emptied = module.play(policy, env, 100000, "toy_in_bowl", handover=200, task="aloha-placement")
+    assert emptied is None and not stages["toy_in_bowl"]
+    done = subprocess.run([sys.executable, "examples/bank_reset_at_stage.py", str(tmp_path / "ckpt"), "--stage",
+                           "drawer_open"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2
+    assert "HGAR-AlohaPlacement-v0 has no stage 'drawer_open'; its stages: cube_in_plate, toy_in_bowl" in done.stderr
