@@ -152,8 +152,10 @@ def _describe(policy: HGARPolicy) -> dict:
 
     text = policy.cfg.to_json()
     extra = policy.cfg.extra
+    bank = f"{policy.cfg.bank_strategy}, {policy.cfg.bank_size}" if policy.cfg.use_iaar and policy.cfg.use_bank else None
     return {"config_sha256": hashlib.sha256(text.encode()).hexdigest()[:16], "obs_mode": policy.cfg.obs_mode,
-            "preset": extra.get("preset"), "ablation": extra.get("ablation"), "demo_seeds": extra.get("demo_seeds")}
+            "preset": extra.get("preset"), "ablation": extra.get("ablation"), "demo_seeds": extra.get("demo_seeds"),
+            "bank": bank}
 
 
 # -- episodes ------------------------------------------------------------------------------------------
@@ -331,11 +333,13 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
              num_envs: int = 1, vectorization: str = "sync", obs_type: str | None = None, out: str | Path | None = None,
              videos: int = 3, batched: bool = False, progress: bool = True, device: str = "cpu",
              max_episode_steps: int | None = None, fvd_i3d: str | Path | None = None, command: str | None = None,
-             env_kwargs: dict | None = None) -> dict:
+             env_kwargs: dict | None = None, bank_strategy: str | None = None, bank_size: int | None = None) -> dict:
     """Evaluate ``policy`` on seeds ``seed_start, ..., seed_start + episodes - 1``; with ``out``, write the
     run directory (results.json, episodes.csv, summary.md, videos, the prediction picture). Returns the
     results dict. ``batched`` predicts all envs' chunks in one batch: faster, but the actions then depend
-    on the batch size in the last bits, so results are no longer identical across ``num_envs``."""
+    on the batch size in the last bits, so results are no longer identical across ``num_envs``.
+    ``bank_strategy`` / ``bank_size``: an H-GAR policy keeps this memory bank instead of its trained one
+    (``HGARPolicy.keep_bank``)."""
     from hgar_policy import report
     from hgar_policy.provenance import git_revision, package_versions
 
@@ -344,6 +348,11 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     if num_envs < 1:
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     policy, path = _load_policy(policy, task, device)
+    trained_cfg = getattr(policy, "cfg", None)  # the checkpoint's card describes the policy as trained
+    if bank_strategy is not None or bank_size is not None:
+        if not isinstance(policy, HGARPolicy):
+            raise ValueError("--bank-strategy and --bank-size change an H-GAR policy's memory bank; this policy has none")
+        policy.keep_bank(bank_strategy, bank_size)
     env_id = hgar_env.env_id(task) if task else policy.cfg.env_id
     agent, desc = make_agent(policy, env_id, obs_type, batch_invariant=not batched, keep_frames=videos > 0)
     if path is not None:
@@ -381,7 +390,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         if path is not None:  # the checkpoint's model card lists its evaluations
             from hgar_policy.hub import record_evaluation
 
-            record_evaluation(path, policy.cfg, results)
+            record_evaluation(path, trained_cfg, results)
     return results
 
 
@@ -489,6 +498,10 @@ class EvalArgs:
     """episode step limit (default: the env's)"""
     randomize: bool = False
     """the augmented scenes (ALOHA placement and drawer: colours, sizes, toys, layouts)"""
+    bank_strategy: Literal["similarity", "fifo", "random"] | None = None
+    """the memory bank the H-GAR policy keeps at inference (default: the one it was trained with)"""
+    bank_size: int | None = None
+    """the memory bank's entries at inference (default: as trained)"""
     videos: int = 3
     """episodes to record as GIFs (the first seeds)"""
     batched: bool = False
@@ -505,7 +518,8 @@ class EvalArgs:
             hgar_env.env_id(self.task)  # ValueError naming the valid tasks
         for name, ok, valid in (("episodes", self.episodes >= 1, "at least 1"), ("num_envs", self.num_envs >= 1, "at least 1"),
                                 ("videos", self.videos >= 0, "0 or more"),
-                                ("max_steps", self.max_steps is None or self.max_steps >= 1, "at least 1")):
+                                ("max_steps", self.max_steps is None or self.max_steps >= 1, "at least 1"),
+                                ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2")):
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
         if self.out is None:
@@ -519,7 +533,9 @@ class EvalArgs:
                 name = "lerobot-" + run_name(self.policy.removeprefix("lerobot:"))
             else:
                 name = run_name(self.policy)
-            self.out = str(Path("runs/eval") / f"{name}-{self.task or 'own'}")
+            bank = (f"-bank-{self.bank_strategy or 'trained'}-{self.bank_size or 'trained'}"
+                    if self.bank_strategy or self.bank_size else "")
+            self.out = str(Path("runs/eval") / f"{name}-{self.task or 'own'}{bank}")
 
 
 def cli(args: EvalArgs) -> int:
@@ -530,7 +546,8 @@ def cli(args: EvalArgs) -> int:
     results = evaluate(args.policy, args.task, args.episodes, args.seed_start, args.num_envs, args.vectorization,
                        out=args.out, videos=args.videos, batched=args.batched, progress=args.progress, device=device,
                        max_episode_steps=args.max_steps, fvd_i3d=args.fvd_i3d, command=" ".join(["hgar", *sys.argv[1:]]),
-                       env_kwargs={"randomize": True} if args.randomize else None)
+                       env_kwargs={"randomize": True} if args.randomize else None,
+                       bank_strategy=args.bank_strategy, bank_size=args.bank_size)
     print(summary_line(results))
     print(f"wrote {args.out}: results.json, summary.md, episodes.csv"
           + (", videos/" if args.videos else ""))

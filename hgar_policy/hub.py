@@ -128,6 +128,12 @@ def write_card(directory: Path, cfg, card: dict | None) -> None:
         (Path(directory) / "card.json").write_text(json.dumps(card, indent=1))
 
 
+def _bank_kept(cfg, results: dict) -> str | None:
+    """The memory bank an evaluation kept instead of the trained one ("fifo, 16"), or None (as trained)."""
+    bank = results.get("policy", {}).get("bank")
+    return None if bank is None or bank == f"{cfg.bank_strategy}, {cfg.bank_size}" else bank
+
+
 def record_evaluation(directory: str | os.PathLike, cfg, results: dict) -> None:
     """Add an ``hgar eval`` run to the checkpoint's card (atomically: a temporary file renamed over it)."""
     directory = Path(directory)
@@ -136,11 +142,11 @@ def record_evaluation(directory: str | os.PathLike, cfg, results: dict) -> None:
     m = results["metrics"]
     row = {"env_id": results["env_id"], "seed_start": results["seeds"]["start"], "episodes": m["episodes"],
            "success_rate": m["success_rate"], "success_ci95": m["success_ci95"], "score": m.get("score"),
-           "command": results.get("command")}
+           "command": results.get("command"), "bank": _bank_kept(cfg, results)}
     path = directory / EVALS
     rows = json.loads(path.read_text()) if path.exists() else []
-    rows = [r for r in rows if (r["env_id"], r["seed_start"], r["episodes"]) != (row["env_id"], row["seed_start"],
-                                                                                 row["episodes"])] + [row]
+    key = ("env_id", "seed_start", "episodes", "bank")  # one row per evaluation setting (a bank kept at inference too)
+    rows = [r for r in rows if tuple(r.get(k) for k in key) != tuple(row[k] for k in key)] + [row]
     card = json.loads((directory / "card.json").read_text()) if (directory / "card.json").exists() else None
     for name, text in ((EVALS, json.dumps(rows, indent=1)), (CARD, model_card(cfg, card, rows))):
         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", dir=directory)

@@ -15,6 +15,7 @@ receives ``episode_start`` from SB3 itself.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -87,6 +88,18 @@ class HGARPolicy(nn.Module):
         self._generators = [None] * self._envs
         self.predicted_frames = {}
         self._bank = MemoryBank(self._envs, self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
+
+    def keep_bank(self, strategy: str | None = None, size: int | None = None) -> None:
+        """Keep another memory bank at inference than the one the policy was trained with: ``strategy``
+        (similarity, fifo, random) and ``size`` entries, each left as trained when None. A small FIFO
+        bank holds only the last ``size`` chunks, so what an earlier stage of a task left there is gone
+        by the next stage. Forgets every env's episode (as ``reset``); ``cfg`` then says what is kept."""
+        if not (self.cfg.use_iaar and self.cfg.use_bank):
+            raise ValueError(f"this policy has no memory bank to change (ablation {self.cfg.extra.get('ablation')!r}: "
+                             f"use_iaar {self.cfg.use_iaar}, use_bank {self.cfg.use_bank})")
+        self.cfg = dataclasses.replace(self.cfg, bank_strategy=strategy or self.cfg.bank_strategy,
+                                       bank_size=size or self.cfg.bank_size)
+        self.reset(self._envs)
 
     def seed(self, seeds) -> None:
         """Give each env its own random stream (sampling noise, the ``random`` bank's draws), seeded from

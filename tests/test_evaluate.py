@@ -188,3 +188,50 @@ def test_default_eval_directories_are_named_after_the_run_and_counts_read_right(
     one = {"env_id": "HGAR-PushT-v0", "seeds": {"count": 1, "start": 100000},
            "metrics": {"success_ci95": [0.0, 0.79], "success_rate": 0.0, "mean_length": 300}}
     assert summary_line(one).startswith("HGAR-PushT-v0, 1 seed from 100000: success 0%")
+
+
+def test_a_bank_kept_at_inference_changes_the_bank_only_and_is_recorded_apart(tmp_path):
+    from hgar_policy.evaluate import EvalArgs
+    from hgar_policy.memory import MemoryBank
+
+    policy = untrained_policy()
+    assert (policy.cfg.bank_strategy, policy.cfg.bank_size) == ("similarity", 4)
+    ckpt = policy.save_pretrained(tmp_path / "ckpt")
+    kw = dict(task="pusht", episodes=2, videos=0, progress=False, max_episode_steps=40)
+    trained = evaluate(str(ckpt), out=tmp_path / "as-trained", **kw)
+    fifo = evaluate(str(ckpt), out=tmp_path / "fifo", bank_strategy="fifo", bank_size=2, **kw)
+    assert trained["policy"]["bank"] == "similarity, 4" and fifo["policy"]["bank"] == "fifo, 2"
+    assert trained["policy"]["config_sha256"] != fifo["policy"]["config_sha256"]
+    # the checkpoint is untouched, and its card lists both evaluations of the same seeds
+    assert HGARPolicy.from_pretrained(ckpt).cfg.bank_strategy == "similarity"
+    rows = json.loads((ckpt / "evaluations.json").read_text())
+    assert [r["bank"] for r in rows] == [None, "fifo, 2"]
+    # the FIFO bank holds the last 2 chunks: the 5 chunks of a 40-step episode leave the first 3 out
+    policy.keep_bank("fifo", 2)
+    assert policy.cfg.bank_size == 2 and policy._bank.capacity == 2 and policy._bank.strategy == "fifo"
+    env = gym.make("HGAR-PushT-v0", obs_type=policy.obs_type)
+    obs, _ = env.reset(seed=0)
+    policy.seed(0)
+    inserted = []
+    real_insert = MemoryBank.insert
+
+    def spy(bank, x, valid=None):
+        inserted.append(x[0].clone())
+        real_insert(bank, x, valid)
+
+    MemoryBank.insert = spy
+    try:
+        for t in range(41):
+            obs, *_ = env.step(policy.select_action(obs, episode_start=t == 0))
+    finally:
+        MemoryBank.insert = real_insert
+    assert len(inserted) == 5  # chunks predicted at steps 0, 8, ..., 40: the five before the last enter the bank
+    torch.testing.assert_close(policy._bank.entries[0], torch.stack(inserted[-2:]))
+    with pytest.raises(ValueError, match="has no memory bank to change"):
+        untrained_policy(use_bank=False).keep_bank("fifo", 2)
+    with pytest.raises(ValueError, match="bank_strategy 'lifo' is not one of"):
+        policy.keep_bank("lifo")
+    with pytest.raises(ValueError, match="--bank-size must be at least 2, got 1"):
+        EvalArgs(policy=str(ckpt), bank_size=1)
+    assert EvalArgs(policy="runs/pretrain/x/checkpoint", bank_strategy="fifo", bank_size=16).out == \
+        "runs/eval/pretrain-x-own-bank-fifo-16"
