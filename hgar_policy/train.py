@@ -68,6 +68,10 @@ class TrainArgs:
     """one of the paper's ablations (Tables 4 to 6); full is H-GAR as published"""
     bank_dropout: float = 0.0
     """share of training windows whose memory bank is emptied, so that the policy cannot learn to continue the demonstrator's past actions instead of reading the observation (past-motion dropout; 0: the paper's training)"""
+    bank_strategy: Literal["similarity", "fifo", "random"] | None = None
+    """the memory bank's strategy when full, over the ablation's (default: the ablation's; full: similarity)"""
+    bank_size: int | None = None
+    """the memory bank's entries, over the ablation's (default: the ablation's; full: 32)"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
     goal_image: bool = False
@@ -135,12 +139,14 @@ class TrainArgs:
             ("vae_batch_size", self.vae_batch_size >= 1, "at least 1"), ("patch_size", self.patch_size >= 0, "0 or more"),
             ("minutes", self.minutes is None or self.minutes > 0, "positive"),
             ("bank_dropout", 0 <= self.bank_dropout < 1, "in [0, 1)"),
+            ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
         ):
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
         modules = {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}
-        if self.bank_dropout and not (modules["use_iaar"] and modules["use_bank"]):
-            raise ValueError(f"--bank-dropout needs a memory bank, which --ablation {self.ablation} has not")
+        for name in ("bank_dropout", "bank_strategy", "bank_size"):
+            if getattr(self, name) and not (modules["use_iaar"] and modules["use_bank"]):
+                raise ValueError(f"--{name.replace('_', '-')} needs a memory bank, which --ablation {self.ablation} has not")
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
             raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
                              "keypoints already)")
@@ -435,6 +441,7 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
                  **observation_spec(demos.data, args.obs_mode, args.goal_image),
                  instructions=(hgar_env.task_instruction(env_id),), vae=args.vae, text_encoder=args.text_encoder,
                  env_kwargs=_env_kwargs(args, env_id, demos.data), bank_dropout=args.bank_dropout,
+                 **{k: v for k, v in (("bank_strategy", args.bank_strategy), ("bank_size", args.bank_size)) if v},
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())],
                         **({"init": str(args.init)} if args.init else {})})

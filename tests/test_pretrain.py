@@ -225,15 +225,26 @@ def test_each_preset_brings_its_optimiser_settings_and_flags_override_them():
     assert TrainArgs(data="d.zarr", preset="paper", lr=5e-5).lr == 5e-5
 
 
-def test_bank_dropout_reaches_the_checkpoint_s_config_and_refuses_an_ablation_without_a_bank(demo_path, tmp_path):
+def test_the_bank_options_reach_the_checkpoint_s_config_and_refuse_an_ablation_without_a_bank(demo_path, tmp_path):
     for ablation in ("iaar-no-bank", "gos-only", "no-gos-no-iaar"):
-        with pytest.raises(ValueError, match=f"--bank-dropout needs a memory bank, which --ablation {ablation} has not"):
-            TrainArgs(data="d.zarr", ablation=ablation, bank_dropout=0.5)
+        for flag, value in (("bank_dropout", 0.5), ("bank_strategy", "fifo"), ("bank_size", 8)):
+            with pytest.raises(ValueError, match=f"--{flag.replace('_', '-')} needs a memory bank, which --ablation "
+                                                 f"{ablation} has not"):
+                TrainArgs(data="d.zarr", ablation=ablation, **{flag: value})
     with pytest.raises(ValueError, match=r"--bank-dropout must be in \[0, 1\), got 1.0"):
         TrainArgs(data="d.zarr", bank_dropout=1.0)
+    with pytest.raises(ValueError, match="--bank-size must be at least 2, got 1"):
+        TrainArgs(data="d.zarr", bank_size=1)
     out = tmp_path / "run"
-    train(TrainArgs(data=str(demo_path), out=str(out), steps=2, bank_dropout=0.25, **SMALL))
-    assert HGARPolicy.from_pretrained(out / "checkpoint").cfg.bank_dropout == 0.25
+    train(TrainArgs(data=str(demo_path), out=str(out), steps=2, bank_dropout=0.25, bank_strategy="fifo", bank_size=8,
+                    **SMALL))
+    cfg = HGARPolicy.from_pretrained(out / "checkpoint").cfg
+    assert (cfg.bank_dropout, cfg.bank_strategy, cfg.bank_size) == (0.25, "fifo", 8)
+    # over an ablation's bank: bank-64 with --bank-strategy fifo keeps its size
+    train(TrainArgs(data=str(demo_path), out=str(tmp_path / "run64"), steps=1, ablation="bank-64", bank_strategy="fifo",
+                    **SMALL))
+    cfg = HGARPolicy.from_pretrained(tmp_path / "run64" / "checkpoint").cfg
+    assert (cfg.bank_strategy, cfg.bank_size) == ("fifo", 64)
 
 
 def test_the_ema_starts_at_the_trained_weights_and_warms_up_to_its_decay(demo_path, tmp_path):
