@@ -103,6 +103,10 @@ class FinetuneArgs:
     """envs per evaluation"""
     max_episode_steps: int | None = None
     """episode step limit (default: the env's)"""
+    bank_strategy: Literal["similarity", "fifo", "random"] | None = None
+    """the memory bank the policy keeps in the rollouts, the evaluations and the fine-tuned checkpoint (default: the checkpoint's)"""
+    bank_size: int | None = None
+    """that bank's entries (default: the checkpoint's)"""
     seed: int = 0
     """seed of the networks, the chain's noise and the envs"""
     amp: bool = True
@@ -134,7 +138,7 @@ class FinetuneArgs:
                  "clip_epsilon": positive, "step_discount": (lambda v: 0 < v <= 1, "in (0, 1]"), "target_kl": positive,
                  "critic_warmup": zero_or_more, "eval_every": zero_or_more,
                  "eval_episodes": at_least_1, "eval_envs": at_least_1, "max_episode_steps": at_least_1,
-                 "minutes": positive}
+                 "minutes": positive, "bank_size": (lambda v: v >= 2, "at least 2")}
         for name, (ok, valid) in rules.items():
             value = getattr(self, name)
             if value is not None and not ok(value):
@@ -156,15 +160,19 @@ SEED_BASE = 1_000_000
 
 
 def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[int], stride: int,
-             max_episode_steps=None):
+             max_episode_steps=None, bank: tuple[str | None, int | None] = (None, None)):
     """A torchrl env of chunk envs (serial), one per first seed; env j plays first_seeds[j], then + stride
-    each episode; ``success``, ``episode_seed`` and the chunk's own entries read from ``info``."""
+    each episode; ``success``, ``episode_seed`` and the chunk's own entries read from ``info``; ``bank``:
+    (strategy, size) of the memory bank kept instead of the checkpoint's (None: as trained)."""
     from torchrl.envs import GymWrapper, RewardSum, SerialEnv, TransformedEnv
     from torchrl.envs.gym_like import default_info_dict_reader
 
     from finetune.chunk_env import BankEncoder, ChunkEnv
 
     encoder = BankEncoder.from_pretrained(checkpoint)  # config, normaliser, chunk encoder: not the policy
+    if any(bank):
+        encoder.cfg = encoder.cfg.replace(bank_strategy=bank[0] or encoder.cfg.bank_strategy,
+                                          bank_size=bank[1] or encoder.cfg.bank_size)
 
     def one(first: int):
         env = GymWrapper(ChunkEnv(encoder, task, reward, max_episode_steps, seeds=(first, stride)))
@@ -250,6 +258,8 @@ def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
     from hgar_policy.precision import autocast_dtype
 
     policy = HGARPolicy.from_pretrained(source, device=device)
+    if args.bank_strategy or args.bank_size:  # before the actor reads the config (a resumed run's has it already)
+        policy.keep_bank(args.bank_strategy, args.bank_size)
     actor = ChainActor(policy, args.ft_steps, args.eta, args.min_std, args.noise_clip,
                        tuple(s for s in args.trainable.split(",") if s), autocast_dtype(args.amp, device),
                        args.explore_frozen).to(device)
@@ -268,8 +278,9 @@ def _collector(args: FinetuneArgs, run: _Run):
 
     source, device, n = str(run.source), run.device, args.num_envs
     seeds = [int(s) for s in run.seeds]
+    bank = (args.bank_strategy, args.bank_size)
     env_fns = [lambda i=i: make_env(source, args.task, args.reward, seeds[i * n : (i + 1) * n], len(seeds),
-                                    args.max_episode_steps) for i in range(args.num_collectors)]
+                                    args.max_episode_steps, bank) for i in range(args.num_collectors)]
     kw = dict(frames_per_batch=args.frames_per_batch, total_frames=args.iterations * args.frames_per_batch,
               policy_device=device, env_device="cpu", storing_device=device, auto_register_policy_transforms=False)
     if args.num_collectors > 1:

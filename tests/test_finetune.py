@@ -539,3 +539,21 @@ def test_without_a_privileged_state_the_critic_reads_the_latents_and_the_time_le
     v = critic(obs, time_left)  # GAE's (envs, time) lead dimensions
     assert v.shape == (2, 3, 1) and torch.all(v[:, 2] == 0)  # no time left: worth 0
     assert not torch.allclose(v[0, 0], v[1, 0])  # the observation reaches it
+
+
+def test_a_bank_kept_in_fine_tuning_reaches_the_rollouts_and_the_fine_tuned_checkpoint(tmp_path):
+    from finetune.train import make_env
+
+    tiny_policy().save_pretrained(tmp_path / "pre")  # a similarity bank of 4
+    env = make_env(str(tmp_path / "pre"), None, "dense", [0], 1, 24, bank=("fifo", 2))
+    assert env.observation_spec["bank_entries"].shape[-2:] == (2, 32)
+    assert env.reset()["bank_entries"].shape[-2:] == (2, 32)
+    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
+                        num_envs=2, epochs=1, minibatch=4, critic_warmup=0, eval_every=0, max_episode_steps=24,
+                        progress=False, reward="dense", bank_strategy="fifo", bank_size=2)
+    assert train(args)["iterations"] == 1
+    cfg = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg
+    assert (cfg.bank_strategy, cfg.bank_size) == ("fifo", 2)
+    assert HGARPolicy.from_pretrained(tmp_path / "pre").cfg.bank_size == 4  # the pretrained checkpoint is untouched
+    with pytest.raises(ValueError, match="--bank-size must be at least 2, got 1"):
+        FinetuneArgs(checkpoint=str(tmp_path / "pre"), bank_size=1)
