@@ -171,8 +171,7 @@ def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[i
 
     encoder = BankEncoder.from_pretrained(checkpoint)  # config, normaliser, chunk encoder: not the policy
     if any(bank):
-        encoder.cfg = encoder.cfg.replace(bank_strategy=bank[0] or encoder.cfg.bank_strategy,
-                                          bank_size=bank[1] or encoder.cfg.bank_size)
+        encoder.cfg = encoder.cfg.with_bank(*bank)
 
     def one(first: int):
         env = GymWrapper(ChunkEnv(encoder, task, reward, max_episode_steps, seeds=(first, stride)))

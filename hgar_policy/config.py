@@ -177,6 +177,18 @@ class HGARConfig:
     def replace(self, **changes) -> "HGARConfig":
         return dataclasses.replace(self, **changes)
 
+    @property
+    def bank(self) -> str | None:
+        """The memory bank as "strategy, size" ("similarity, 32"), or None for a model without one."""
+        return f"{self.bank_strategy}, {self.bank_size}" if self.use_iaar and self.use_bank else None
+
+    def with_bank(self, strategy: str | None = None, size: int | None = None) -> "HGARConfig":
+        """This config with another memory bank: ``strategy`` and ``size`` entries, each kept when None."""
+        if self.bank is None:
+            raise ValueError(f"this policy has no memory bank to change (ablation {self.extra.get('ablation')!r}: "
+                             f"use_iaar {self.use_iaar}, use_bank {self.use_bank})")
+        return self.replace(bank_strategy=strategy or self.bank_strategy, bank_size=size or self.bank_size)
+
 
 PRESETS = {
     # trains on a 2-core CPU in under an hour; pixels: 4 tokens per 96 x 96 frame (6 x 6 latent patches),

@@ -152,10 +152,9 @@ def _describe(policy: HGARPolicy) -> dict:
 
     text = policy.cfg.to_json()
     extra = policy.cfg.extra
-    bank = f"{policy.cfg.bank_strategy}, {policy.cfg.bank_size}" if policy.cfg.use_iaar and policy.cfg.use_bank else None
     return {"config_sha256": hashlib.sha256(text.encode()).hexdigest()[:16], "obs_mode": policy.cfg.obs_mode,
             "preset": extra.get("preset"), "ablation": extra.get("ablation"), "demo_seeds": extra.get("demo_seeds"),
-            "bank": bank}
+            "bank": policy.cfg.bank}
 
 
 # -- episodes ------------------------------------------------------------------------------------------

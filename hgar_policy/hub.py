@@ -131,7 +131,7 @@ def write_card(directory: Path, cfg, card: dict | None) -> None:
 def _bank_kept(cfg, results: dict) -> str | None:
     """The memory bank an evaluation kept instead of the trained one ("fifo, 16"), or None (as trained)."""
     bank = results.get("policy", {}).get("bank")
-    return None if bank is None or bank == f"{cfg.bank_strategy}, {cfg.bank_size}" else bank
+    return None if bank == cfg.bank else bank
 
 
 def record_evaluation(directory: str | os.PathLike, cfg, results: dict) -> None:

@@ -15,7 +15,6 @@ receives ``episode_start`` from SB3 itself.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import tempfile
@@ -94,11 +93,7 @@ class HGARPolicy(nn.Module):
         (similarity, fifo, random) and ``size`` entries, each left as trained when None. A small FIFO
         bank holds only the last ``size`` chunks, so what an earlier stage of a task left there is gone
         by the next stage. Forgets every env's episode (as ``reset``); ``cfg`` then says what is kept."""
-        if not (self.cfg.use_iaar and self.cfg.use_bank):
-            raise ValueError(f"this policy has no memory bank to change (ablation {self.cfg.extra.get('ablation')!r}: "
-                             f"use_iaar {self.cfg.use_iaar}, use_bank {self.cfg.use_bank})")
-        self.cfg = dataclasses.replace(self.cfg, bank_strategy=strategy or self.cfg.bank_strategy,
-                                       bank_size=size or self.cfg.bank_size)
+        self.cfg = self.cfg.with_bank(strategy, size)
         self.reset(self._envs)
 
     def seed(self, seeds) -> None:
