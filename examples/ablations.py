@@ -43,7 +43,8 @@ def main(argv=None) -> None:
     for name in args.ablations:
         run = root / name
         resume = (run / "checkpoint" / "train_state.pt").exists()  # a run trained to --steps resumes with nothing to do
-        train(TrainArgs(task=args.task, data=str(data), out=str(run), ablation=name, obs_mode=args.obs_mode,
+        # bank_dropout 0: the paper's training, which its ablations compare
+        train(TrainArgs(task=args.task, data=str(data), out=str(run), ablation=name, obs_mode=args.obs_mode, bank_dropout=0.0,
                         steps=args.steps, val_every=max(1, args.steps // 4), resume=resume, overwrite=not resume))
         results = evaluate(run / "checkpoint", args.task, args.episodes, num_envs=args.num_envs, out=run / "eval",
                            videos=1, max_episode_steps=args.max_steps)

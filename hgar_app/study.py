@@ -175,10 +175,11 @@ def stage_args(args: StudyArgs, variant: Variant):
     from hgar_policy.train import TrainArgs
 
     out = Path(args.out)
-    # float32, as the README's pretraining rows, so that a step budget reproduces a figure anywhere
+    # float32, as the README's pretraining rows, so that a step budget reproduces a figure anywhere; no bank
+    # dropout (pretraining's default where a bank is kept): the paper's tables compare its models as it trains them
     return TrainArgs(task=args.task, data=str(out / "demos.zarr"), out=str(out / _slug(variant.name) / "pretrain"),
                      obs_mode=args.obs_mode, goal_frame=args.goal_frame, ablation=variant.ablation, steps=args.steps,
-                     val_every=max(1, args.steps // 4), amp=False, progress=False)
+                     val_every=max(1, args.steps // 4), amp=False, progress=False, bank_dropout=0.0)
 
 
 def title_of(name: str) -> str:

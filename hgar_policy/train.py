@@ -42,6 +42,12 @@ RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "steps", "val_ever
 # H-GAR's extends (AdamW, lr 1e-4, weight decay 0.02, 1000 warm-up steps; docs/reference.md, section 4)
 OPTIMIZERS = {"tiny": dict(lr=3e-4, weight_decay=1e-6, warmup=500), "small": dict(lr=3e-4, weight_decay=1e-6, warmup=500),
               "paper": dict(lr=1e-4, weight_decay=0.02, warmup=1000)}
+# past-motion dropout by default on the tasks where it was measured to help (README, "The H-GAR policy" and
+# "ALOHA policies"; each against the same command without it, the held-out errors unchanged): the ALOHA drawer
+# closed in 100 % of the episodes instead of 46 %, placement's cube reached the plate in 98 % instead of 80 %,
+# PushT-M rose from 59 to 67 %; the towel fell from 66 to 52 % and PushT from 74 to 54 %, so they and the unmeasured
+# mouse keep the paper's 0
+BANK_DROPOUT = {"pusht-m": 0.5, "aloha-placement": 0.5, "aloha-drawer": 0.5}
 LOG_COLUMNS = ["step", "time/elapsed_s", "train/loss", "train/loss_goal", "train/loss_coarse", "train/loss_inter",
                "train/loss_fine", "train/lr", "val/action_l2"]
 
@@ -66,8 +72,8 @@ class TrainArgs:
     """model size"""
     ablation: AblationName = "full"
     """one of the paper's ablations (Tables 4 to 6); full is H-GAR as published"""
-    bank_dropout: float = 0.0
-    """share of training windows whose memory bank is emptied, so that the policy cannot learn to continue the demonstrator's past actions instead of reading the observation (past-motion dropout; 0: the paper's training)"""
+    bank_dropout: float | None = None
+    """share of training windows whose memory bank is emptied, so that the policy cannot learn to continue the demonstrator's past actions instead of reading the observation (past-motion dropout; default: 0.5 on the tasks where it was measured to help, PushT-M and the ALOHA drawer and placement, where the model keeps a bank; 0, the paper's training, elsewhere)"""
     bank_strategy: Literal["similarity", "fifo", "random"] | None = None
     """the memory bank's strategy when full, over the ablation's (default: the ablation's; full: similarity)"""
     bank_size: int | None = None
@@ -130,6 +136,10 @@ class TrainArgs:
         for name, value in OPTIMIZERS.get(self.preset, OPTIMIZERS["tiny"]).items():
             if getattr(self, name) is None:
                 setattr(self, name, value)
+        modules = {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}
+        if self.bank_dropout is None:
+            task_default = {hgar_env.TASKS[t]: p for t, p in BANK_DROPOUT.items()}.get(hgar_env.env_id(self.task), 0.0)
+            self.bank_dropout = task_default if modules["use_iaar"] and modules["use_bank"] else 0.0
         for name, ok, valid in (
             ("steps", self.steps >= 1, "at least 1"), ("batch_size", self.batch_size >= 1, "at least 1"),
             ("lr", self.lr > 0, "positive"), ("warmup", self.warmup >= 0, "0 or more"),
@@ -143,7 +153,6 @@ class TrainArgs:
         ):
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
-        modules = {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}
         for name in ("bank_dropout", "bank_strategy", "bank_size"):
             if getattr(self, name) and not (modules["use_iaar"] and modules["use_bank"]):
                 raise ValueError(f"--{name.replace('_', '-')} needs a memory bank, which --ablation {self.ablation} has not")

@@ -247,6 +247,19 @@ def test_the_bank_options_reach_the_checkpoint_s_config_and_refuse_an_ablation_w
     assert (cfg.bank_strategy, cfg.bank_size) == ("fifo", 64)
 
 
+def test_bank_dropout_defaults_to_its_task_s_measured_share_where_a_bank_is_kept():
+    from hgar_policy.config import ABLATIONS
+    from hgar_policy.train import BANK_DROPOUT
+
+    assert BANK_DROPOUT == {"pusht-m": 0.5, "aloha-placement": 0.5, "aloha-drawer": 0.5}
+    for ablation, modules in ABLATIONS.items():
+        keeps_bank = modules.get("use_iaar", True) and modules.get("use_bank", True)
+        for task in ("pusht-m", "HGAR-AlohaDrawer-v0", "pusht", "aloha-towel"):
+            expected = 0.5 if keeps_bank and task in ("pusht-m", "HGAR-AlohaDrawer-v0") else 0.0
+            assert TrainArgs(data="d.zarr", task=task, ablation=ablation).bank_dropout == expected, (task, ablation)
+    assert TrainArgs(data="d.zarr", task="aloha-drawer", bank_dropout=0).bank_dropout == 0  # the paper's training
+
+
 def test_the_ema_starts_at_the_trained_weights_and_warms_up_to_its_decay(demo_path, tmp_path):
     from safetensors.torch import load_file
 

@@ -127,6 +127,11 @@ def test_pusht_m_low_dim_studies_train_in_the_goal_frame_unless_told_otherwise()
         StudyArgs("table4", task="pusht", goal_frame=True)
 
 
+def test_studies_train_the_paper_s_way_without_pretraining_s_default_bank_dropout():
+    args = StudyArgs("ablations", task="pusht")
+    assert {study.stage_args(args, v).bank_dropout for v in study.variants_of(args) if v.ablation} == {0.0}
+
+
 def test_the_table_compares_each_row_with_h_gar_seed_by_seed(tmp_path):
     """The paired column is the mean of the per-seed score differences over the seeds both rows share, with
     a bootstrap interval of those differences; the paper's figures of Tables 4 to 6 stand beside the rows."""
