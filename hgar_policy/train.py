@@ -137,9 +137,10 @@ class TrainArgs:
             if getattr(self, name) is None:
                 setattr(self, name, value)
         modules = {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}
+        keeps_bank = modules["use_iaar"] and modules["use_bank"]
         if self.bank_dropout is None:
             task_default = {hgar_env.TASKS[t]: p for t, p in BANK_DROPOUT.items()}.get(hgar_env.env_id(self.task), 0.0)
-            self.bank_dropout = task_default if modules["use_iaar"] and modules["use_bank"] else 0.0
+            self.bank_dropout = task_default if keeps_bank else 0.0
         for name, ok, valid in (
             ("steps", self.steps >= 1, "at least 1"), ("batch_size", self.batch_size >= 1, "at least 1"),
             ("lr", self.lr > 0, "positive"), ("warmup", self.warmup >= 0, "0 or more"),
@@ -154,7 +155,7 @@ class TrainArgs:
             if not ok:
                 raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
         for name in ("bank_dropout", "bank_strategy", "bank_size"):
-            if getattr(self, name) and not (modules["use_iaar"] and modules["use_bank"]):
+            if getattr(self, name) and not keeps_bank:
                 raise ValueError(f"--{name.replace('_', '-')} needs a memory bank, which --ablation {self.ablation} has not")
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
             raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
