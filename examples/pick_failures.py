@@ -6,7 +6,7 @@ lifts it, lifts it and lets it fall outside the target, or finishes the stage.
 
 Each episode runs to the env's limit with the policy's deterministic chain; the object and the stage are
 the task's pick (drawer: the toy into the drawer; placement: the cube into the plate and the toy into the
-bowl). "Reached" means the grip site came within ``--reach`` of the object's centre, "lifted" that the
+bowl; mouse: the mouse onto its pad). "Reached" means the grip site came within ``--reach`` of the object's centre, "lifted" that the
 object rose ``--lift`` above where it lay at the start. ``--seed-start 0`` plays the demonstrations'
 own seeds: a failure there is one of fitting, not of generalisation.
 """
@@ -23,6 +23,7 @@ from hgar_policy.policy import HGARPolicy
 PICKS = {  # env id -> [(object, the stage it is placed for)], in the task's order
     "HGAR-AlohaDrawer-v0": [("toy", "toy_in_drawer")],
     "HGAR-AlohaPlacement-v0": [("cube", "cube_in_plate"), ("toy", "toy_in_bowl")],
+    "HGAR-AlohaMouse-v0": [("mouse", "mouse_on_pad")],
 }
 OUTCOMES = ("never reached", "reached, not lifted", "lifted, not placed", "placed")
 
@@ -88,7 +89,7 @@ def play(actor, env: gym.Env, seed: int, reach: float, lift: float) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint", help="an H-GAR checkpoint of an ALOHA drawer or placement task, or expert")
+    parser.add_argument("checkpoint", help="an H-GAR checkpoint of an ALOHA drawer, placement or mouse task, or expert")
     parser.add_argument("--task", help="the task, for the expert (a checkpoint knows its own)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed-start", type=int, default=100000)

@@ -139,6 +139,8 @@ def test_pick_failures_finds_every_pick_of_the_expert_placed():
     assert out.splitlines()[0].startswith("seed 100000: cube_in_plate: placed (reached at step ")
     assert "cube_in_plate (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
     assert "toy_in_bowl (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
+    out = run_example("pick_failures.py", "expert", "--task", "aloha-mouse", "--episodes", "1")
+    assert "mouse_on_pad (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
 
 
 def tiny_aloha_checkpoint(path, env_id="HGAR-AlohaPlacement-v0"):
