@@ -35,6 +35,21 @@ PUSHT = Recipe(
     tasks=("HGAR-PushT-v0",),
 )
 
+# PushT-M: PushT's recipe as it is, measured there (README, RL fine-tuning). From the low-dim goal-frame
+# checkpoint pretrained with bank dropout (72 % (63-80), score 0.894 on 100 seeds from 200000), 105
+# iterations (846k env steps, 60.3 min: 28.5 alone, then 31.8 with --resume beside another job) give 85 %
+# (77-91), score 0.965, on the same seeds: the failures fall from 28 to 15. Its in-run evaluations (50 seeds
+# from 100000) went 72, 78, 76, 74, 76, 80 % at iterations 0-100. From the checkpoint pretrained without
+# bank dropout (63 %), 40 minutes gave 64 %: the recipe needs a policy that reads its observation.
+PUSHT_M = Recipe(
+    name="pusht-m-k3-floor0.02",
+    settings=dict(PUSHT.settings),
+    evidence=("PushT-M, low-dim goal-frame checkpoint trained with bank dropout (72 % (63-80), score 0.894 on seeds "
+              "200000-200099): 85 % (77-91), score 0.965 after 846k env steps (60.3 min); from the one trained without "
+              "it, 63 % -> 64 % in 40 min (README, RL fine-tuning; issue 17)"),
+    tasks=("HGAR-PushT-M-v0",),
+)
+
 # The ALOHA tasks: PushT's recipe with a std floor 4 x smaller and an actor rate 8 x smaller. Joint targets
 # tolerate far less noise than PushT's agent target: on the mouse low-dim checkpoint (6,000 steps, 70 % on
 # seeds 100000-100049), examples/chain_noise_floor.py gives 5/10 episodes (seeds 300000-300009) for the
@@ -61,12 +76,13 @@ ALOHA = Recipe(
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 
-# What a task without its own measured recipe gets: PushT's, since it is the only one measured to improve
-# a policy; its progress reward reads each task's progress (PushT's coverage, ALOHA's stages done).
+# What a task without its own measured recipe gets (every task has one today; a task added to hgar_env
+# gets this until it is measured): PushT's, the first measured to improve a policy; its progress reward
+# reads each task's progress.
 GENERIC = Recipe(name="generic (PushT's, not measured on this task)", settings=dict(PUSHT.settings),
                  evidence="none on this task: PushT's recipe, " + PUSHT.evidence)
 
-RECIPES = {task: recipe for recipe in (PUSHT, ALOHA) for task in recipe.tasks}
+RECIPES = {task: recipe for recipe in (PUSHT, PUSHT_M, ALOHA) for task in recipe.tasks}
 
 
 def recipe_for(env_id: str) -> Recipe:

@@ -457,13 +457,16 @@ def test_resume_continues_the_episode_seeds_where_the_run_stopped(tmp_path, monk
 
 
 def test_each_task_gets_its_recipe_and_a_task_without_one_the_generic_recipe_which_says_so():
-    from finetune.recipes import ALOHA, GENERIC, PUSHT, recipe_for
+    import hgar_env
+    from finetune.recipes import ALOHA, GENERIC, PUSHT, PUSHT_M, recipe_for
 
     assert recipe_for("HGAR-PushT-v0") is PUSHT and recipe_for("HGAR-AlohaMouse-v0") is ALOHA
+    assert recipe_for("HGAR-PushT-M-v0") is PUSHT_M and PUSHT_M.settings == PUSHT.settings
+    assert all(recipe_for(hgar_env.env_id(task)) is not GENERIC for task in hgar_env.TASKS)  # every task measured
     assert (ALOHA.settings["min_std"], ALOHA.settings["actor_lr"]) == (0.005, 2.5e-6)
     assert {k: v for k, v in ALOHA.settings.items() if k not in ("min_std", "actor_lr")} == \
         {k: v for k, v in PUSHT.settings.items() if k not in ("min_std", "actor_lr")}
-    generic = recipe_for("HGAR-PushT-M-v0")
+    generic = recipe_for("HGAR-NewTask-v0")  # a task added without a measured recipe
     assert generic is GENERIC and "not measured" in generic.name and generic.evidence.startswith("none on this task")
     filled, recipe = FinetuneArgs(checkpoint="c", out="o").with_recipe("HGAR-PushT-v0")
     assert recipe is PUSHT and all(getattr(filled, k) == v for k, v in PUSHT.settings.items())
