@@ -143,7 +143,7 @@ def test_pick_failures_finds_every_pick_of_the_expert_placed():
     assert "mouse_on_pad (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
 
 
-def tiny_aloha_checkpoint(path, env_id="HGAR-AlohaPlacement-v0"):
+def tiny_aloha_checkpoint(path, env_id="HGAR-AlohaPlacement-v0", lowdim_dim=21):
     import numpy as np
     import torch
 
@@ -152,10 +152,10 @@ def tiny_aloha_checkpoint(path, env_id="HGAR-AlohaPlacement-v0"):
     from hgar_policy.policy import HGARPolicy
 
     cfg = preset("tiny", obs_mode="lowdim", width=32, depth=1, heads=2, head_width=32, head_depth=1, sample_steps=2,
-                 bank_size=4, instructions=("place",), env_id=env_id, lowdim_dim=21, agent_pos_dim=7, action_dim=7,
+                 bank_size=4, instructions=("place",), env_id=env_id, lowdim_dim=lowdim_dim, agent_pos_dim=7, action_dim=7,
                  state_keys=("agent_pos", "environment_state"))
     stats = {"action": np.stack([np.full(7, -1.0), np.ones(7)]), "agent_pos": np.stack([np.full(7, -1.0), np.ones(7)]),
-             "obs": np.stack([np.full(21, -1.0), np.ones(21)])}
+             "obs": np.stack([np.full(lowdim_dim, -1.0), np.ones(lowdim_dim)])}
     torch.manual_seed(0)
     return HGARPolicy(cfg, Normalizer.fit(stats)).save_pretrained(path)
 
@@ -180,3 +180,20 @@ def test_bank_reset_at_stage_empties_the_bank_when_the_stage_is_done(tmp_path):
                            "drawer_open"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2
     assert "HGAR-AlohaPlacement-v0 has no stage 'drawer_open'; its stages: cube_in_plate, toy_in_bowl" in done.stderr
+
+
+def test_open_loop_replays_a_dataset_s_observations_through_the_policy(tmp_path):
+    from hgar_env.collect import collect
+
+    collect("aloha-mouse", 1, tmp_path / "d.zarr", obs_size=32, progress=False)
+    ckpt = tiny_aloha_checkpoint(tmp_path / "ckpt", "HGAR-AlohaMouse-v0", lowdim_dim=14)  # 7 joints, the mouse's pose
+    out = run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "16")
+    head, tail = out.splitlines()[0].split("per chunk ")
+    per_chunk = json.loads(tail.split("; ")[0])
+    assert head == "episode 0: mean |action - demonstrator's| " and len(per_chunk) == 2  # two chunks of 8
+    assert all(x > 0 for x in per_chunk) and "over the 16 steps " in tail
+    assert abs(float(tail.rsplit(" ", 1)[1]) - sum(per_chunk) / 2) < 1e-4  # the mean of the chunks (rounded)
+    assert out == run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "16")  # seeded
+    done = subprocess.run([sys.executable, "examples/open_loop.py", str(ckpt), str(tmp_path / "d.zarr"), "--episodes",
+                           "3"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "--episodes lie in 0..0" in done.stderr
