@@ -40,7 +40,7 @@ PUSHT = Recipe(
 # iterations (846k env steps, 60.3 min: 28.5 alone, then 31.8 with --resume beside another job) give 85 %
 # (77-91), score 0.965, on the same seeds: the failures fall from 28 to 15. Its in-run evaluations (50 seeds
 # from 100000) went 72, 78, 76, 74, 76, 80 % at iterations 0-100. From the checkpoint pretrained without
-# bank dropout (63 %), 40 minutes gave 64 %: the recipe needs a policy that reads its observation.
+# bank dropout (63 %), 40 minutes gave 64 %: the gain came with the bank-dropout checkpoint.
 PUSHT_M = Recipe(
     name="pusht-m-k3-floor0.02",
     settings=dict(PUSHT.settings),
