@@ -64,6 +64,8 @@ PUSHT_M = Recipe(
 # rollouts closed the drawer in 47 % of the episodes of iterations 1-20 and 58 % of 21-40; after 60 minutes
 # (59 iterations, 481k env steps) it closes 60 % (46-72) on seeds 200000-200049 against the pretrained
 # 46 % (33-60). The mouse's 10 minutes at 2e-5 (62 % -> 66 % on seeds 200000, inside the intervals) predate it.
+# On the towel (400 clean demonstrations, 78 % (65-87) folded on seeds 200000-200049) 40 minutes of it
+# (35 iterations, 284k env steps) fold 96 % (87-99) on the same seeds.
 ALOHA = Recipe(
     name="aloha-k3-floor0.005-lr2.5e-6",
     settings={**PUSHT.settings, "min_std": 0.005, "actor_lr": 2.5e-6},
