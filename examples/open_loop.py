@@ -18,23 +18,22 @@ from hgar_policy.data import image_key
 from hgar_policy.policy import HGARPolicy
 
 
-def observation(policy: HGARPolicy, data: dict, t: int):
-    """Step ``t`` of an ALOHA dataset as the env would have given it to ``policy``."""
+def observation(policy: HGARPolicy, episode: dict, t: int):
+    """Step ``t`` of an ALOHA episode as the env would have given it to ``policy``."""
     cfg = policy.cfg
     if cfg.obs_mode == "pixels":
-        return {**{c: data[image_key(c)][t] for c in cfg.cameras}, "agent_pos": data["agent_pos"][t]}
-    joints = data["agent_pos"].shape[1]
-    return {"agent_pos": data["state"][t, :joints], "environment_state": data["state"][t, joints:]}
+        return {**{c: episode[image_key(c)][t] for c in cfg.cameras}, "agent_pos": episode["agent_pos"][t]}
+    joints = cfg.agent_pos_dim
+    return {"agent_pos": episode["state"][t, :joints], "environment_state": episode["state"][t, joints:]}
 
 
-def replay(policy: HGARPolicy, data: dict, start: int, end: int, steps: int | None = None, seed: int = 0) -> np.ndarray:
-    """The mean absolute action difference per executed chunk over steps ``start``..``end`` (or ``steps`` of
-    them), the policy's noise seeded with ``seed``."""
-    end = end if steps is None else min(end, start + steps)
+def replay(policy: HGARPolicy, episode: dict, steps: int, seed: int = 0) -> np.ndarray:
+    """The mean absolute action difference per executed chunk over an episode's first ``steps`` steps, the
+    policy's noise seeded with ``seed``."""
     policy.reset(1)
     policy.seed_env(0, seed)
-    diffs = [np.abs(policy.select_action(observation(policy, data, t), episode_start=t == start).reshape(-1)
-                    - data["action"][t]).mean() for t in range(start, end)]
+    diffs = [np.abs(policy.select_action(observation(policy, episode, t), episode_start=t == 0).reshape(-1)
+                    - episode["action"][t]).mean() for t in range(min(steps, len(episode["action"])))]
     k = policy.cfg.n_action_steps
     return np.array([np.mean(diffs[i:i + k]) for i in range(0, len(diffs), k)])
 
@@ -56,11 +55,11 @@ def main():
                      "(this replays ALOHA datasets)")
     if args.steps < 1 or any(not 0 <= e < demos.n_episodes for e in args.episodes):
         parser.error(f"--steps must be at least 1 and --episodes lie in 0..{demos.n_episodes - 1}")
-    ends = demos.episode_ends
     for e in args.episodes:
-        per_chunk = replay(policy, demos.data, int(ends[e - 1]) if e else 0, int(ends[e]), args.steps, seed=e)
+        episode = demos.episode(e)
+        per_chunk = replay(policy, episode, args.steps, seed=e)
         print(f"episode {e}: mean |action - demonstrator's| per chunk {[round(float(x), 4) for x in per_chunk]}; "
-              f"over the {args.steps} steps {per_chunk.mean():.4f}", flush=True)
+              f"over the {min(args.steps, len(episode['action']))} steps {per_chunk.mean():.4f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@ lifts it, lifts it and lets it fall outside the target, or finishes the stage.
 Each episode runs to the env's limit with the policy's deterministic chain; the object and the stage are
 the task's pick (drawer: the toy into the drawer; placement: the cube into the plate and the toy into the
 bowl; mouse: the mouse onto its pad). "Reached" means the grip site came within ``--reach`` of the
-object's centre, "lifted" that the object rose ``--lift`` above where it lay at the start. ``--seed-start 0`` plays the demonstrations'
-own seeds: a failure there is one of fitting, not of generalisation.
+object's centre, "lifted" that the object rose ``--lift`` above where it lay at the start.
+``--seed-start 0`` plays the demonstrations' own seeds: a failure there is one of fitting, not of
+generalisation.
 """
 
 import argparse

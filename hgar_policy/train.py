@@ -139,7 +139,7 @@ class TrainArgs:
         modules = {"use_iaar": True, "use_bank": True, **ABLATIONS[self.ablation]}
         keeps_bank = modules["use_iaar"] and modules["use_bank"]
         if self.bank_dropout is None:
-            task_default = {hgar_env.TASKS[t]: p for t, p in BANK_DROPOUT.items()}.get(hgar_env.env_id(self.task), 0.0)
+            task_default = BANK_DROPOUT.get(hgar_env.task_name(hgar_env.env_id(self.task)), 0.0)
             self.bank_dropout = task_default if keeps_bank else 0.0
         for name, ok, valid in (
             ("steps", self.steps >= 1, "at least 1"), ("batch_size", self.batch_size >= 1, "at least 1"),
