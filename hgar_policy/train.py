@@ -432,6 +432,14 @@ def init_weights(policy: HGARPolicy, checkpoint: str | Path) -> None:
                              "only a weight wider here (more observation dimensions) can be widened")
     policy.load_state_dict(merged)
 
+
+def _say(message: str) -> None:
+    """One line on stderr from rank 0, with or without progress bars: a pixel run's set-up stages take
+    minutes and write nothing to the run directory, so this is how a user sees that they run."""
+    if int(os.environ.get("RANK", 0)) == 0:
+        print(f"hgar pretrain: {message}", file=sys.stderr, flush=True)
+
+
 def _setup(args: TrainArgs, device: str) -> _Trainer:
     """Dataset, split, config, normaliser, policy (and its VAE stage for pixels), EMA, optimiser; the
     trainer state of the run being resumed."""
@@ -477,13 +485,20 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
         train_frames = np.concatenate([np.arange(ends[e - 1] if e else 0, ends[e]) for e in train_eps])
         cameras = [camera_images(demos, camera) for camera in cfg.cameras]  # (images, each step's image)
         if state is None and cfg.vae == "own":  # one tokeniser for every camera
+            began = time.perf_counter()
+            _say(f"stage 1: the VAE, {args.vae_steps} steps on {len(train_frames)} training steps' images "
+                 f"x {len(cameras)} camera(s) (no checkpoint is written until H-GAR's own steps begin)")
             stage1 = train_vae(policy.vae, [(im, at[train_frames]) for im, at in cameras], args, device)
+            _say(f"stage 1 done in {(time.perf_counter() - began) / 60:.1f} min, reconstruction MSE {stage1['vae/rec_mse']:.4g}")
         for p in policy.vae.parameters():
             p.requires_grad_(False)
         policy.vae.eval()
+        began = time.perf_counter()
+        _say(f"encoding {sum(len(im) for im, _ in cameras)} images into tokens, once")
         # each step's tokens: each camera's, side by side (T, cameras x tokens_per_image, Dt)
         tokens = np.concatenate([_per_step(encode_frames(policy.vae, im, cfg.patch_size, device), at)
                                  for im, at in cameras], axis=1)
+        _say(f"encoded in {(time.perf_counter() - began) / 60:.1f} min; H-GAR's steps begin")
     train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
     val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
     ema = copy.deepcopy(policy).eval()

@@ -49,10 +49,14 @@ def test_short_run_writes_a_loadable_checkpoint(demo_path, tmp_path):
     assert (tmp_path / "run" / "log.csv").read_text().startswith("step,time/elapsed_s,train/loss")
 
 
-def test_pixels_run_trains_its_vae_first(demo_path, tmp_path):
+def test_pixels_run_trains_its_vae_first(demo_path, tmp_path, capsys):
     result = train(TrainArgs(data=str(demo_path), out=str(tmp_path / "pix"), obs_mode="pixels", steps=2, vae_steps=3,
                              vae_batch_size=4, **SMALL))
     assert np.isfinite(result["vae/rec_mse"])
+    said = [line for line in capsys.readouterr().err.splitlines() if line.startswith("hgar pretrain: ")]
+    # without progress bars too, each set-up stage says that it starts and ends, in order
+    assert [line.split(":")[1].split()[0] for line in said] == ["stage", "stage", "encoding", "encoded"]
+    assert "3 steps" in said[0] and f"{result['vae/rec_mse']:.4g}" in said[1]
     policy = HGARPolicy.from_pretrained(tmp_path / "pix" / "checkpoint")
     assert float(policy.vae.latent_scale) != 1.0
     obs = {"pixels": np.zeros((96, 96, 3), np.uint8), "agent_pos": np.array([100.0, 100.0])}
