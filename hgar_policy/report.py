@@ -276,8 +276,24 @@ def prediction_figure(path: Path, pairs: list[dict], cfg) -> Path:
 
 
 # -- several runs --------------------------------------------------------------------------------------
-def compare(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
-    """One table (compare.md) and one bar plot (compare.png) of several evaluation runs."""
+def _paired(first: dict, other: dict) -> str:
+    """Seed by seed against the first run: how many episodes succeed here and not there, and the reverse;
+    '-' unless both ran the same env on the same seeds."""
+    if other is first or first["env_id"] != other["env_id"] or first["seeds"] != other["seeds"]:
+        return "-"
+    theirs = {e["seed"]: e["success"] for e in first["episodes"]}
+    if {e["seed"] for e in other["episodes"]} != set(theirs):
+        return "-"
+    won = sum(e["success"] and not theirs[e["seed"]] for e in other["episodes"])
+    lost = sum(theirs[e["seed"]] and not e["success"] for e in other["episodes"])
+    return f"+{won} / -{lost}"
+
+
+def compare(runs: list[Path], out: Path, labels: list[str] | None = None, overwrite: bool = False) -> Path:
+    """One table (compare.md) and one bar plot (compare.png) of several evaluation runs, with each stage's
+    rate where the task has stages and, for runs on the first run's seeds, the episodes won and lost
+    against it seed by seed. ``out`` holding a comparison of other runs is refused unless ``overwrite``, and
+    one holding anything else always is."""
     results = []
     for run in runs:
         f = Path(run) / "results.json"
@@ -288,16 +304,30 @@ def compare(runs: list[Path], out: Path, labels: list[str] | None = None) -> Pat
     if len(labels) != len(runs):
         raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
     out = Path(out)
+    made = {"runs": [str(Path(r).resolve()) for r in runs], "labels": labels}
+    if out.exists():
+        if not out.is_dir() or (not (out / "compare.md").exists() and any(out.iterdir())):
+            raise ValueError(f"{out} holds something that is not a comparison (never replaced); give another --out")
+        held = out / "compare.json"
+        if (out / "compare.md").exists() and not overwrite and (
+                not held.exists() or json.loads(held.read_text()) != made):
+            raise ValueError(f"{out} already holds a comparison of other runs; give another --out, or --overwrite "
+                             "to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    lines = ["| run | env | seeds | success rate (95% CI) | score | mean length |", "|---|---|---|---|---|---|"]
+    lines = ["| run | env | seeds | success rate (95% CI) | stages (95% CI) | score | mean length | against the first, seed by seed |",
+             "|---|---|---|---|---|---|---|---|"]
     for label, r in zip(labels, results):
         m = r["metrics"]
         lo, hi = m["success_ci95"]
         score = f"{m['score']:.3f}" if "score" in m else "-"
+        stages = "; ".join(f"{name} {rate:.0%} ({m['stage_ci95'][name][0]:.0%}-{m['stage_ci95'][name][1]:.0%})"
+                           for name, rate in m.get("stage_rates", {}).items()) or "-"
         lines.append(f"| {label} | {r['env_id']} | {r['seeds']['count']} from {r['seeds']['start']} | "
-                     f"{m['success_rate']:.1%} ({lo:.1%}-{hi:.1%}) | {score} | {m['mean_length']:.1f} |")
+                     f"{m['success_rate']:.1%} ({lo:.1%}-{hi:.1%}) | {stages} | {score} | {m['mean_length']:.1f} | "
+                     f"{_paired(results[0], r)} |")
     (tmp / "compare.md").write_text("\n".join(lines) + "\n\n![compare](compare.png)\n")
+    (tmp / "compare.json").write_text(json.dumps(made, indent=1))
     x = np.arange(len(results))
     rates = np.array([r["metrics"]["success_rate"] for r in results])
     ci = np.array([r["metrics"]["success_ci95"] for r in results])
@@ -322,12 +352,14 @@ class CompareArgs:
     """one label per run (default: the directories' names)"""
     out: str = "runs/compare"
     """output directory for compare.md and compare.png"""
+    overwrite: bool = False
+    """replace the comparison of other runs that --out holds (a directory holding anything else is never replaced)"""
 
 
 def cli(args: CompareArgs) -> int:
     """``hgar compare``: the table and the plot, printed and written."""
     try:
-        out = compare([Path(r) for r in args.runs], Path(args.out), args.labels)
+        out = compare([Path(r) for r in args.runs], Path(args.out), args.labels, args.overwrite)
     except KeyError as err:
         raise ValueError(f"a results.json lacks {err} (not written by hgar eval?)") from err
     print((out / "compare.md").read_text())

@@ -108,6 +108,42 @@ def test_run_directory_and_compare(tmp_path):
     assert "| H-GAR | HGAR-PushT-v0 | 2 from 100000 |" in table and (tmp_path / "cmp" / "compare.png").exists()
 
 
+def _staged_run(path, successes, seed_start=200000):
+    """An evaluation run directory as hgar eval writes it, for a two-stage task, from each seed's outcome."""
+    n = len(successes)
+    path.mkdir(parents=True)
+    episodes = [{"seed": seed_start + i, "success": ok, "length": 10, "stages": {"first": True, "last": ok}}
+                for i, ok in enumerate(successes)]
+    rate = sum(successes) / n
+    metrics = {"episodes": n, "success_rate": rate, "success_ci95": list(wilson(sum(successes), n)), "mean_length": 10.0,
+               "stage_rates": {"first": 1.0, "last": rate},
+               "stage_ci95": {"first": list(wilson(n, n)), "last": list(wilson(sum(successes), n))}}
+    (path / "results.json").write_text(json.dumps({"env_id": "HGAR-AlohaDrawer-v0", "seeds": {"start": seed_start, "count": n},
+                                                   "metrics": metrics, "episodes": episodes}))
+    return path
+
+
+def test_compare_counts_seed_by_seed_gains_and_losses_and_shows_stages(tmp_path):
+    before = _staged_run(tmp_path / "before", [True, False, False, True, False])
+    after = _staged_run(tmp_path / "after", [True, True, True, False, False])
+    elsewhere = _staged_run(tmp_path / "elsewhere", [True, True, True, False, False], seed_start=100000)
+    rows = (compare([before, after, elsewhere], tmp_path / "cmp") / "compare.md").read_text().splitlines()[2:5]
+    cells = [[c.strip() for c in row.split("|")[1:-1]] for row in rows]
+    assert cells[0][4] == "first 100% (57%-100%); last 40% (12%-77%)"
+    assert [c[-1] for c in cells] == ["-", "+2 / -1", "-"]  # the same seeds only: 2 won, 1 lost
+    # the same comparison again is rewritten; another one, or anything else, needs another --out
+    compare([before, after, elsewhere], tmp_path / "cmp")
+    with pytest.raises(ValueError, match="comparison of other runs; give another --out, or --overwrite"):
+        compare([before, after], tmp_path / "cmp")
+    compare([before, after], tmp_path / "cmp", overwrite=True)
+    assert len((tmp_path / "cmp" / "compare.md").read_text().splitlines()) == 6
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("kept")
+    with pytest.raises(ValueError, match="not a comparison"):
+        compare([before, after], tmp_path / "mine", overwrite=True)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "kept"
+
+
 def test_pixel_policy_prediction_quality(tmp_path):
     policy = untrained_policy("pixels")
     r = evaluate(policy, task="pusht", episodes=1, out=tmp_path / "pix", videos=1, progress=False, max_episode_steps=24)
