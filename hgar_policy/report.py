@@ -351,7 +351,7 @@ class CompareArgs:
     labels: list[str] | None = None
     """one label per run (default: the directories' names)"""
     out: str = "runs/compare"
-    """output directory for compare.md and compare.png"""
+    """output directory for compare.md, compare.png and compare.json (the runs and labels compared)"""
     overwrite: bool = False
     """replace the comparison of other runs that --out holds (a directory holding anything else is never replaced)"""
 
