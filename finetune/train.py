@@ -52,7 +52,7 @@ class FinetuneArgs:
     iterations: int = 100
     """PPO iterations (collect, then update)"""
     minutes: float | None = None
-    """stop early, with a checkpoint, after this many minutes of wall time"""
+    """stop early, with a checkpoint, before an iteration that would end past this many minutes of wall time (the last iteration's collection, update and evaluation times predict the next's)"""
     frames_per_batch: int | None = None
     """chunks collected per iteration, over all envs (default: the recipe's)"""
     num_envs: int | None = None
@@ -483,12 +483,14 @@ def train(args: FinetuneArgs) -> dict:
                                               "git_revision": git_revision(), "device": device,
                                               "autocast": str(run.actor.autocast)}, indent=1))
     log = _Log(args, run, start)
-    result = {"stopped": "done"}
+    result, eval_s = {"stopped": "done"}, 0.0  # eval_s: the last evaluation's seconds
     try:
         if run.iteration == 0:
             run.checkpoint()  # so that a run stopped in its first iteration still leaves a loadable checkpoint
             if args.eval_every > 0:
+                began = time.perf_counter()
                 log.first_evaluation(run.evaluate())
+                eval_s = time.perf_counter() - began
         ready = time.perf_counter()
         for batch in collector:
             collected = time.perf_counter()
@@ -500,12 +502,13 @@ def train(args: FinetuneArgs) -> dict:
             run.iteration += 1
             run.frames += int(batch["next", "executed_steps"].sum())
             updated = time.perf_counter()
-            evaluate = args.eval_every > 0 and (run.iteration % args.eval_every == 0 or run.iteration == args.iterations)
-            ev = run.evaluate() if evaluate else {}
+            ev = run.evaluate() if _evaluates(args, run.iteration) else {}
+            eval_s = time.perf_counter() - updated if ev else eval_s
             log.iteration(batch, stats, ev, (collected - ready, updated - collected, time.perf_counter() - updated))
             run.checkpoint()
+            next_s = (updated - ready) + (eval_s if _evaluates(args, run.iteration + 1) else 0.0)
             ready = time.perf_counter()
-            if args.minutes is not None and time.perf_counter() - start > 60 * args.minutes:
+            if args.minutes is not None and out_of_time(ready - start, next_s, args.minutes):
                 result["stopped"] = "minutes"
                 break
     except FloatingPointError as err:
@@ -519,6 +522,17 @@ def train(args: FinetuneArgs) -> dict:
         collector.shutdown()
     return {**result, "iterations": run.iteration, "env_steps": run.frames,
             "minutes": round((time.perf_counter() - start) / 60, 1)}
+
+
+def _evaluates(args: FinetuneArgs, iteration: int) -> bool:
+    """Whether the in-run evaluation runs after this iteration: every eval_every, and after the last."""
+    return args.eval_every > 0 and (iteration % args.eval_every == 0 or iteration == args.iterations)
+
+
+def out_of_time(elapsed_s: float, next_iteration_s: float, minutes: float) -> bool:
+    """Whether the next iteration, taking as long as predicted, would end past the budget: a run given
+    --minutes ends within it (its first iteration excepted), rather than one iteration and evaluation late."""
+    return elapsed_s + next_iteration_s > 60 * minutes
 
 
 def plot_curve(log_csv: Path, out_png: Path) -> Path:

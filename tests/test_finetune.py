@@ -560,3 +560,15 @@ def test_a_bank_kept_in_fine_tuning_reaches_the_rollouts_and_the_fine_tuned_chec
     assert HGARPolicy.from_pretrained(tmp_path / "pre").cfg.bank_size == 4  # the pretrained checkpoint is untouched
     with pytest.raises(ValueError, match="--bank-size must be at least 2, got 1"):
         FinetuneArgs(checkpoint=str(tmp_path / "pre"), bank_size=1)
+
+
+def test_minutes_stop_before_an_iteration_that_would_end_past_the_budget(tmp_path):
+    from finetune.train import out_of_time
+
+    assert out_of_time(50.0, 15.0, 1.0) and not out_of_time(40.0, 15.0, 1.0)  # 50 + 15 s > 60 s, 40 + 15 s is not
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=5, minutes=1e-6,
+                                frames_per_batch=8, num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0,
+                                max_episode_steps=24, progress=False, reward="dense"))
+    assert (result["stopped"], result["iterations"]) == ("minutes", 1)  # the first iteration always runs
+    assert HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg.extra["finetune"]["iterations"] == 1
