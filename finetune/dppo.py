@@ -235,21 +235,34 @@ class Critic(nn.Module):
         return TensorDictModule(self, in_keys=list(self.in_keys), out_keys=["state_value"])
 
 
+def step_clips(k: int, clip: float, base: float | None = None, rate: float = 3.0) -> torch.Tensor:
+    """The ratio clip of each of the k fine-tuned denoising steps, first to last: ``clip`` at every step,
+    or DPPO's exponential schedule from ``base`` (the first) to ``clip`` (the last)."""
+    if base is None or k == 1:
+        return torch.full((k,), float(clip))
+    t = torch.arange(k, dtype=torch.float64) / (k - 1)
+    return (base + (clip - base) * torch.expm1(rate * t) / math.expm1(rate)).float()
+
+
 class DPPOLoss(LossModule):
     """PPO's clipped surrogate applied to each fine-tuned denoising step with the chunk's advantage, and
     the critic's squared error. Reads ``advantage`` and ``value_target`` (from torchrl's GAE)."""
 
     def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, normalize_advantage: bool = True,
-                 step_discount: float = 1.0):
+                 step_discount: float = 1.0, clip_base: float | None = None, clip_rate: float = 3.0):
         """The critic's loss is its plain squared error: actor and critic have their own optimisers (and
         learning rates), so a weight on it would only rescale the critic's gradient before AdamW.
         ``step_discount`` is DPPO's denoising discount: fine-tuned step k of K (the last is K - 1) has its
-        surrogate weighted by step_discount ** (K - 1 - k), so the early, noisier steps move less."""
+        surrogate weighted by step_discount ** (K - 1 - k), so the early, noisier steps move less.
+        ``clip_base`` is DPPO's per-step clip schedule: step k clips its ratio at clip_base + (clip_epsilon
+        - clip_base) * (exp(clip_rate t) - 1) / (exp(clip_rate) - 1), t = k / (K - 1), rising from
+        clip_base at the first fine-tuned step to clip_epsilon at the last (None: clip_epsilon at all)."""
         super().__init__()
         self.actor, self.critic = actor, critic
         self.clip_epsilon, self.normalize_advantage = clip_epsilon, normalize_advantage
         K = actor.ft_steps
         self.register_buffer("step_weights", step_discount ** torch.arange(K - 1, -1, -1, dtype=torch.float32))
+        self.register_buffer("step_clips", step_clips(K, clip_epsilon, clip_base, clip_rate))
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         adv = td["advantage"].reshape(-1, 1)  # (B, 1): one per chunk, shared by its denoising steps
@@ -258,13 +271,14 @@ class DPPOLoss(LossModule):
         new = self.actor.chain_log_prob(td)  # (B, K)
         log_ratio = new - td["sample_log_prob"]
         ratio = log_ratio.exp()
-        surrogate = torch.min(ratio * adv, ratio.clamp(1 - self.clip_epsilon, 1 + self.clip_epsilon) * adv)
+        clips = self.step_clips.to(ratio.device)  # (K,): each step's own range
+        surrogate = torch.min(ratio * adv, torch.minimum(torch.maximum(ratio, 1 - clips), 1 + clips) * adv)
         surrogate = surrogate * self.step_weights.to(surrogate.device)  # (B, K)
         value = self.critic(*(td[k] for k in self.critic.in_keys))
         loss_critic = ((value - td["value_target"]) ** 2).mean()
         with torch.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()
-            clip_fraction = ((ratio - 1).abs() > self.clip_epsilon).float().mean()
+            clip_fraction = ((ratio - 1).abs() > clips).float().mean()
             target = td["value_target"]  # explained variance: 1 is a perfect critic, 0 a constant one
             explained = 1 - (target - value).var() / target.var().clamp(min=1e-8)
         return TensorDict({"loss_objective": -surrogate.mean(), "loss_critic": loss_critic,

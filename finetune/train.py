@@ -87,6 +87,8 @@ class FinetuneArgs:
     """GAE lambda (default: the recipe's)"""
     clip_epsilon: float | None = None
     """PPO ratio clip (default: the recipe's)"""
+    clip_base: float | None = None
+    """DPPO's per-step clip schedule: fine-tuned denoising step k of K clips its ratio at clip_base + (clip_epsilon - clip_base) * (exp(3 t) - 1) / (exp(3) - 1), t = k / (K - 1), so the early, noisier steps move least and the last step gets --clip-epsilon (DPPO: 0.001) (none: --clip-epsilon at every step)"""
     step_discount: float = 1.0
     """DPPO's denoising discount: fine-tuned denoising step k of K weighs step_discount ** (K - 1 - k) in the surrogate (1: all alike)"""
     target_kl: float | None = None
@@ -135,7 +137,7 @@ class FinetuneArgs:
                  "num_collectors": at_least_1, "epochs": at_least_1, "minibatch": at_least_1, "ft_steps": at_least_1,
                  "eta": zero_or_more, "min_std": zero_or_more, "noise_clip": positive, "actor_lr": positive,
                  "critic_lr": positive, "gamma": (lambda v: 0 < v <= 1, "in (0, 1]"), "lmbda": unit,
-                 "clip_epsilon": positive, "step_discount": (lambda v: 0 < v <= 1, "in (0, 1]"), "target_kl": positive,
+                 "clip_epsilon": positive, "clip_base": positive, "step_discount": (lambda v: 0 < v <= 1, "in (0, 1]"), "target_kl": positive,
                  "critic_warmup": zero_or_more, "eval_every": zero_or_more,
                  "eval_episodes": at_least_1, "eval_envs": at_least_1, "max_episode_steps": at_least_1,
                  "minutes": positive, "bank_size": (lambda v: v >= 2, "at least 2")}
@@ -425,7 +427,8 @@ def _learner(args: FinetuneArgs, run: _Run, device: str):
               deactivate_vmap=True)
     buffer = ReplayBuffer(storage=LazyTensorStorage(args.frames_per_batch, device=device),
                           sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
-    return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon, step_discount=args.step_discount)
+    return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon, step_discount=args.step_discount,
+                                    clip_base=args.clip_base)
 
 
 def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:

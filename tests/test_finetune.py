@@ -508,6 +508,30 @@ def test_the_denoising_discount_weighs_the_early_steps_less():
     assert float(loss_fn(td)["loss_objective"]) == pytest.approx(-(0.25 + 0.5 + 1.0) / 3, abs=1e-5)
 
 
+def test_the_per_step_clip_schedule_holds_the_early_steps_tightest():
+    from finetune.dppo import step_clips
+
+    rise = math.expm1(1.5) / math.expm1(3.0)  # t = 1/2 of DPPO's exp(3 t) schedule
+    torch.testing.assert_close(step_clips(3, 0.01, 0.001), torch.tensor([0.001, 0.001 + 0.009 * rise, 0.01]))
+    torch.testing.assert_close(step_clips(3, 0.01), torch.full((3,), 0.01))  # no base: one clip for all
+    policy = tiny_policy()
+    actor = ChainActor(policy, ft_steps=3)
+    env = ChunkEnv(policy)
+    critic = Critic(actor, env.observation_space["state"].shape[0])
+    td = actor(obs_batch(env, [0, 1]))
+    td["state"] = torch.zeros(2, env.observation_space["state"].shape[0])
+    td["advantage"], td["value_target"] = torch.ones(2, 1), torch.zeros(2, 1)
+    with torch.no_grad():
+        td["sample_log_prob"] = actor.chain_log_prob(td) - 0.005  # every ratio exp(0.005), about 1.005
+    ratio = math.exp(0.005)
+    flat = DPPOLoss(actor, critic, clip_epsilon=0.01, normalize_advantage=False)(td)
+    assert float(flat["clip_fraction"]) == 0.0 and float(flat["loss_objective"]) == pytest.approx(-ratio, abs=1e-5)
+    out = DPPOLoss(actor, critic, clip_epsilon=0.01, normalize_advantage=False, clip_base=0.001)(td)
+    # the first two steps are held at 1 + their clip, the last moves freely within its 0.01
+    assert float(out["clip_fraction"]) == pytest.approx(2 / 3)
+    assert float(out["loss_objective"]) == pytest.approx(-(1.001 + 1 + 0.001 + 0.009 * rise + ratio) / 3, abs=1e-5)
+
+
 def test_target_kl_stops_an_iterations_epochs_before_the_chain_moves_too_far(tmp_path, monkeypatch):
     from safetensors.torch import load_file
 
