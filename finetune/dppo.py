@@ -284,3 +284,45 @@ class DPPOLoss(LossModule):
         return TensorDict({"loss_objective": -surrogate.mean(), "loss_critic": loss_critic,
                            "kl_approx": kl, "clip_fraction": clip_fraction, "value_mse": loss_critic.detach(),
                            "value_explained_variance": explained}, [])
+
+
+class ReturnScaler:
+    """DPPO's reward scaling: each reward divided by the running standard deviation of the envs'
+    discounted returns (no mean taken off, so a reward keeps its sign), clipped at +-``clip``; an env's
+    return restarts where its episode ends. ``state_dict`` goes into the fine-tuning checkpoint, so a
+    resumed run scales as the uninterrupted one would."""
+
+    def __init__(self, n_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
+        self.gamma, self.clip, self.eps = gamma, clip, eps
+        self.ret = torch.zeros(n_envs, dtype=torch.float64)
+        self.stats = torch.tensor([1e-4, 0.0, 1.0], dtype=torch.float64)  # count, mean, var: a vanishing prior
+
+    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        """(envs, T) rewards and done flags in time order -> the rewards scaled (same shape and dtype)."""
+        returns = []
+        for t in range(reward.shape[1]):
+            self.ret = self.ret * self.gamma + reward[:, t].double().cpu()
+            returns.append(self.ret.clone())
+            self.ret = self.ret * (~done[:, t].bool().cpu()).double()
+        self._merge(torch.cat(returns))
+        return (reward / math.sqrt(float(self.stats[2]) + self.eps)).clamp(-self.clip, self.clip)
+
+    def _merge(self, x: torch.Tensor) -> None:  # the batch's mean and variance into the running ones
+        count, mean, var = (float(v) for v in self.stats)
+        n, m, v = x.numel(), float(x.mean()), float(x.var(unbiased=False))
+        total, delta = count + n, m - mean
+        self.stats = torch.tensor([total, mean + delta * n / total,
+                                   (var * count + v * n + delta**2 * count * n / total) / total], dtype=torch.float64)
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(float(self.stats[2]))
+
+    def state_dict(self) -> dict:
+        return {"ret": self.ret.clone(), "stats": self.stats.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["ret"].shape != self.ret.shape:
+            raise ValueError(f"the reward scaler kept {state['ret'].numel()} envs' returns, not {self.ret.numel()}")
+        self.ret, self.stats = state["ret"].clone(), state["stats"].clone()
+

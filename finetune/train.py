@@ -91,6 +91,8 @@ class FinetuneArgs:
     """DPPO's per-step clip schedule: fine-tuned denoising step k of K clips its ratio at clip_base + (clip_epsilon - clip_base) * (exp(3 t) - 1) / (exp(3) - 1), t = k / (K - 1), so the early, noisier steps move least and the last step gets --clip-epsilon (DPPO: 0.001) (none: --clip-epsilon at every step)"""
     step_discount: float = 1.0
     """DPPO's denoising discount: fine-tuned denoising step k of K weighs step_discount ** (K - 1 - k) in the surrogate (1: all alike)"""
+    reward_scale: bool = False
+    """DPPO's reward scaling: the critic and GAE see each reward divided by the running std of the envs' discounted returns (the log keeps the env's rewards)"""
     target_kl: float | None = None
     """stop an iteration's PPO epochs at the first minibatch whose approximate KL to the rollout's chain exceeds this (none: every epoch runs)"""
     grad_clip: float = 1.0
@@ -197,6 +199,9 @@ class _Run:
         slots = args.num_collectors * args.num_envs
         # each env slot's next episode seed (the one it is playing, if unfinished): a resumed run starts there
         self.seeds = SEED_BASE * (args.seed + 1) + np.arange(slots)
+        from finetune.dppo import ReturnScaler
+
+        self.scaler = ReturnScaler(slots, args.gamma) if args.reward_scale else None
 
     def note_seeds(self, batch) -> None:
         """After collecting ``batch`` (slots, T): each slot's episode at its end, or the next if it ended."""
@@ -222,7 +227,8 @@ class _Run:
                     "base_head": self.actor.base_head.state_dict(), "actor_optim": self.actor_optim.state_dict(),
                     "critic_optim": self.critic_optim.state_dict(), "torch_rng": torch.get_rng_state(),
                     "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames),
-                    "episode_seeds": torch.as_tensor(self.seeds)}, tmp / STATE)
+                    "episode_seeds": torch.as_tensor(self.seeds),
+                    **({"reward_scaler": self.scaler.state_dict()} if self.scaler else {})}, tmp / STATE)
         replace_dir(tmp, self.out / "checkpoint")
 
     def load(self, state: dict) -> None:
@@ -233,6 +239,8 @@ class _Run:
         self.critic_optim.load_state_dict(state["critic_optim"])
         torch.set_rng_state(state["torch_rng"])
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
+        if self.scaler is not None and "reward_scaler" in state:  # a run that scaled from its start
+            self.scaler.load_state_dict(state["reward_scaler"])
 
     def resume_seeds(self, state: dict) -> None:
         """The episode seeds each env slot of the resumed run stopped at (before its collector is made)."""
@@ -317,6 +325,11 @@ def _update(args: FinetuneArgs, run: _Run, batch, gae, buffer, loss_fn):
     if not (torch.isfinite(batch["next", "reward"]).all() and torch.isfinite(batch["next", "env_reward"]).all()):
         raise FloatingPointError("the env returned a non-finite reward")
     with torch.no_grad():
+        if run.scaler is not None:  # GAE reads the scaled rewards (_learner); the log the env's own
+            slots = len(run.seeds)
+            reward = batch["next", "reward"]
+            batch["next", "scaled_reward"] = run.scaler(reward.reshape(slots, -1),
+                                                        batch["next", "done"].reshape(slots, -1)).reshape(reward.shape)
         gae(batch)  # over (envs, time): advantages run along each env's chunks
         batch = batch.reshape(-1)
         if actor.autocast is not None:  # bf16 rounds the rollout's (small-batch) log-probs apart from
@@ -425,6 +438,8 @@ def _learner(args: FinetuneArgs, run: _Run, device: str):
 
     gae = GAE(gamma=args.gamma, lmbda=args.lmbda, value_network=run.critic.module(), average_gae=False,
               deactivate_vmap=True)
+    if args.reward_scale:
+        gae.set_keys(reward="scaled_reward")
     buffer = ReplayBuffer(storage=LazyTensorStorage(args.frames_per_batch, device=device),
                           sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
     return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon, step_discount=args.step_discount,

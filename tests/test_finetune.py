@@ -596,3 +596,34 @@ def test_minutes_stop_before_an_iteration_that_would_end_past_the_budget(tmp_pat
                                 max_episode_steps=24, progress=False, reward="dense"))
     assert (result["stopped"], result["iterations"]) == ("minutes", 1)  # the first iteration always runs
     assert HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg.extra["finetune"]["iterations"] == 1
+
+
+def test_reward_scaling_divides_by_the_running_std_of_the_discounted_return():
+    from finetune.dppo import ReturnScaler
+
+    scaler = ReturnScaler(2, gamma=1.0)
+    reward = torch.tensor([[1.0, 1.0, 1.0], [2.0, -2.0, 2.0]])
+    done = torch.tensor([[False, False, False], [False, True, False]])
+    scaled = scaler(reward, done)
+    returns = torch.tensor([1.0, 2.0, 3.0, 2.0, 0.0, 2.0])  # env 1's return restarts after its episode ends
+    assert scaler.std == pytest.approx(float(returns.std(unbiased=False)), rel=1e-3)  # the prior weighs 1e-4
+    torch.testing.assert_close(scaled, reward / scaler.std)  # signs kept: no mean is taken off
+    torch.testing.assert_close(scaler.ret, torch.tensor([3.0, 2.0], dtype=torch.float64))
+    again = ReturnScaler(2, gamma=1.0)
+    again.load_state_dict(scaler.state_dict())
+    torch.testing.assert_close(again(reward, done), scaler(reward, done))  # a resumed run scales the same
+    with pytest.raises(ValueError, match="kept 2 envs' returns, not 3"):
+        ReturnScaler(3, gamma=1.0).load_state_dict(scaler.state_dict())
+
+
+def test_a_run_with_reward_scaling_keeps_its_scaler_across_a_resume(tmp_path):
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
+                        num_envs=2, epochs=1, minibatch=4, critic_warmup=0, eval_every=0, max_episode_steps=24,
+                        progress=False, reward="dense", reward_scale=True)
+    train(args)
+    first = torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True)["reward_scaler"]
+    assert float(first["stats"][0]) == pytest.approx(8 + 1e-4)  # the 8 chunks' returns
+    train(FinetuneArgs(**{**vars(args), "iterations": 2, "resume": True}))
+    second = torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True)["reward_scaler"]
+    assert float(second["stats"][0]) == pytest.approx(16 + 1e-4)  # went on from the first iteration's
