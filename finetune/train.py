@@ -477,6 +477,8 @@ def train(args: FinetuneArgs) -> dict:
     from hgar_policy.provenance import git_revision
     from hgar_policy.runs import start_run
 
+    import torchrl  # noqa: F401  its first import sets its logger to INFO: import it before quietening it
+
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines (colour codes) would fill every log
     start = time.perf_counter()
     out = Path(args.out)

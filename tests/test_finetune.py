@@ -370,13 +370,21 @@ def test_sb3_residual_env_passes_check_env_and_zero_residual_is_the_policy():
         obs = raw.step(a)[0]
 
 
-def test_finetune_logs_carry_no_torchrl_info_lines_and_refuse_a_used_directory(tmp_path, capfd):
+def test_finetune_logs_carry_no_torchrl_info_lines_and_refuse_a_used_directory(tmp_path):
     tiny_policy().save_pretrained(tmp_path / "pre")
     args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=4,
                         num_envs=1, eval_every=0, max_episode_steps=16, progress=False)
-    train(args)
-    captured = capfd.readouterr()
-    assert "[torchrl][INFO]" not in captured.err + captured.out
+    # in a fresh interpreter, as `hgar finetune` runs: there torchrl is first imported inside train()
+    import subprocess
+    import sys
+
+    code = ("import sys; from finetune.train import FinetuneArgs, train; "
+            f"train(FinetuneArgs(checkpoint={str(tmp_path / 'pre')!r}, out={str(tmp_path / 'ft')!r}, iterations=1, "
+            "frames_per_batch=4, num_envs=1, eval_every=0, max_episode_steps=16, progress=False)); "
+            "assert 'torchrl' in sys.modules")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "[torchrl][INFO]" not in done.stdout + done.stderr
     with pytest.raises(ValueError, match="already holds a run; pass --resume to continue it or --overwrite"):
         train(args)
     rows = (tmp_path / "ft" / "log.csv").read_text().splitlines()
