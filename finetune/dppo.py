@@ -259,7 +259,7 @@ class DPPOLoss(LossModule):
         clip_base at the first fine-tuned step to clip_epsilon at the last (None: clip_epsilon at all)."""
         super().__init__()
         self.actor, self.critic = actor, critic
-        self.clip_epsilon, self.normalize_advantage = clip_epsilon, normalize_advantage
+        self.normalize_advantage = normalize_advantage
         K = actor.ft_steps
         self.register_buffer("step_weights", step_discount ** torch.arange(K - 1, -1, -1, dtype=torch.float32))
         self.register_buffer("step_clips", step_clips(K, clip_epsilon, clip_base, clip_rate))

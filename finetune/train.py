@@ -239,7 +239,7 @@ class _Run:
         self.critic_optim.load_state_dict(state["critic_optim"])
         torch.set_rng_state(state["torch_rng"])
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
-        if self.scaler is not None and "reward_scaler" in state:  # a run that scaled from its start
+        if self.scaler is not None and "reward_scaler" in state:  # absent from runs saved before the option
             self.scaler.load_state_dict(state["reward_scaler"])
 
     def resume_seeds(self, state: dict) -> None:
