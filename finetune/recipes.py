@@ -19,7 +19,7 @@ class Recipe:
     tasks: tuple[str, ...] = field(default=())  # env ids it was measured on; () for the generic one
 
 
-# The README's fifth PushT run (low-dim tiny checkpoint of 1,000 demonstrations, 70 % before): the only
+# The fifth of the runs that chose this recipe (docs/results.md; low-dim tiny checkpoint of 1,000 demonstrations, 70 % before): the only
 # one of six recipes whose training rollouts improved. Its pieces, each measured there: a std floor of
 # 0.02 on the last 3 denoising steps only (the rollouts start near the deterministic policy's success,
 # 63 % against 52 % at floor 0.05 on all 10), eta 0, the progress reward (potential-based shaping of

@@ -21,6 +21,21 @@ def test_docs_cite_nothing_outside_the_repository(doc):
         assert (doc.parent / target).exists(), f"{doc.name} links {target}, which the repository lacks"
 
 
+def _anchors(doc: Path) -> set[str]:
+    """The anchors GitHub gives ``doc``'s headings: lower case, punctuation dropped, spaces to hyphens."""
+    headings = re.findall(r"^#+ (.+)$", re.sub(r"```.*?```", "", doc.read_text(), flags=re.S), flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-") for h in headings}
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+def test_every_link_to_a_section_names_one_that_exists(doc):
+    for target, anchor in re.findall(r"\]\(([^)#]*)#([^)]+)\)", doc.read_text()):
+        if "://" in target:
+            continue
+        linked = (doc.parent / target) if target else doc
+        assert anchor in _anchors(linked), f"{doc.name} links {target}#{anchor}, a section {linked.name} lacks"
+
+
 def test_sources_cite_no_file_outside_the_repository():
     for path in [*ROOT.glob("hgar_*/**/*.py"), *ROOT.glob("finetune/*.py"), *ROOT.glob("benchmarks/*.py"),
                  *ROOT.glob("tests/*.py"), *ROOT.glob("examples/*.py")]:
