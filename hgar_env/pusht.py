@@ -370,6 +370,13 @@ class PushTEnv(gym.Env):
                 self._read_block()
         self.np_random.bit_generator.state = rng_now
 
+    def close(self) -> None:
+        """Frees the physics space (``reset`` builds a new one). pymunk frees a space through a finaliser that
+        fails at interpreter shutdown, printing a traceback, if the space is still alive then; a closed env
+        holds none."""
+        self.space = self._agent = self._block = None
+        super().close()
+
     def _reset_goal(self, options: dict) -> None:
         """The fixed goal of PushT; PushT-M draws one per episode."""
 

@@ -101,6 +101,23 @@ def test_pickle_round_trip_continues_exactly(env_id):
     assert_same(env.reset()[0], clone.reset()[0])  # the RNG travelled too
 
 
+@pytest.mark.parametrize("env_id", IDS)
+def test_close_frees_the_physics_space_and_reset_builds_it_again(env_id):
+    # a space alive at interpreter shutdown makes pymunk's finaliser print a traceback: close() frees it now
+    import gc
+    import weakref
+
+    env = gym.make(env_id)
+    first = rollout(env, seed=5, steps=20)
+    space = weakref.ref(env.unwrapped.space)
+    env.close()
+    gc.collect()
+    assert space() is None and env.unwrapped.space is None
+    with pytest.raises(RuntimeError, match="reset"):
+        env.unwrapped.step(np.array([256.0, 256.0]))
+    assert_same(rollout(env, seed=5, steps=20), first)
+
+
 def test_async_vector_env_and_vector_determinism():
     envs = gym.make_vec("HGAR-PushT-M-v0", num_envs=2, vectorization_mode="async",
                         vector_kwargs={"context": "spawn"}, obs_type="state")
