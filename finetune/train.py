@@ -113,8 +113,8 @@ class FinetuneArgs:
     """that bank's entries (default: the checkpoint's)"""
     seed: int = 0
     """seed of the networks, the chain's noise and the envs"""
-    amp: bool = True
-    """the networks under bf16 autocast where it pays (CUDA, CPUs with bf16 units)"""
+    amp: bool = False
+    """the networks under bf16 autocast (CUDA, CPUs with bf16 units); off by default: bf16's rounding of the chain's step means moves the PPO ratios past the clip at small std floors (the drawer at 0.005: 53-57 % of the ratios clipped over its first 3 iterations in bf16, 23-38 % in float32)"""
     resume: bool = False
     """continue the run in --out from its last checkpoint"""
     overwrite: bool = False
