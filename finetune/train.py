@@ -114,7 +114,7 @@ class FinetuneArgs:
     seed: int = 0
     """seed of the networks, the chain's noise and the envs"""
     amp: bool = False
-    """the networks under bf16 autocast (CUDA, CPUs with bf16 units); off by default: bf16's rounding of the chain's step means moves the PPO ratios past the clip at small std floors (the drawer at 0.005: 53-57 % of the ratios clipped over its first 3 iterations in bf16, 23-38 % in float32)"""
+    """the networks under bf16 autocast (CUDA, CPUs with bf16 units); off by default: bf16's rounding of the chain's step means moves the PPO ratios past the clip at small std floors (the drawer at 0.005: over its first 3 iterations, 53 to 57 in 100 ratios clipped in bf16, 23 to 38 in float32)"""
     resume: bool = False
     """continue the run in --out from its last checkpoint"""
     overwrite: bool = False
