@@ -85,7 +85,7 @@ def build_parser(cls: type, prog: str, description: str = "") -> argparse.Argume
     for f in dataclasses.fields(cls):
         kind, choices = _kind(hints[f.name])
         flag = "--" + f.name.replace("_", "-")
-        help_ = docs.get(f.name, "")
+        help_ = docs.get(f.name, "").replace("%", "%%")  # argparse formats help texts: a % is literal here
         if not help_:
             raise TypeError(f"{cls.__name__}.{f.name} has no docstring: every option needs a help text")
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
@@ -107,7 +107,7 @@ def build_parser(cls: type, prog: str, description: str = "") -> argparse.Argume
         if required:
             help_ += " (required)"
         elif default is not None:
-            help_ += f" (default: {default})"
+            help_ += f" (default: {default})".replace("%", "%%")
         elif "default" not in help_:
             help_ += " (default: none)"
         metavar = None if choices else {int: "N", float: "X"}.get(kind, "STR")

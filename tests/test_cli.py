@@ -40,6 +40,17 @@ def test_every_option_of_every_subcommand_has_a_help_text_with_its_default_and_c
             assert "{" + ",".join(typing.get_args(kind)) + "}" in text
 
 
+def test_a_percent_sign_in_a_help_text_is_shown_as_it_is(capsys):
+    @dataclasses.dataclass
+    class Args:
+        share: float = 0.5
+        """the share kept, 50 % by default"""
+
+    with pytest.raises(SystemExit):
+        cli.build_parser(Args, "hgar demo").parse_args(["--help"])
+    assert "the share kept, 50 % by default (default: 0.5)" in " ".join(capsys.readouterr().out.split())
+
+
 def test_required_inputs_are_required(capsys):
     assert hgar(["finetune"]) == 2
     assert "the following arguments are required: --checkpoint" in capsys.readouterr().err
