@@ -182,7 +182,8 @@ class ChainActor(nn.Module):
         """A complete policy with the fine-tuned weights that samples as ``sampler`` (config fields) says,
         with the frozen refiner for the first S - K steps as in training (``frozen_refiner_steps``)."""
         cfg = self.cfg.replace(**sampler, frozen_refiner_steps=self.n_steps - self.ft_steps, extra={**self.cfg.extra, **(extra or {})})
-        out = HGARPolicy(cfg, self.policy.normalizer)
+        with torch.random.fork_rng(devices=[]):  # its initial weights, overwritten below, leave the run's RNG alone
+            out = HGARPolicy(cfg, self.policy.normalizer)
         state = {k: v for k, v in self.policy.state_dict().items() if not k.startswith(("net.base_iaar.", "net.base_fine_head."))}
         if self.ft_steps < self.n_steps:
             state.update({f"net.base_iaar.{k}": v for k, v in self.base_iaar.state_dict().items()})

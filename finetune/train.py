@@ -9,7 +9,9 @@ PPO epochs over minibatches (the critic alone during the warm-up iterations), lo
 ``hgar eval``'s code every ``eval_every`` iterations, checkpoint. The run directory holds
 ``checkpoint/`` (a complete H-GAR policy, loadable by ``hgar eval``, whose config carries the stochastic
 sampler it was trained with, plus the trainer state for ``--resume``), ``log.csv``, ``tb/`` and
-``evals/``. A non-finite reward or loss stops the run; the last checkpoint written stays the good one.
+``evals/``, and ``best/``: the policy of the in-run evaluation with the highest success (then score, or
+stage completion), the pretrained one's at iteration 0 included, chosen on the evaluations' seeds (from
+100,000). A non-finite reward or loss stops the run; the last checkpoint written stays the good one.
 Ctrl-C keeps the checkpoint of the last finished iteration, which ``--resume`` continues.
 """
 
@@ -28,6 +30,7 @@ import numpy as np
 import torch
 
 STATE = "finetune_state.pt"
+BEST = "selection.json"  # in best/: the iteration it holds and what chose it
 # settings a resumed run may change: budgets, evaluation cadence and display
 RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "iterations", "eval_every", "progress"}
 LOG_COLUMNS = ["iteration", "time/elapsed_s", "train/env_steps", "train/chunks", "train/episodes",
@@ -230,6 +233,29 @@ class _Run:
                     "episode_seeds": torch.as_tensor(self.seeds),
                     **({"reward_scaler": self.scaler.state_dict()} if self.scaler else {})}, tmp / STATE)
         replace_dir(tmp, self.out / "checkpoint")
+
+    def keep_if_best(self, metrics: dict) -> bool:
+        """After an in-run evaluation: save the policy as ``best/`` when it beats every earlier one of this
+        run (the pretrained policy's, at iteration 0, included) on ``selection_key``; returns whether it did.
+        The evaluations' seeds (from 100,000) are the ones the checkpoint is chosen on: report on others."""
+        from hgar_policy.runs import replace_dir
+
+        key, kept = selection_key(metrics), self.best()
+        if kept is not None and key <= tuple(kept["key"]):
+            return False
+        tmp = self.out / "best.tmp-finetune"
+        self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
+                                                      "command": "hgar finetune: its in-run evaluations' best"})
+        (tmp / BEST).write_text(json.dumps({"iteration": self.iteration, "env_steps": self.frames, "key": list(key),
+                                            "success_rate": metrics["success_rate"],
+                                            "episodes": self.args.eval_episodes}, indent=1))
+        replace_dir(tmp, self.out / "best")
+        return True
+
+    def best(self) -> dict | None:
+        """What ``best/`` holds (its iteration, env steps, selection key), or None before any evaluation."""
+        path = self.out / "best" / BEST
+        return json.loads(path.read_text()) if path.exists() else None
 
     def load(self, state: dict) -> None:
         self.critic.load_state_dict(state["critic"])
@@ -509,7 +535,9 @@ def train(args: FinetuneArgs) -> dict:
             run.checkpoint()  # so that a run stopped in its first iteration still leaves a loadable checkpoint
             if args.eval_every > 0:
                 began = time.perf_counter()
-                log.first_evaluation(run.evaluate())
+                first = run.evaluate()
+                log.first_evaluation(first)
+                run.keep_if_best(first)
                 eval_s = time.perf_counter() - began
         ready = time.perf_counter()
         for batch in collector:
@@ -523,6 +551,8 @@ def train(args: FinetuneArgs) -> dict:
             run.frames += int(batch["next", "executed_steps"].sum())
             updated = time.perf_counter()
             ev = run.evaluate() if _evaluates(args, run.iteration) else {}
+            if ev:
+                run.keep_if_best(ev)
             eval_s = time.perf_counter() - updated if ev else eval_s
             log.iteration(batch, stats, ev, (collected - ready, updated - collected, time.perf_counter() - updated))
             run.checkpoint()
@@ -542,6 +572,16 @@ def train(args: FinetuneArgs) -> dict:
         collector.shutdown()
     return {**result, "iterations": run.iteration, "env_steps": run.frames,
             "minutes": round((time.perf_counter() - start) / 60, 1)}
+
+
+def selection_key(metrics: dict) -> tuple[float, float]:
+    """What ``best/`` is chosen by: the success rate, then PushT's mean score or an ALOHA task's mean
+    stage completion (the partial progress), larger is better."""
+    rates = metrics.get("stage_rates") or {}
+    second = metrics.get("score")
+    if second is None:
+        second = float(np.mean(list(rates.values()))) if rates else 0.0
+    return float(metrics["success_rate"]), float(second)
 
 
 def _evaluates(args: FinetuneArgs, iteration: int) -> bool:
@@ -591,4 +631,9 @@ def cli(args: FinetuneArgs) -> int:
     print(f"hgar finetune: {result['stopped']} after {result['iterations']} iterations, {result['env_steps']} env steps, "
           f"{result['minutes']} min; wrote {ckpt} and {Path(args.out) / 'log.csv'}")
     print(f"next: hgar eval --policy {ckpt}")
+    best = Path(args.out) / "best" / BEST
+    if best.exists():
+        b = json.loads(best.read_text())
+        print(f"      or {best.parent}: the in-run evaluations' best (iteration {b['iteration']}, success "
+              f"{b['success_rate']:.0%} on their {b['episodes']} seeds; report it on others, --seed-start 200000)")
     return 0 if not result["stopped"].startswith("error") else 1

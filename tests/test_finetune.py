@@ -635,3 +635,43 @@ def test_a_run_with_reward_scaling_keeps_its_scaler_across_a_resume(tmp_path):
     train(FinetuneArgs(**{**vars(args), "iterations": 2, "resume": True}))
     second = torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True)["reward_scaler"]
     assert float(second["stats"][0]) == pytest.approx(16 + 1e-4)  # went on from the first iteration's
+
+
+def test_best_holds_the_policy_of_the_best_in_run_evaluation_and_survives_a_resume(tmp_path, monkeypatch, capsys):
+    import json
+
+    from safetensors.torch import load_file
+
+    import finetune.train as train_module
+    from hgar_app.cli import main as hgar
+
+    scripted = [0.5, 0.7, 0.7, 0.6, 0.8]  # success at iterations 0 (the pretrained policy), 1, 2, 3, then 4
+    monkeypatch.setattr(train_module._Run, "evaluate", lambda self: {"success_rate": scripted.pop(0), "score": 0.5})
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    argv = ["finetune", "--checkpoint", str(tmp_path / "pre"), "--out", str(tmp_path / "ft"), "--iterations", "3",
+            "--frames-per-batch", "8", "--num-envs", "2", "--minibatch", "4", "--epochs", "1", "--eval-every", "1",
+            "--critic-warmup", "0", "--max-episode-steps", "16", "--reward", "dense", "--no-progress"]
+    assert hgar(argv) == 0
+    best = json.loads((tmp_path / "ft" / "best" / "selection.json").read_text())
+    assert (best["iteration"], best["success_rate"], best["key"]) == (1, 0.7, [0.7, 0.5])  # a tie keeps the earlier
+    assert f"{tmp_path / 'ft' / 'best'}: the in-run evaluations' best (iteration 1, success 70%" in capsys.readouterr().out
+    # best/ is a complete policy: the weights the same run had after iteration 1
+    train_module.train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "one"), iterations=1,
+                                    frames_per_batch=8, num_envs=2, minibatch=4, epochs=1, eval_every=0,
+                                    critic_warmup=0, max_episode_steps=16, reward="dense", progress=False))
+    kept, after_one = (load_file(tmp_path / d / "model.safetensors") for d in ("ft/best", "one/checkpoint"))
+    last = load_file(tmp_path / "ft" / "checkpoint" / "model.safetensors")
+    assert all(torch.equal(kept[k], after_one[k]) for k in kept) and any(not torch.equal(kept[k], last[k]) for k in kept)
+    assert HGARPolicy.from_pretrained(tmp_path / "ft" / "best").cfg.extra["finetune"]["iterations"] == 1
+    # a resumed run compares with the best the run had: 0.8 at iteration 4 replaces it
+    assert hgar(argv[:6] + ["4"] + argv[7:] + ["--resume"]) == 0
+    assert json.loads((tmp_path / "ft" / "best" / "selection.json").read_text())["iteration"] == 4 and not scripted
+
+
+def test_the_selection_key_is_success_then_score_or_the_stages_done():
+    from finetune.train import selection_key
+
+    assert selection_key({"success_rate": 0.6, "score": 0.9}) == (0.6, 0.9)
+    assert selection_key({"success_rate": 0.6, "stage_rates": {"a": 1.0, "b": 0.5}}) == (0.6, 0.75)
+    assert selection_key({"success_rate": 0.6}) == (0.6, 0.0)
+    assert selection_key({"success_rate": 0.7, "score": 0.1}) > selection_key({"success_rate": 0.6, "score": 0.9})
