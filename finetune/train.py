@@ -234,15 +234,15 @@ class _Run:
                     **({"reward_scaler": self.scaler.state_dict()} if self.scaler else {})}, tmp / STATE)
         replace_dir(tmp, self.out / "checkpoint")
 
-    def keep_if_best(self, metrics: dict) -> bool:
+    def keep_if_best(self, metrics: dict) -> None:
         """After an in-run evaluation: save the policy as ``best/`` when it beats every earlier one of this
-        run (the pretrained policy's, at iteration 0, included) on ``selection_key``; returns whether it did.
-        The evaluations' seeds (from 100,000) are the ones the checkpoint is chosen on: report on others."""
+        run (the pretrained policy's, at iteration 0, included) on ``selection_key``. The evaluations' seeds
+        (from 100,000) are the ones the checkpoint is chosen on: report on others."""
         from hgar_policy.runs import replace_dir
 
         key, kept = selection_key(metrics), self.best()
         if kept is not None and key <= tuple(kept["key"]):
-            return False
+            return
         tmp = self.out / "best.tmp-finetune"
         self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
                                                       "command": "hgar finetune: its in-run evaluations' best"})
@@ -250,7 +250,6 @@ class _Run:
                                             "success_rate": metrics["success_rate"],
                                             "episodes": self.args.eval_episodes}, indent=1))
         replace_dir(tmp, self.out / "best")
-        return True
 
     def best(self) -> dict | None:
         """What ``best/`` holds (its iteration, env steps, selection key), or None before any evaluation."""
@@ -493,7 +492,8 @@ def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
 
 
 def train(args: FinetuneArgs) -> dict:
-    """Fine-tune as ``args`` says; returns how the run stopped, its iterations, env steps and minutes.
+    """Fine-tune as ``args`` says; returns how the run stopped, its iterations, env steps and minutes, and
+    what ``best/`` holds (``_Run.best``).
 
     Raises ValueError for a checkpoint or run directory that does not fit (before any work), and
     KeyboardInterrupt, with what was kept as its message, on Ctrl-C.
@@ -571,7 +571,7 @@ def train(args: FinetuneArgs) -> dict:
         log.close()
         collector.shutdown()
     return {**result, "iterations": run.iteration, "env_steps": run.frames,
-            "minutes": round((time.perf_counter() - start) / 60, 1)}
+            "minutes": round((time.perf_counter() - start) / 60, 1), "best": run.best()}
 
 
 def selection_key(metrics: dict) -> tuple[float, float]:
@@ -631,9 +631,7 @@ def cli(args: FinetuneArgs) -> int:
     print(f"hgar finetune: {result['stopped']} after {result['iterations']} iterations, {result['env_steps']} env steps, "
           f"{result['minutes']} min; wrote {ckpt} and {Path(args.out) / 'log.csv'}")
     print(f"next: hgar eval --policy {ckpt}")
-    best = Path(args.out) / "best" / BEST
-    if best.exists():
-        b = json.loads(best.read_text())
-        print(f"      or {best.parent}: the in-run evaluations' best (iteration {b['iteration']}, success "
+    if (b := result["best"]) is not None:
+        print(f"      or {Path(args.out) / 'best'}: the in-run evaluations' best (iteration {b['iteration']}, success "
               f"{b['success_rate']:.0%} on their {b['episodes']} seeds; report it on others, --seed-start 200000)")
     return 0 if not result["stopped"].startswith("error") else 1
