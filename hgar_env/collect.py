@@ -372,5 +372,8 @@ def cli(args: CollectArgs) -> int:
     )
     if "stage_rates" in stats:
         print("stages: " + ", ".join(f"{k} {v:.1%}" for k, v in stats["stage_rates"].items()))
+    last = args.seed_start + stats["episodes_played"] - 1  # failed seeds are played too, and kept out
+    print(f"seeds {args.seed_start}-{last} played: a collection to pool with this one (hgar merge) starts at "
+          f"--seed-start {last + 1} or later")
     print(f"next: hgar pretrain --task {args.task} --data {out}")
     return 0

@@ -138,7 +138,8 @@ def _check_compatible(sources: list[_Source]) -> None:
             where = seen.setdefault((s.env_id, seed), s.path)
             if where != s.path:
                 raise dataset.DatasetError(f"{where} and {s.path} both hold the {s.env_id} episode of "
-                                           f"seed {seed}: pooling would train on it twice")
+                                           f"seed {seed}: pooling would train on it twice (collect the later one from a --seed-start "
+                                           "past the seeds the first played, which hgar collect prints)")
 
 
 def _pooled_stats(sources: list[_Source]) -> dict:

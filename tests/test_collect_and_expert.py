@@ -44,6 +44,28 @@ def test_collect_cli_writes_a_documented_dataset(tmp_path, capsys):
     assert "exists; pass --overwrite" in capsys.readouterr().err
 
 
+def test_the_report_names_the_next_free_seed_and_a_collection_from_it_pools(tmp_path, capsys):
+    import re
+
+    first, second, clash = (tmp_path / f"{n}.zarr" for n in ("first", "second", "clash"))
+    assert cli.main(["collect", "--episodes", "2", "--seed-start", "3", "--out", str(first), "--no-progress"]) == 0
+    report = capsys.readouterr().out
+    played = int(re.search(r"expert over (\d+) episodes", report).group(1))
+    assert f"seeds 3-{2 + played} played" in report
+    next_seed = int(re.search(r"--seed-start (\d+) or later", report).group(1))
+    assert next_seed == 3 + played
+    assert cli.main(["collect", "--episodes", "1", "--seed-start", str(next_seed), "--out", str(second),
+                     "--no-progress"]) == 0
+    assert cli.main(["merge", "--data", str(first), str(second), "--out", str(tmp_path / "pool.zarr")]) == 0
+    np.testing.assert_array_equal(dataset.load(tmp_path / "pool.zarr").meta["episode_seeds"], [3, 4, next_seed])
+    assert cli.main(["collect", "--episodes", "1", "--seed-start", "4", "--out", str(clash), "--no-progress"]) == 0
+    capsys.readouterr()
+    assert cli.main(["merge", "--data", str(first), str(clash), "--out", str(tmp_path / "bad.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert "seed 4: pooling would train on it twice" in err and "--seed-start" in err
+    assert not (tmp_path / "bad.zarr").exists()
+
+
 def test_collect_resumes_after_interrupt(tmp_path, monkeypatch):
     out = tmp_path / "d.zarr"
     played = []
