@@ -1,5 +1,7 @@
 """The scripted PushT expert and ``hgar collect``: success, exact replay, resume after Ctrl-C."""
 
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -45,8 +47,6 @@ def test_collect_cli_writes_a_documented_dataset(tmp_path, capsys):
 
 
 def test_the_report_names_the_next_free_seed_and_a_collection_from_it_pools(tmp_path, capsys):
-    import re
-
     first, second, clash = (tmp_path / f"{n}.zarr" for n in ("first", "second", "clash"))
     assert cli.main(["collect", "--episodes", "2", "--seed-start", "3", "--out", str(first), "--no-progress"]) == 0
     report = capsys.readouterr().out
