@@ -1,18 +1,27 @@
 """Replay an ALOHA dataset's own observations through a policy and compare its actions with the demonstrator's.
 
     python examples/open_loop.py runs/pretrain/aloha_mouse_pixels/checkpoint runs/demos/aloha-mouse.zarr --episodes 0 5 199
+    python examples/open_loop.py runs/pretrain/aloha_mouse_pixels/checkpoint runs/demos/aloha-mouse.zarr --episodes 0 1 2 --steps 300 --closed-loop
 
 The policy's ``select_action`` sees the demonstration's observation at every step (the stored camera frames
 and joints for a pixel policy, the joints and object state for a low-dim one) and executes its chunks as in
 closed loop; the printed figure is the mean absolute difference from the demonstrator's action (rad, and m
 for the gripper) over each executed chunk. A policy that follows the demonstrations here and still fails
 in closed loop fails from its own drift, not from fitting or from its observation path.
+
+``--closed-loop`` measures that drift: the policy acts in the env from the episode's own seed (the env
+reproduces the demonstration's first observation exactly) and the printed figure is, per executed chunk,
+the largest absolute difference between the arm's joints and the demonstrator's at the same step (rad,
+and m for the gripper). Where it leaves the demonstration's path, and how far, tells a policy that drifts
+away at once from one that follows and fails late.
 """
 
 import argparse
 
+import gymnasium as gym
 import numpy as np
 
+import hgar_env  # noqa: F401  (registers the envs)
 from hgar_env.dataset import DatasetError, load
 from hgar_policy.data import image_key
 from hgar_policy.policy import HGARPolicy
@@ -38,12 +47,45 @@ def replay(policy: HGARPolicy, episode: dict, steps: int, seed: int = 0) -> np.n
     return np.array([np.mean(diffs[i:i + k]) for i in range(0, len(diffs), k)])
 
 
+def drift(policy: HGARPolicy, episode: dict, env_seed: int, steps: int, seed: int = 0) -> tuple[np.ndarray, int | None, int]:
+    """The largest |joint - the demonstrator's joint| per executed chunk while the policy acts in the env
+    from the episode's seed ``env_seed`` (over the demonstration's steps among the first ``steps``), and the
+    step at which the policy succeeded (None: it did not), and the steps played (``steps`` or fewer: the env's
+    limit or the success ends the episode)."""
+    env = gym.make(policy.cfg.env_id, obs_type=policy.obs_type, **policy.cfg.env_kwargs)
+    try:
+        obs, _ = env.reset(seed=env_seed)
+        stored = observation(policy, episode, 0)
+        if any(np.shape(obs[k]) != np.shape(v) or not np.allclose(obs[k], v, atol=1e-5) for k, v in stored.items()):
+            raise ValueError(f"the env's first observation from seed {env_seed} is not the episode's: the dataset was "
+                             "collected with other env settings, so its path cannot be compared")
+        policy.reset(1)
+        policy.seed_env(0, seed)
+        diffs, succeeded = [], None
+        for t in range(steps):
+            if t < len(episode["agent_pos"]):
+                diffs.append(np.abs(obs["agent_pos"] - episode["agent_pos"][t]).max())
+            played = t + 1
+            obs, _, terminated, truncated, info = env.step(policy.select_action(obs, episode_start=t == 0).reshape(-1))
+            if info.get("is_success"):
+                succeeded = played
+                break
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    k = policy.cfg.n_action_steps
+    return np.array([np.max(diffs[i:i + k]) for i in range(0, len(diffs), k)]), succeeded, played
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", help="an H-GAR checkpoint of an ALOHA task")
     parser.add_argument("data", help="a dataset of that task (hgar collect)")
     parser.add_argument("--episodes", type=int, nargs="+", default=[0], help="episode indices in the dataset")
     parser.add_argument("--steps", type=int, default=120, help="steps replayed per episode from its start")
+    parser.add_argument("--closed-loop", action="store_true",
+                        help="act in the env from each episode's seed and print the joints' drift from the demonstration")
     args = parser.parse_args()
     try:
         policy = HGARPolicy.from_pretrained(args.checkpoint)
@@ -57,6 +99,17 @@ def main():
         parser.error(f"--steps must be at least 1 and --episodes lie in 0..{demos.n_episodes - 1}")
     for e in args.episodes:
         episode = demos.episode(e)
+        if args.closed_loop:
+            env_seed = int(demos.meta["episode_seeds"][e])
+            try:
+                per_chunk, succeeded, played = drift(policy, episode, env_seed, args.steps, seed=e)
+            except ValueError as err:
+                parser.error(f"episode {e}: {err}")
+            outcome = f"succeeded at step {succeeded}" if succeeded else f"no success in {played} steps"
+            print(f"episode {e} (seed {env_seed}), closed loop: max |joint - demonstrator's| per chunk "
+                  f"{[round(float(x), 4) for x in per_chunk]}; largest {per_chunk.max():.4f}; {outcome} "
+                  f"(the demonstration's {len(episode['action'])})", flush=True)
+            continue
         per_chunk = replay(policy, episode, args.steps, seed=e)
         print(f"episode {e}: mean |action - demonstrator's| per chunk {[round(float(x), 4) for x in per_chunk]}; "
               f"over the {min(args.steps, len(episode['action']))} steps {per_chunk.mean():.4f}", flush=True)

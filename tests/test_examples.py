@@ -197,3 +197,41 @@ def test_open_loop_replays_a_dataset_s_observations_through_the_policy(tmp_path)
     done = subprocess.run([sys.executable, "examples/open_loop.py", str(ckpt), str(tmp_path / "d.zarr"), "--episodes",
                            "3"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and "--episodes lie in 0..0" in done.stderr
+    closed = run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "16", "--closed-loop")
+    head, tail = closed.splitlines()[0].split("per chunk ")
+    per_chunk, largest, outcome = tail.split("; ")
+    per_chunk = json.loads(per_chunk)
+    assert head == "episode 0 (seed 0), closed loop: max |joint - demonstrator's| " and len(per_chunk) == 2
+    assert min(per_chunk) > 0 and float(largest.split()[1]) == pytest.approx(max(per_chunk), abs=1e-4)
+    assert outcome.startswith("no success in 16 steps (the demonstration's ")
+    assert closed == run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "16", "--closed-loop")  # seeded
+
+
+def test_closed_loop_drift_is_zero_for_the_demonstrator_s_own_actions(tmp_path):
+    from hgar_env.collect import collect
+    from hgar_env.dataset import load
+    from hgar_policy.policy import HGARPolicy
+
+    spec = importlib.util.spec_from_file_location("open_loop", ROOT / "examples" / "open_loop.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    collect("aloha-mouse", 1, tmp_path / "d.zarr", obs_size=32, progress=False)
+    episode = load(tmp_path / "d.zarr").episode(0)
+    policy = HGARPolicy.from_pretrained(tiny_aloha_checkpoint(tmp_path / "ckpt", "HGAR-AlohaMouse-v0", lowdim_dim=14))
+
+    class Replay:  # the policy's interface, acting as the demonstrator did
+        cfg, obs_type = policy.cfg, policy.obs_type
+        t = 0
+        def reset(self, n): self.t = 0
+        def seed_env(self, i, seed): pass
+        def select_action(self, obs, episode_start):
+            self.t += 1
+            return episode["action"][self.t - 1]
+
+    T = len(episode["action"])
+    per_chunk, succeeded, played = module.drift(Replay(), episode, 0, 400)
+    assert per_chunk.tolist() == [0.0] * -(-T // 8) and succeeded == played == T  # the env replays it exactly
+    per_chunk, succeeded, played = module.drift(policy, episode, 0, 40)
+    assert per_chunk.max() > 0 and len(per_chunk) == 5 and succeeded is None and played == 40
+    with pytest.raises(ValueError, match="observation from seed 1 is not the episode.s: the dataset was collected with other env settings"):
+        module.drift(policy, episode, 1, 8)  # another seed's start
