@@ -83,7 +83,7 @@ def main():
     parser.add_argument("checkpoint", help="an H-GAR checkpoint of an ALOHA task")
     parser.add_argument("data", help="a dataset of that task (hgar collect)")
     parser.add_argument("--episodes", type=int, nargs="+", default=[0], help="episode indices in the dataset")
-    parser.add_argument("--steps", type=int, default=120, help="steps replayed per episode from its start")
+    parser.add_argument("--steps", type=int, default=120, help="steps replayed (with --closed-loop: played) per episode from its start")
     parser.add_argument("--closed-loop", action="store_true",
                         help="act in the env from each episode's seed and print the joints' drift from the demonstration")
     args = parser.parse_args()
