@@ -2,10 +2,13 @@
 the stochastic chain that ``hgar finetune`` collects with, at each std floor (``--min-std``).
 
     python examples/chain_noise_floor.py runs/pretrain/aloha_mouse_lowdim/checkpoint --floors 0 0.002 0.005 0.01 0.02
+    python examples/chain_noise_floor.py <checkpoint> --floors 0 0.005 --seeds 2 3 8 9 --repeats 3   # chosen seeds, 3 episodes each
 
 A floor at which the rollouts fail where the deterministic chain (floor 0) succeeds leaves PPO nothing to
 learn from; this is how the ALOHA recipe's floor was chosen (``finetune/recipes.py``). The episodes run in
-the fine-tuning chunk env, on seeds apart from the evaluation ranges (default 300000 on).
+the fine-tuning chunk env, on seeds apart from the evaluation ranges (default 300000 on), or on the
+seeds ``--seeds`` names (those a policy fails in ``hgar eval``, say: does the chain that fine-tuning
+collects with ever succeed there?), each played ``--repeats`` times with fresh noise.
 """
 
 import argparse
@@ -18,7 +21,7 @@ from finetune.dppo import ChainActor
 from hgar_policy.policy import HGARPolicy
 
 
-def success_at(checkpoint: str, floor: float, seeds: range, ft_steps: int) -> int:
+def success_at(checkpoint: str, floor: float, seeds, ft_steps: int) -> int:
     """Episodes of ``seeds`` that the chain, with its last ``ft_steps`` steps at std floor ``floor``, finishes."""
     actor = ChainActor(HGARPolicy.from_pretrained(checkpoint), ft_steps=ft_steps, eta=0.0, min_std=floor,
                        explore_frozen=False)
@@ -44,15 +47,21 @@ def main():
     parser.add_argument("--episodes", type=int, default=10, help="episodes per floor")
     parser.add_argument("--seed-start", type=int, default=300000, help="the first episode seed")
     parser.add_argument("--ft-steps", type=int, default=3, help="denoising steps with the floor (the recipes' 3)")
+    parser.add_argument("--seeds", type=int, nargs="+", help="these episode seeds instead of --seed-start/--episodes")
+    parser.add_argument("--repeats", type=int, default=1, help="episodes per seed, each with fresh noise")
     args = parser.parse_args()
-    if args.episodes < 1 or any(f < 0 for f in args.floors):
-        parser.error("--episodes must be at least 1 and every floor 0 or more")
+    if args.episodes < 1 or args.repeats < 1 or any(f < 0 for f in args.floors):
+        parser.error("--episodes and --repeats must be at least 1 and every floor 0 or more")
+    seeds = args.seeds or list(range(args.seed_start, args.seed_start + args.episodes))
+    named = " ".join(map(str, seeds)) if args.seeds else f"{seeds[0]}-{seeds[-1]}"
     torch.manual_seed(0)
-    seeds = range(args.seed_start, args.seed_start + args.episodes)
     for floor in args.floors:
-        wins = success_at(args.checkpoint, floor, seeds, args.ft_steps)
-        print(f"std floor {floor:g}: {wins}/{len(seeds)} episodes succeed (seeds {seeds.start}-{seeds.stop - 1})",
-              flush=True)
+        try:
+            wins = success_at(args.checkpoint, floor, seeds * args.repeats, args.ft_steps)
+        except (FileNotFoundError, ValueError) as err:
+            parser.error(str(err))
+        print(f"std floor {floor:g}: {wins}/{len(seeds) * args.repeats} episodes succeed (seeds {named}"
+              + (f", {args.repeats} each)" if args.repeats > 1 else ")"), flush=True)
 
 
 if __name__ == "__main__":

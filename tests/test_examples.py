@@ -235,3 +235,15 @@ def test_closed_loop_drift_is_zero_for_the_demonstrator_s_own_actions(tmp_path):
     assert per_chunk.max() > 0 and len(per_chunk) == 5 and succeeded is None and played == 40
     with pytest.raises(ValueError, match="observation from seed 1 is not the episode.s: the dataset was collected with other env settings"):
         module.drift(policy, episode, 1, 8)  # another seed's start
+
+
+def test_chain_noise_floor_plays_the_named_seeds_each_repeat(tmp_path):
+    ckpt = tiny_aloha_checkpoint(tmp_path / "ckpt", "HGAR-AlohaMouse-v0", lowdim_dim=14)
+    out = run_example("chain_noise_floor.py", ckpt, "--floors", "0", "0.005", "--seeds", "5", "6", "--repeats", "2",
+                      "--ft-steps", "1")
+    # an untrained policy never puts the mouse on its pad: 2 seeds x 2 repeats, per floor
+    assert out.splitlines() == ["std floor 0: 0/4 episodes succeed (seeds 5 6, 2 each)",
+                                "std floor 0.005: 0/4 episodes succeed (seeds 5 6, 2 each)"]
+    done = subprocess.run([sys.executable, "examples/chain_noise_floor.py", str(ckpt), "--ft-steps", "5"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "ft_steps must lie in [1, 2]" in done.stderr  # the tiny chain has 2 steps
