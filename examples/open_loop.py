@@ -47,11 +47,12 @@ def replay(policy: HGARPolicy, episode: dict, steps: int, seed: int = 0) -> np.n
     return np.array([np.mean(diffs[i:i + k]) for i in range(0, len(diffs), k)])
 
 
-def drift(policy: HGARPolicy, episode: dict, env_seed: int, steps: int, seed: int = 0) -> tuple[np.ndarray, int | None, int]:
-    """The largest |joint - the demonstrator's joint| per executed chunk while the policy acts in the env
-    from the episode's seed ``env_seed`` (over the demonstration's steps among the first ``steps``), and the
-    step at which the policy succeeded (None: it did not), and the steps played (``steps`` or fewer: the env's
-    limit or the success ends the episode)."""
+def drift(policy: HGARPolicy, episode: dict, env_seed: int, steps: int,
+          seed: int = 0) -> tuple[np.ndarray, int | None, int]:
+    """While the policy acts in the env from the episode's seed ``env_seed`` for up to ``steps`` steps: the
+    largest |joint - the demonstrator's joint| per executed chunk (over the demonstration's steps), the step
+    at which the policy succeeded (None: it did not) and the steps played (fewer than ``steps`` when the
+    success or the env's limit ends the episode)."""
     env = gym.make(policy.cfg.env_id, obs_type=policy.obs_type, **policy.cfg.env_kwargs)
     try:
         obs, _ = env.reset(seed=env_seed)
@@ -83,9 +84,10 @@ def main():
     parser.add_argument("checkpoint", help="an H-GAR checkpoint of an ALOHA task")
     parser.add_argument("data", help="a dataset of that task (hgar collect)")
     parser.add_argument("--episodes", type=int, nargs="+", default=[0], help="episode indices in the dataset")
-    parser.add_argument("--steps", type=int, default=120, help="steps replayed (with --closed-loop: played) per episode from its start")
+    parser.add_argument("--steps", type=int, default=120,
+                        help="steps replayed (with --closed-loop: played) per episode from its start")
     parser.add_argument("--closed-loop", action="store_true",
-                        help="act in the env from each episode's seed and print the joints' drift from the demonstration")
+                        help="act in the env from each episode's seed; print the joints' drift from the demonstration")
     args = parser.parse_args()
     try:
         policy = HGARPolicy.from_pretrained(args.checkpoint)

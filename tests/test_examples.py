@@ -220,10 +220,14 @@ def test_closed_loop_drift_is_zero_for_the_demonstrator_s_own_actions(tmp_path):
     policy = HGARPolicy.from_pretrained(tiny_aloha_checkpoint(tmp_path / "ckpt", "HGAR-AlohaMouse-v0", lowdim_dim=14))
 
     class Replay:  # the policy's interface, acting as the demonstrator did
-        cfg, obs_type = policy.cfg, policy.obs_type
-        t = 0
-        def reset(self, n): self.t = 0
-        def seed_env(self, i, seed): pass
+        cfg, obs_type, t = policy.cfg, policy.obs_type, 0
+
+        def reset(self, num_envs):
+            self.t = 0
+
+        def seed_env(self, i, seed):
+            pass
+
         def select_action(self, obs, episode_start):
             self.t += 1
             return episode["action"][self.t - 1]
@@ -233,7 +237,7 @@ def test_closed_loop_drift_is_zero_for_the_demonstrator_s_own_actions(tmp_path):
     assert per_chunk.tolist() == [0.0] * -(-T // 8) and succeeded == played == T  # the env replays it exactly
     per_chunk, succeeded, played = module.drift(policy, episode, 0, 40)
     assert per_chunk.max() > 0 and len(per_chunk) == 5 and succeeded is None and played == 40
-    with pytest.raises(ValueError, match="observation from seed 1 is not the episode.s: the dataset was collected with other env settings"):
+    with pytest.raises(ValueError, match="observation from seed 1 is not the episode.s: the dataset was collected"):
         module.drift(policy, episode, 1, 8)  # another seed's start
 
 
