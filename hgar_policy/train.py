@@ -93,11 +93,11 @@ class TrainArgs:
     steps: int = 7000
     """optimiser steps"""
     minutes: float | None = None
-    """stop early, with a checkpoint, after this many minutes of wall time (every stage counted); the learning rate's cosine decay then ends by this time too, whichever of --steps and --minutes runs out first"""
+    """stop early, with a checkpoint, after this many minutes of wall time"""
     batch_size: int = 64
     """windows per optimiser step"""
     lr: float | None = None
-    """peak learning rate (AdamW; linear warm-up, then cosine decay to 0 at --steps, or by --minutes where that comes first) (default: the preset's: 3e-4 for tiny and small, 1e-4 for paper)"""
+    """peak learning rate (AdamW; linear warm-up, then cosine decay to 0 at --steps) (default: the preset's: 3e-4 for tiny and small, 1e-4 for paper)"""
     weight_decay: float | None = None
     """AdamW weight decay (default: the preset's: 1e-6 for tiny and small, 0.02 for paper)"""
     warmup: int | None = None
@@ -172,19 +172,11 @@ class TrainArgs:
             raise ValueError(f"--text-encoder must be learned, minilm, minilm:<dir> or clip:<dir>, got {self.text_encoder!r}")
 
 
-def _step_progress(args: TrainArgs, step: int) -> float:
-    """How far the cosine decay has gone by ``step``, by steps alone: 0 until the warm-up ends, 1 at --steps."""
-    return min(1.0, max(0.0, (step - args.warmup) / max(1, args.steps - args.warmup)))
-
-
-def _lr_lambda(args: TrainArgs, time_progress=lambda: 0.0):
-    """The learning rate's factor at a step: a linear warm-up, then a cosine decay to 0 over the steps or
-    the time budget, whichever runs out first (``time_progress()``: the share of --minutes used, 0..1), so
-    that a run stopped by --minutes has decayed its rate as one that reached --steps would have."""
+def _lr_lambda(args: TrainArgs):
     def f(step):
         if step < args.warmup:
             return (step + 1) / args.warmup
-        progress = max(_step_progress(args, step), time_progress())
+        progress = (step - args.warmup) / max(1, args.steps - args.warmup)
         return 0.5 * (1 + math.cos(math.pi * min(progress, 1.0)))
     return f
 
@@ -316,8 +308,7 @@ class _Trainer:
         # fused: one kernel for every weight (3x faster than the per-weight loop on a CPU); same state dict
         self.optim = torch.optim.AdamW(self.trainable, lr=args.lr, betas=(0.9, 0.95), weight_decay=args.weight_decay,
                                        fused=torch.device(device).type in ("cpu", "cuda"))
-        self.time_progress = 0.0  # the share of --minutes used, set by the loop (_loop) before each step
-        self.sched = torch.optim.lr_scheduler.LambdaLR(self.optim, _lr_lambda(args, lambda: self.time_progress))
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.optim, _lr_lambda(args))
         rank = int(os.environ.get("RANK", 0))
         self.rng = np.random.default_rng([args.seed + 1, rank])  # each rank draws its own batches
         self.amp = autocast_dtype(args.amp, device)
@@ -536,17 +527,10 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
     writer = SummaryWriter(out / "tb", purge_step=resumed_at)
     bar = tqdm(total=args.steps, initial=t.step, desc="pretrain", disable=not args.progress, file=sys.stderr)
     last_val: dict = {}
-    # --minutes: the decay also runs on the time left to the loop, from where the steps had it (a resumed run
-    # picks its schedule up at its step and decays over its own --minutes)
-    loop_start, from_progress = time.perf_counter(), _step_progress(args, t.step)
-    deadline = start + 60 * args.minutes if args.minutes is not None else None
     t.policy.train()
     try:
         with StopAtStepEnd(" and saving a checkpoint") as stop:
             while t.step < args.steps:
-                if deadline is not None:
-                    share = (time.perf_counter() - loop_start) / max(1e-9, deadline - loop_start)
-                    t.time_progress = from_progress + (1 - from_progress) * min(1.0, share)
                 loss, info = t.train_step()
                 bar.update(1)
                 val = ""

@@ -284,38 +284,3 @@ def test_log_every_sets_the_rows_of_the_log_and_a_validation_adds_its_own(demo_p
     assert [r.split(",")[0] for r in rows] == ["step", "2", "3", "4", "6", "7"]
     with pytest.raises(ValueError, match="--log-every must be at least 1, got 0"):
         TrainArgs(data=str(demo_path), log_every=0)
-
-
-def test_the_learning_rate_decays_over_the_steps_or_the_minutes_whichever_run_out_first():
-    from hgar_policy.train import _lr_lambda
-
-    args = TrainArgs(data="d.zarr", steps=1_000, warmup=100)
-    by_steps = _lr_lambda(args)
-    assert by_steps(49) == 0.5 and by_steps(100) == 1.0 and by_steps(550) == pytest.approx(0.5) and by_steps(1_000) == 0.0
-    half_the_time = _lr_lambda(args, lambda: 0.5)
-    assert half_the_time(49) == 0.5  # the warm-up is the steps'
-    assert half_the_time(100) == pytest.approx(0.5)  # the time has gone further than the steps
-    assert half_the_time(900) == by_steps(900) < 0.5  # the steps have gone further than the time
-    assert _lr_lambda(args, lambda: 1.0)(150) == 0.0
-
-
-def test_a_run_stopped_by_its_minutes_has_decayed_its_learning_rate(demo_path, tmp_path, monkeypatch):
-    import csv
-    import types
-
-    import hgar_policy.train as train_module
-
-    now = [0.0]
-
-    def perf_counter():  # every reading of the trainer's clock is one second later
-        now[0] += 1.0
-        return now[0]
-
-    monkeypatch.setattr(train_module, "time", types.SimpleNamespace(perf_counter=perf_counter))
-    result = train(TrainArgs(data=str(demo_path), out=str(tmp_path / "run"), **{**SMALL, "steps": 10_000, "minutes": 1,
-                                                                                  "log_every": 1, "val_every": 10_000}))
-    with open(tmp_path / "run" / "log.csv") as f:
-        lr = [float(row["train/lr"]) for row in csv.DictReader(f)]
-    assert 5 < result["steps"] < 60  # stopped by the minute, far from its 10,000 steps
-    assert lr[-1] < 0.05 * TrainArgs(data="d.zarr").lr  # the steps alone would still be at the peak
-    assert all(b <= a for a, b in zip(lr[2:], lr[3:]))  # after the warm-up it only falls
