@@ -108,12 +108,35 @@ def fit_normalizer(demos: Demos, cfg: HGARConfig) -> Normalizer:
     return Normalizer.fit(arrays)
 
 
+def shift_tokens(tokens: np.ndarray, shift: int, cfg: HGARConfig, rng: np.random.Generator) -> np.ndarray:
+    """Random-shift augmentation of pixel tokens in latent space (DrQ's and Diffusion Policy's image shift,
+    applied to the VAE latents, which are encoded once): each window's latent grids, every frame and camera
+    of it alike, are padded by ``shift`` latent pixels (edge values) and cropped back at an offset drawn
+    per window, so that the past frames, the predicted future frames and the goal move together.
+    ``tokens`` (B, T, N, C p p) -> the same shape; offset ``shift`` in both axes is the identity."""
+    B, T, N, _ = tokens.shape
+    p, C = cfg.patch_size, cfg.latent_channels
+    per_image = (cfg.image_size // cfg.vae_downsample // p) ** 2
+    cams = N // per_image
+    g = int(round(per_image**0.5)) * p  # the latent grid's side
+    grid = tokens.reshape(B, T, cams, g // p, g // p, C, p, p).transpose(0, 1, 2, 5, 3, 6, 4, 7)
+    grid = grid.reshape(B, T, cams, C, g, g)
+    padded = np.pad(grid, [(0, 0)] * 4 + [(shift, shift)] * 2, mode="edge")
+    dy, dx = rng.integers(0, 2 * shift + 1, size=(2, B))
+    out = np.stack([padded[b, ..., dy[b] : dy[b] + g, dx[b] : dx[b] + g] for b in range(B)])
+    out = out.reshape(B, T, cams, C, g // p, p, g // p, p).transpose(0, 1, 2, 4, 6, 3, 5, 7)
+    return np.ascontiguousarray(out.reshape(tokens.shape))
+
+
 class TrainingData:
     def __init__(self, demos: Demos, cfg: HGARConfig, normalizer: Normalizer, episodes: np.ndarray,
-                 obs_tokens: np.ndarray | None = None):
+                 obs_tokens: np.ndarray | None = None, shift: int = 0):
         """``obs_tokens`` (T, N, Dt): per-step observation tokens (VAE latents for pixels); for lowdim
-        they are built here from the state."""
-        self.cfg, self.episodes = cfg, episodes
+        they are built here from the state. ``shift`` > 0: pixel batches drawn with a generator get the
+        random-shift augmentation (``shift_tokens``)."""
+        if shift and cfg.obs_mode != "pixels":
+            raise ValueError("the shift augmentation moves camera images: it needs --obs-mode pixels")
+        self.cfg, self.episodes, self.shift = cfg, episodes, shift
         norm = lambda key, a: normalizer.normalize(key, torch.as_tensor(a, dtype=torch.float32)).numpy()  # noqa: E731
         if obs_tokens is None:
             if cfg.obs_mode != "lowdim":
@@ -138,8 +161,11 @@ class TrainingData:
     def __len__(self) -> int:
         return len(self.windows)
 
-    def batch(self, index: np.ndarray, device="cpu") -> dict:
+    def batch(self, index: np.ndarray, device="cpu", rng: np.random.Generator | None = None) -> dict:
+        """The windows at ``index``; with ``rng`` and a shift, augmented (validation passes no rng)."""
         w = self.windows.get(index)
+        if self.shift and rng is not None:
+            w["tokens"] = shift_tokens(w["tokens"], self.shift, self.cfg, rng)
         To = self.cfg.n_obs_steps
         t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
         return {

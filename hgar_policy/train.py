@@ -108,6 +108,8 @@ class TrainArgs:
     """gradient norm clip"""
     patch_size: int = 0
     """pixels: latent patch per token (0: the preset's; tiny's 6 gives 4 tokens per 96 x 96 frame)"""
+    shift: int = 0
+    """pixels: random-shift augmentation, in latent pixels (one is 8 image pixels with the own VAE): each training window's latent grids, all its frames and cameras alike, padded by this many and cropped back at a random offset (0: none)"""
     vae_steps: int = 800
     """pixels: optimiser steps of the image tokeniser's own training (stage 1)"""
     vae_batch_size: int = 32
@@ -148,6 +150,7 @@ class TrainArgs:
             ("log_every", self.log_every >= 1, "at least 1"),
             ("val_episodes", 0 < self.val_episodes < 1, "in (0, 1)"), ("vae_steps", self.vae_steps >= 0, "0 or more"),
             ("vae_batch_size", self.vae_batch_size >= 1, "at least 1"), ("patch_size", self.patch_size >= 0, "0 or more"),
+            ("shift", self.shift >= 0, "0 or more"),
             ("minutes", self.minutes is None or self.minutes > 0, "positive"),
             ("bank_dropout", 0 <= self.bank_dropout < 1, "in [0, 1)"),
             ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
@@ -157,6 +160,8 @@ class TrainArgs:
         for name in ("bank_dropout", "bank_strategy", "bank_size"):
             if getattr(self, name) and not keeps_bank:
                 raise ValueError(f"--{name.replace('_', '-')} needs a memory bank, which --ablation {self.ablation} has not")
+        if self.shift and self.obs_mode != "pixels":
+            raise ValueError("--shift moves camera images: it is for --obs-mode pixels")
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
             raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
                              "keypoints already)")
@@ -318,7 +323,8 @@ class _Trainer:
 
     def train_step(self) -> tuple[torch.Tensor, dict]:
         args = self.args
-        batch = self.train_data.batch(self.rng.integers(0, len(self.train_data), args.batch_size), device=self.device)
+        batch = self.train_data.batch(self.rng.integers(0, len(self.train_data), args.batch_size), device=self.device,
+                                      rng=self.rng)
         with autocast(self.amp, self.device):
             loss, info = self.model(batch)
         self.optim.zero_grad(set_to_none=True)
@@ -499,7 +505,7 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
         tokens = np.concatenate([_per_step(encode_frames(policy.vae, im, cfg.patch_size, device), at)
                                  for im, at in cameras], axis=1)
         _say(f"encoded in {(time.perf_counter() - began) / 60:.1f} min; H-GAR's steps begin")
-    train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
+    train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens, shift=args.shift)
     val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
     ema = copy.deepcopy(policy).eval()
     for p in ema.parameters():
