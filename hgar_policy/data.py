@@ -114,18 +114,17 @@ def shift_tokens(tokens: np.ndarray, shift: int, cfg: HGARConfig, rng: np.random
     of it alike, are padded by ``shift`` latent pixels (edge values) and cropped back at an offset drawn
     per window, so that the past frames, the predicted future frames and the goal move together.
     ``tokens`` (B, T, N, C p p) -> the same shape; offset ``shift`` in both axes is the identity."""
-    B, T, N, _ = tokens.shape
-    p, C = cfg.patch_size, cfg.latent_channels
-    per_image = (cfg.image_size // cfg.vae_downsample // p) ** 2
-    cams = N // per_image
-    g = int(round(per_image**0.5)) * p  # the latent grid's side
-    grid = tokens.reshape(B, T, cams, g // p, g // p, C, p, p).transpose(0, 1, 2, 5, 3, 6, 4, 7)
-    grid = grid.reshape(B, T, cams, C, g, g)
-    padded = np.pad(grid, [(0, 0)] * 4 + [(shift, shift)] * 2, mode="edge")
+    from hgar_policy.vae import patchify, unpatchify
+
+    B, T, N, D = tokens.shape
+    per_image = (cfg.image_size // cfg.vae_downsample // cfg.patch_size) ** 2
+    images = torch.from_numpy(tokens).reshape(-1, per_image, D)  # (B T cams, tokens per image, C p p)
+    grids = unpatchify(images, cfg.patch_size, cfg.latent_channels)
+    g = grids.shape[-1]
+    padded = torch.nn.functional.pad(grids.reshape(B, -1, g, g), (shift,) * 4, mode="replicate")
     dy, dx = rng.integers(0, 2 * shift + 1, size=(2, B))
-    out = np.stack([padded[b, ..., dy[b] : dy[b] + g, dx[b] : dx[b] + g] for b in range(B)])
-    out = out.reshape(B, T, cams, C, g // p, p, g // p, p).transpose(0, 1, 2, 4, 6, 3, 5, 7)
-    return np.ascontiguousarray(out.reshape(tokens.shape))
+    out = torch.stack([padded[b, :, dy[b] : dy[b] + g, dx[b] : dx[b] + g] for b in range(B)])
+    return patchify(out.reshape(grids.shape), cfg.patch_size).reshape(tokens.shape).numpy()
 
 
 class TrainingData:
