@@ -16,6 +16,7 @@ from hgar_env.dataset import Demos, Windows
 from hgar_env.pusht_m import keypoints_in_goal_frame, to_goal_frame
 from hgar_policy.config import HGARConfig
 from hgar_policy.normalize import Normalizer
+from hgar_policy.vae import patchify, unpatchify
 
 
 # where each camera's frames are in a dataset (hgar_env.collect): PushT's one image and ALOHA's top camera
@@ -114,8 +115,6 @@ def shift_tokens(tokens: np.ndarray, shift: int, cfg: HGARConfig, rng: np.random
     of it alike, are padded by ``shift`` latent pixels (edge values) and cropped back at an offset drawn
     per window, so that the past frames, the predicted future frames and the goal move together.
     ``tokens`` (B, T, N, C p p) -> the same shape; offset ``shift`` in both axes is the identity."""
-    from hgar_policy.vae import patchify, unpatchify
-
     B, T, N, D = tokens.shape
     per_image = (cfg.image_size // cfg.vae_downsample // cfg.patch_size) ** 2
     images = torch.from_numpy(tokens).reshape(-1, per_image, D)  # (B T cams, tokens per image, C p p)
