@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from hgar_env.errors import UserError
 import hgar_env
 from hgar_policy.config import HGARConfig
 from hgar_policy.memory import MemoryBank
@@ -126,7 +127,7 @@ class ChunkEnv(gym.Env):
         """``policy``: an ``HGARPolicy`` or a ``BankEncoder`` (only the config, normaliser and frozen chunk
         encoder are used); ``seeds``: (first, stride) of the episode seeds (the module docstring)."""
         if reward not in REWARDS:
-            raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
+            raise UserError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
         cfg = policy.cfg
         self.cfg, self.reward_mode = cfg, reward
         self.policy = policy
@@ -153,8 +154,8 @@ class ChunkEnv(gym.Env):
         self._t = 0
         obs, info = self.env.reset(seed=0)
         if reward == "progress" and potential(info) is None:
-            raise ValueError(f"reward 'progress' needs the task's progress (PushT's coverage, ALOHA's stages), "
-                             f"which {env_id} does not give")
+            raise UserError(f"reward 'progress' needs the task's progress (PushT's coverage, ALOHA's stages), "
+                            f"which {env_id} does not give")
         self._phi = 0.0
         self.stage_names = tuple(info.get("stages") or ())  # an ALOHA task's stages, in order; () elsewhere
         self.privileged = privileged_state(obs, info) is not None  # else the state is the time left alone
@@ -206,7 +207,7 @@ class ChunkEnv(gym.Env):
     def step(self, chunk):
         chunk = np.asarray(chunk, dtype=np.float32)
         if chunk.shape != self.action_space.shape:
-            raise ValueError(f"a chunk has shape {self.action_space.shape}, got {chunk.shape}")
+            raise UserError(f"a chunk has shape {self.action_space.shape}, got {chunk.shape}")
         total, success, executed = 0.0, False, 0
         self._stepped = True
         for action in chunk:

@@ -28,6 +28,7 @@ import torch.nn as nn
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
+from hgar_env.errors import UserError
 from hgar_policy.diffusion import log_prob_elements
 from hgar_policy.memory import MemoryBank
 from hgar_policy.model import refiner_eps_fn, step_floors
@@ -55,15 +56,15 @@ class ChainActor(nn.Module):
         self.autocast = autocast
         cfg = policy.cfg
         if not cfg.use_iaar:
-            raise ValueError("this checkpoint has no refiner (use_iaar is off): there is nothing to fine-tune")
+            raise UserError("this checkpoint has no refiner (use_iaar is off): there is nothing to fine-tune")
         unknown = set(trainable) - set(TRAINABLE)
         if unknown or not trainable:
-            raise ValueError(f"trainable must be a non-empty subset of {TRAINABLE}, got {trainable}")
+            raise UserError(f"trainable must be a non-empty subset of {TRAINABLE}, got {trainable}")
         self.policy, self.cfg = policy, cfg
         self.n_steps = cfg.sample_steps
         self.ft_steps = self.n_steps if ft_steps is None else ft_steps
         if not 1 <= self.ft_steps <= self.n_steps:
-            raise ValueError(f"ft_steps must lie in [1, {self.n_steps}] (the sampling steps), got {self.ft_steps}")
+            raise UserError(f"ft_steps must lie in [1, {self.n_steps}] (the sampling steps), got {self.ft_steps}")
         self.eta, self.min_std, self.noise_clip = eta, min_std, noise_clip
         for p in policy.parameters():
             p.requires_grad_(False)
@@ -74,8 +75,8 @@ class ChainActor(nn.Module):
         # carries it: resuming, or fine-tuning it again, keeps the pretrained one)
         frozen = cfg.frozen_refiner_steps
         if frozen and frozen != self.n_steps - self.ft_steps:
-            raise ValueError(f"this checkpoint was fine-tuned on its last {self.n_steps - frozen} denoising steps; "
-                             f"ft_steps must stay {self.n_steps - frozen}, got {self.ft_steps}")
+            raise UserError(f"this checkpoint was fine-tuned on its last {self.n_steps - frozen} denoising steps; "
+                            f"ft_steps must stay {self.n_steps - frozen}, got {self.ft_steps}")
         net = policy.net
         self.base_iaar = copy.deepcopy(net.base_iaar if frozen else net.iaar).requires_grad_(False)
         self.base_head = copy.deepcopy(net.base_fine_head if frozen else net.fine_head).requires_grad_(False)
@@ -236,34 +237,19 @@ class Critic(nn.Module):
         return TensorDictModule(self, in_keys=list(self.in_keys), out_keys=["state_value"])
 
 
-def step_clips(k: int, clip: float, base: float | None = None, rate: float = 3.0) -> torch.Tensor:
-    """The ratio clip of each of the k fine-tuned denoising steps, first to last: ``clip`` at every step,
-    or DPPO's exponential schedule from ``base`` (the first) to ``clip`` (the last)."""
-    if base is None or k == 1:
-        return torch.full((k,), float(clip))
-    t = torch.arange(k, dtype=torch.float64) / (k - 1)
-    return (base + (clip - base) * torch.expm1(rate * t) / math.expm1(rate)).float()
-
-
 class DPPOLoss(LossModule):
     """PPO's clipped surrogate applied to each fine-tuned denoising step with the chunk's advantage, and
     the critic's squared error. Reads ``advantage`` and ``value_target`` (from torchrl's GAE)."""
 
-    def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, normalize_advantage: bool = True,
-                 step_discount: float = 1.0, clip_base: float | None = None, clip_rate: float = 3.0):
+    def __init__(self, actor: ChainActor, critic: Critic, clip_epsilon: float = 0.01, normalize_advantage: bool = True):
         """The critic's loss is its plain squared error: actor and critic have their own optimisers (and
-        learning rates), so a weight on it would only rescale the critic's gradient before AdamW.
-        ``step_discount`` is DPPO's denoising discount: fine-tuned step k of K (the last is K - 1) has its
-        surrogate weighted by step_discount ** (K - 1 - k), so the early, noisier steps move less.
-        ``clip_base`` is DPPO's per-step clip schedule: step k clips its ratio at clip_base + (clip_epsilon
-        - clip_base) * (exp(clip_rate t) - 1) / (exp(clip_rate) - 1), t = k / (K - 1), rising from
-        clip_base at the first fine-tuned step to clip_epsilon at the last (None: clip_epsilon at all)."""
+        learning rates), so a weight on it would only rescale the critic's gradient before AdamW. Every
+        fine-tuned denoising step clips its ratio at ``clip_epsilon`` and weighs alike (DPPO's per-step
+        clip schedule and denoising discount were measured to change nothing here: docs/results.md)."""
         super().__init__()
         self.actor, self.critic = actor, critic
         self.normalize_advantage = normalize_advantage
-        K = actor.ft_steps
-        self.register_buffer("step_weights", step_discount ** torch.arange(K - 1, -1, -1, dtype=torch.float32))
-        self.register_buffer("step_clips", step_clips(K, clip_epsilon, clip_base, clip_rate))
+        self.clip_epsilon = clip_epsilon
 
     def forward(self, td: TensorDictBase) -> TensorDict:
         adv = td["advantage"].reshape(-1, 1)  # (B, 1): one per chunk, shared by its denoising steps
@@ -272,58 +258,15 @@ class DPPOLoss(LossModule):
         new = self.actor.chain_log_prob(td)  # (B, K)
         log_ratio = new - td["sample_log_prob"]
         ratio = log_ratio.exp()
-        clips = self.step_clips.to(ratio.device)  # (K,): each step's own range
-        surrogate = torch.min(ratio * adv, torch.minimum(torch.maximum(ratio, 1 - clips), 1 + clips) * adv)
-        surrogate = surrogate * self.step_weights.to(surrogate.device)  # (B, K)
+        clip = self.clip_epsilon
+        surrogate = torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)  # (B, K)
         value = self.critic(*(td[k] for k in self.critic.in_keys))
         loss_critic = ((value - td["value_target"]) ** 2).mean()
         with torch.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()
-            clip_fraction = ((ratio - 1).abs() > clips).float().mean()
+            clip_fraction = ((ratio - 1).abs() > clip).float().mean()
             target = td["value_target"]  # explained variance: 1 is a perfect critic, 0 a constant one
             explained = 1 - (target - value).var() / target.var().clamp(min=1e-8)
         return TensorDict({"loss_objective": -surrogate.mean(), "loss_critic": loss_critic,
                            "kl_approx": kl, "clip_fraction": clip_fraction, "value_mse": loss_critic.detach(),
                            "value_explained_variance": explained}, [])
-
-
-class ReturnScaler:
-    """DPPO's reward scaling: each reward divided by the running standard deviation of the envs'
-    discounted returns (no mean taken off, so a reward keeps its sign), clipped at +-``clip``; an env's
-    return restarts where its episode ends. ``state_dict`` goes into the fine-tuning checkpoint, so a
-    resumed run scales as the uninterrupted one would."""
-
-    def __init__(self, n_envs: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
-        self.gamma, self.clip, self.eps = gamma, clip, eps
-        self.ret = torch.zeros(n_envs, dtype=torch.float64)
-        self.stats = torch.tensor([1e-4, 0.0, 1.0], dtype=torch.float64)  # count, mean, var: a vanishing prior
-
-    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
-        """(envs, T) rewards and done flags in time order -> the rewards scaled (same shape and dtype)."""
-        returns = []
-        for t in range(reward.shape[1]):
-            self.ret = self.ret * self.gamma + reward[:, t].double().cpu()
-            returns.append(self.ret.clone())
-            self.ret = self.ret * (~done[:, t].bool().cpu()).double()
-        self._merge(torch.cat(returns))
-        return (reward / math.sqrt(float(self.stats[2]) + self.eps)).clamp(-self.clip, self.clip)
-
-    def _merge(self, x: torch.Tensor) -> None:  # the batch's mean and variance into the running ones
-        count, mean, var = (float(v) for v in self.stats)
-        n, m, v = x.numel(), float(x.mean()), float(x.var(unbiased=False))
-        total, delta = count + n, m - mean
-        self.stats = torch.tensor([total, mean + delta * n / total,
-                                   (var * count + v * n + delta**2 * count * n / total) / total], dtype=torch.float64)
-
-    @property
-    def std(self) -> float:
-        return math.sqrt(float(self.stats[2]))
-
-    def state_dict(self) -> dict:
-        return {"ret": self.ret.clone(), "stats": self.stats.clone()}
-
-    def load_state_dict(self, state: dict) -> None:
-        if state["ret"].shape != self.ret.shape:
-            raise ValueError(f"the reward scaler kept {state['ret'].numel()} envs' returns, not {self.ret.numel()}")
-        self.ret, self.stats = state["ret"].clone(), state["stats"].clone()
-

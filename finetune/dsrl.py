@@ -35,6 +35,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
+from hgar_env.errors import UserError
 from finetune.chunk_env import ChunkEnv
 from hgar_policy.memory import MemoryBank
 from hgar_policy.policy import HGARPolicy
@@ -86,10 +87,10 @@ class SteerVecEnv(VecEnv):
     def __init__(self, policy: HGARPolicy, task: str | None, num_envs: int, reward: str = "progress",
                  noise_bound: float = 1.5, first_seed: int = 0, max_episode_steps: int | None = None):
         if policy.cfg.obs_mode != "lowdim":
-            raise ValueError("DSRL here steers low-dim policies (its noise policy reads the low-dim observation); "
-                             f"this checkpoint reads {policy.cfg.obs_mode}")
+            raise UserError("DSRL here steers low-dim policies (its noise policy reads the low-dim observation); "
+                            f"this checkpoint reads {policy.cfg.obs_mode}")
         if noise_bound <= 0:
-            raise ValueError(f"noise_bound must be positive, got {noise_bound}")
+            raise UserError(f"noise_bound must be positive, got {noise_bound}")
         self.policy, self.bound = policy, noise_bound
         cfg = policy.cfg
         self.envs = [ChunkEnv(policy, task, reward, max_episode_steps, seeds=(first_seed + i, num_envs))
@@ -222,9 +223,9 @@ class DSRLArgs:
 
     def __post_init__(self):
         if self.minutes <= 0 or (self.env_steps is not None and self.env_steps <= 0):
-            raise ValueError("minutes and env_steps must be positive")
+            raise UserError("minutes and env_steps must be positive")
         if self.num_envs < 1 or self.batch_size < 1 or self.updates_per_chunk <= 0 or self.ent_coef <= 0:
-            raise ValueError("num_envs, batch_size, updates_per_chunk and ent_coef must be positive")
+            raise UserError("num_envs, batch_size, updates_per_chunk and ent_coef must be positive")
 
 
 class _Progress(BaseCallback):

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from hgar_env.errors import UserError
 import hgar_env
 from finetune.chunk_env import privileged_state
 from hgar_policy.policy import HGARPolicy
@@ -35,7 +36,7 @@ class ResidualEnv(gym.Env):
     def __init__(self, policy: HGARPolicy, task: str | None = None, scale: float = 0.1,
                  max_episode_steps: int | None = None, seed: int = 0):
         if not 0 < scale <= 1:
-            raise ValueError(f"scale must lie in (0, 1], got {scale}")
+            raise UserError(f"scale must lie in (0, 1], got {scale}")
         self.policy, self.scale = policy.eval(), float(scale)
         kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
         self.env = gym.make(hgar_env.env_id(task) if task else policy.cfg.env_id, obs_type=policy.obs_type, **kwargs)
@@ -54,7 +55,7 @@ class ResidualEnv(gym.Env):
             return self.policy.normalizer.normalize("obs", x)[0].numpy()
         state = privileged_state(info)
         if state is None:
-            raise ValueError("a pixel policy's residual needs a privileged state in info (PushT's poses)")
+            raise UserError("a pixel policy's residual needs a privileged state in info (PushT's poses)")
         return state
 
     def _observe(self, start: bool) -> np.ndarray:
@@ -74,7 +75,7 @@ class ResidualEnv(gym.Env):
     def step(self, residual):
         r = np.asarray(residual, dtype=np.float32)
         if r.shape != self.action_space.shape or not np.isfinite(r).all():
-            raise ValueError(f"a residual is {self.action_space.shape} finite numbers, got {r}")
+            raise UserError(f"a residual is {self.action_space.shape} finite numbers, got {r}")
         lo, hi = (v.numpy() for v in self.policy.normalizer.stats["action"])
         base = self._base.numpy()
         action = np.clip(base + self.scale * r * (hi - lo) / 2, lo, hi).astype(np.float32)

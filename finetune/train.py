@@ -29,10 +29,14 @@ from typing import Literal
 import numpy as np
 import torch
 
+from hgar_env.errors import MissingInputError, UserError
+
 STATE = "finetune_state.pt"
 BEST = "selection.json"  # in best/: the iteration it holds and what chose it
 # settings a resumed run may change: budgets, evaluation cadence and display
 RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "iterations", "eval_every", "progress"}
+# options removed once measured to give nothing (docs/results.md), with the value that turned each off
+REMOVED_OPTIONS = {"clip_base": None, "step_discount": 1.0, "reward_scale": False}
 LOG_COLUMNS = ["iteration", "time/elapsed_s", "train/env_steps", "train/chunks", "train/episodes",
                "train/success_rate", "train/return", "train/reward_per_chunk", "train/kl", "train/clip_fraction",
                "train/value_mse", "train/value_ev", "eval/success_rate", "eval/score",
@@ -90,12 +94,6 @@ class FinetuneArgs:
     """GAE lambda (default: the recipe's)"""
     clip_epsilon: float | None = None
     """PPO ratio clip (default: the recipe's)"""
-    clip_base: float | None = None
-    """DPPO's per-step clip schedule: fine-tuned denoising step k of K clips its ratio at clip_base + (clip_epsilon - clip_base) * (exp(3 t) - 1) / (exp(3) - 1), t = k / (K - 1), so the early, noisier steps move least and the last step gets --clip-epsilon (DPPO: 0.001) (none: --clip-epsilon at every step)"""
-    step_discount: float = 1.0
-    """DPPO's denoising discount: fine-tuned denoising step k of K weighs step_discount ** (K - 1 - k) in the surrogate (1: all alike)"""
-    reward_scale: bool = False
-    """DPPO's reward scaling: the critic and GAE see each reward divided by the running std of the envs' discounted returns (the log keeps the env's rewards)"""
     target_kl: float | None = None
     """stop an iteration's PPO epochs at the first minibatch whose approximate KL to the rollout's chain exceeds this (none: every epoch runs)"""
     grad_clip: float = 1.0
@@ -142,14 +140,14 @@ class FinetuneArgs:
                  "num_collectors": at_least_1, "epochs": at_least_1, "minibatch": at_least_1, "ft_steps": at_least_1,
                  "eta": zero_or_more, "min_std": zero_or_more, "noise_clip": positive, "actor_lr": positive,
                  "critic_lr": positive, "gamma": (lambda v: 0 < v <= 1, "in (0, 1]"), "lmbda": unit,
-                 "clip_epsilon": positive, "clip_base": positive, "step_discount": (lambda v: 0 < v <= 1, "in (0, 1]"), "target_kl": positive,
+                 "clip_epsilon": positive, "target_kl": positive,
                  "critic_warmup": zero_or_more, "eval_every": zero_or_more,
                  "eval_episodes": at_least_1, "eval_envs": at_least_1, "max_episode_steps": at_least_1,
                  "minutes": positive, "bank_size": (lambda v: v >= 2, "at least 2")}
         for name, (ok, valid) in rules.items():
             value = getattr(self, name)
             if value is not None and not ok(value):
-                raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {value}")
+                raise UserError(f"--{name.replace('_', '-')} must be {valid}, got {value}")
 
     def with_recipe(self, env_id: str):
         """These settings with those left to the recipe (None) taken from ``env_id``'s; and the recipe."""
@@ -202,9 +200,6 @@ class _Run:
         slots = args.num_collectors * args.num_envs
         # each env slot's next episode seed (the one it is playing, if unfinished): a resumed run starts there
         self.seeds = SEED_BASE * (args.seed + 1) + np.arange(slots)
-        from finetune.dppo import ReturnScaler
-
-        self.scaler = ReturnScaler(slots, args.gamma) if args.reward_scale else None
 
     def note_seeds(self, batch) -> None:
         """After collecting ``batch`` (slots, T): each slot's episode at its end, or the next if it ended."""
@@ -230,8 +225,7 @@ class _Run:
                     "base_head": self.actor.base_head.state_dict(), "actor_optim": self.actor_optim.state_dict(),
                     "critic_optim": self.critic_optim.state_dict(), "torch_rng": torch.get_rng_state(),
                     "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames),
-                    "episode_seeds": torch.as_tensor(self.seeds),
-                    **({"reward_scaler": self.scaler.state_dict()} if self.scaler else {})}, tmp / STATE)
+                    "episode_seeds": torch.as_tensor(self.seeds)}, tmp / STATE)
         replace_dir(tmp, self.out / "checkpoint")
 
     def keep_if_best(self, metrics: dict) -> None:
@@ -264,15 +258,13 @@ class _Run:
         self.critic_optim.load_state_dict(state["critic_optim"])
         torch.set_rng_state(state["torch_rng"])
         self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
-        if self.scaler is not None and "reward_scaler" in state:  # absent from runs saved before the option
-            self.scaler.load_state_dict(state["reward_scaler"])
 
     def resume_seeds(self, state: dict) -> None:
         """The episode seeds each env slot of the resumed run stopped at (before its collector is made)."""
         seeds = state["episode_seeds"].numpy().astype(np.int64)
         if len(seeds) != len(self.seeds):
-            raise ValueError(f"the run collected on {len(seeds)} envs; --num-envs x --num-collectors must stay "
-                             f"{len(seeds)} to resume it")
+            raise UserError(f"the run collected on {len(seeds)} envs; --num-envs x --num-collectors must stay "
+                            f"{len(seeds)} to resume it")
         self.seeds = seeds
 
     def evaluate(self) -> dict:
@@ -323,9 +315,9 @@ def _collector(args: FinetuneArgs, run: _Run):
         if not _atomic_weight_sync():
             import torchrl
 
-            raise ValueError(f"--num-collectors {args.num_collectors} needs torchrl 0.15's atomic weight sync, so that "
-                             f"no worker acts with half-updated weights; this environment has torchrl {torchrl.__version__} "
-                             "(LeRobot's venv: torch 2.10 gets torchrl 0.14). Use --num-collectors 1")
+            raise UserError(f"--num-collectors {args.num_collectors} needs torchrl 0.15's atomic weight sync, so that "
+                            f"no worker acts with half-updated weights; this environment has torchrl {torchrl.__version__} "
+                            "(LeRobot's venv: torch 2.10 gets torchrl 0.14). Use --num-collectors 1")
 
         # workers act with the weights of the last update_policy_weights_(), never a half-updated mix
         collector = Collector(env_fns, run.actor, num_collectors=args.num_collectors, sync=True,
@@ -350,11 +342,6 @@ def _update(args: FinetuneArgs, run: _Run, batch, gae, buffer, loss_fn):
     if not (torch.isfinite(batch["next", "reward"]).all() and torch.isfinite(batch["next", "env_reward"]).all()):
         raise FloatingPointError("the env returned a non-finite reward")
     with torch.no_grad():
-        if run.scaler is not None:  # GAE reads the scaled rewards (_learner); the log the env's own
-            slots = len(run.seeds)
-            reward = batch["next", "reward"]
-            batch["next", "scaled_reward"] = run.scaler(reward.reshape(slots, -1),
-                                                        batch["next", "done"].reshape(slots, -1)).reshape(reward.shape)
         gae(batch)  # over (envs, time): advantages run along each env's chunks
         batch = batch.reshape(-1)
         if actor.autocast is not None:  # bf16 rounds the rollout's (small-batch) log-probs apart from
@@ -463,12 +450,9 @@ def _learner(args: FinetuneArgs, run: _Run, device: str):
 
     gae = GAE(gamma=args.gamma, lmbda=args.lmbda, value_network=run.critic.module(), average_gae=False,
               deactivate_vmap=True)
-    if args.reward_scale:
-        gae.set_keys(reward="scaled_reward")
     buffer = ReplayBuffer(storage=LazyTensorStorage(args.frames_per_batch, device=device),
                           sampler=SamplerWithoutReplacement(), batch_size=args.minibatch)
-    return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon, step_discount=args.step_discount,
-                                    clip_base=args.clip_base)
+    return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon)
 
 
 def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
@@ -480,7 +464,7 @@ def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
     if args.ft_steps is None and cfg.frozen_refiner_steps:  # fine-tuned before: the same last steps again
         args = replace(args, ft_steps=cfg.sample_steps - cfg.frozen_refiner_steps)
     if args.ft_steps is not None and args.ft_steps > cfg.sample_steps:
-        raise ValueError(f"--ft-steps {args.ft_steps} exceeds the checkpoint's {cfg.sample_steps} denoising steps")
+        raise UserError(f"--ft-steps {args.ft_steps} exceeds the checkpoint's {cfg.sample_steps} denoising steps")
     filled, recipe = args.with_recipe(env_id)
     if recipe.settings.get("ft_steps", 0) > cfg.sample_steps and args.ft_steps is None:
         filled = replace(filled, ft_steps=cfg.sample_steps)
@@ -510,9 +494,9 @@ def train(args: FinetuneArgs) -> dict:
     out = Path(args.out)
     source = out / "checkpoint" if args.resume else Path(args.checkpoint)
     if not (source / "config.json").exists():
-        raise FileNotFoundError(f"no H-GAR checkpoint at {source} (--checkpoint)")
+        raise MissingInputError(f"no H-GAR checkpoint at {source} (--checkpoint)")
     args = _with_recipe(args, source)
-    start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES)
+    start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES, REMOVED_OPTIONS)
     device = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)

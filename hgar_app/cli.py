@@ -4,10 +4,12 @@ A subcommand is a typed arguments dataclass and the function that runs it, both 
 the work (``hgar_env.collect``, ``hgar_policy.train``, ``finetune.train``, ...). This module turns every
 such dataclass into an ``argparse`` parser once (``build_parser``): a field's type gives the option's
 kind, its ``Literal`` values the choices, its default the default (a field without one is required) and
-the string literal under it (its attribute docstring) the help. It imports a subcommand's module only
-when that subcommand runs, so ``hgar collect`` never loads torch, and it owns what every command does
-alike: a mistake on the command line or in the inputs ends in one line on stderr and exit status 2;
-Ctrl-C, or SIGTERM (a job scheduler's notice), ends in one line saying what was kept, exit status 130.
+the string literal under it (its attribute docstring) the help; the fields the dataclass names in
+``COMMON`` come first, the rest under "advanced options". It imports a subcommand's module only when that
+subcommand runs, so ``hgar collect`` never loads torch, and it owns what every command does alike: a
+mistake on the command line or in the inputs (``hgar_env.errors.UserError``) ends in one line on stderr
+and exit status 2; Ctrl-C, or SIGTERM (a job scheduler's notice), ends in one line saying what was kept,
+exit status 130; any other exception is a bug and shows its traceback.
 
     python -m hgar_app.cli pretrain ...     # the same as ``hgar pretrain ...`` (torchrun runs it so)
 """
@@ -27,6 +29,8 @@ import textwrap
 import types
 import typing
 from typing import Literal
+
+from hgar_env.errors import UserError
 
 # subcommand -> (module, arguments dataclass, function run with it, one-line help)
 COMMANDS = {
@@ -121,7 +125,7 @@ def parse(cls: type, argv: list[str], prog: str, description: str = ""):
     parser = build_parser(cls, prog, description)
     try:
         return cls(**vars(parser.parse_args(argv)))
-    except ValueError as err:  # the dataclass's own checks (__post_init__)
+    except UserError as err:  # the dataclass's own checks (__post_init__)
         parser.exit(2, f"{prog}: {err}\n")
 
 
@@ -171,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as stop:  # the command's own message says what it kept
         print(f"\n{prog}: interrupted; {stop or 'nothing was kept'}", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError) as err:  # a bad input found once the work began (a dataset, a checkpoint)
+    except UserError as err:  # a bad input found once the work began (a dataset, a checkpoint)
         print(f"{prog}: {err}", file=sys.stderr)
         return 2
 

@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
+from hgar_env.errors import UserError
+
 
 class RunState:
     """``<out>/<file>``: a pipeline's settings and its stages done, rewritten atomically. A directory that
@@ -23,11 +25,11 @@ class RunState:
         if out.exists() and any(out.iterdir()):
             saved = json.loads(self.file.read_text()) if self.file.exists() else None
             if saved is None:  # not ours: never removed, even with --overwrite
-                raise ValueError(f"{out} is not empty and holds no {kind}; give another --out")
+                raise UserError(f"{out} is not empty and holds no {kind}; give another --out")
             if overwrite:
                 shutil.rmtree(out)
             elif saved["settings"] != want:
-                raise ValueError(self._refusal(out, saved["settings"], want))
+                raise UserError(self._refusal(out, saved["settings"], want))
         out.mkdir(parents=True, exist_ok=True)
         self.done: dict = json.loads(self.file.read_text())["done"] if self.file.exists() else {}
         self.settings = want
@@ -120,7 +122,7 @@ def collect_stage(task: str, episodes: int, data: Path) -> None:
         demos = dataset.load(data)
         if demos.n_episodes == episodes and demos.attrs.get("task") == task:
             return
-        raise ValueError(f"{data} holds another dataset ({demos.n_episodes} episodes of {demos.attrs.get('task')})")
+        raise UserError(f"{data} holds another dataset ({demos.n_episodes} episodes of {demos.attrs.get('task')})")
     collect(task, episodes, data)
 
 

@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
 
+from hgar_env.errors import UserError
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 STATE_FILE = "study.json"
@@ -150,14 +151,14 @@ class StudyArgs:
         self.episodes = self.episodes or b.episodes
         for name in ("steps", "demos", "episodes", "num_envs"):
             if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+                raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
         if self.lerobot_steps < 0 or (self.lerobot_steps and "table1" not in COMBINED.get(self.name, (self.name,))):
-            raise ValueError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 and paper "
-                             f"only (got {self.lerobot_steps} for {self.name})")
+            raise UserError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 and paper "
+                            f"only (got {self.lerobot_steps} for {self.name})")
         from hgar_policy.train import goal_frame_applies
 
         if self.goal_frame and not goal_frame_applies(self.task, self.obs_mode):
-            raise ValueError("--goal-frame is for --obs-mode lowdim on pusht-m")
+            raise UserError("--goal-frame is for --obs-mode lowdim on pusht-m")
         if self.goal_frame is None:
             self.goal_frame = goal_frame_applies(self.task, self.obs_mode)
         if self.out is None:
@@ -238,7 +239,7 @@ def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], l
     with open(log, mode) as f:
         done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     if done.returncode != 0:
-        raise ValueError(f"lerobot-train failed (exit {done.returncode}); its output is in {log}")
+        raise UserError(f"lerobot-train failed (exit {done.returncode}); its output is in {log}")
     last = (out / "checkpoints" / "last").resolve()
     for old in (out / "checkpoints").iterdir():
         if old.is_dir() and not old.is_symlink() and old.resolve() != last:

@@ -3,6 +3,7 @@
 import functools
 
 from gymnasium.envs.registration import register, registry
+from hgar_env.errors import UserError
 
 # Short task names used on the command line -> registered ids.
 TASKS = {
@@ -58,7 +59,7 @@ def env_id(task: str) -> str:
     if task in TASKS:
         return TASKS[task]
     valid = ", ".join([*TASKS, *_ENTRY_POINTS])
-    raise ValueError(f"unknown task {task!r}; valid: {valid}")
+    raise UserError(f"unknown task {task!r}; valid: {valid}")
 
 
 def task_name(env_id: str) -> str:
@@ -74,6 +75,13 @@ def task_instruction(task: str) -> str:
 
     module, cls = _ENTRY_POINTS[env_id(task)].split(":")
     return getattr(importlib.import_module(module), cls).instruction
+
+
+def image_kwargs(env_id: str, size: int) -> dict:
+    """The ``gym.make`` keywords that give ``env_id``'s camera images ``size`` x ``size`` pixels."""
+    if env_id in ALOHA_IDS:
+        return {"image_size": size}
+    return {"observation_width": size, "observation_height": size}
 
 
 def make_expert(task: str, **kwargs):

@@ -19,6 +19,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from hgar_env.errors import UserError
 import hgar_env
 from hgar_env import dataset
 from hgar_env import pusht_geometry as geom
@@ -120,11 +121,11 @@ def record_aloha_episode(env: gym.Env, expert, seed: int, perturb=lambda a: a) -
 
 def _make_env(env_id: str, obs_size: int, randomize: bool) -> gym.Env:
     if is_aloha(env_id):
-        return gym.make(env_id, image_size=obs_size, environment_state=True,
+        return gym.make(env_id, environment_state=True, **hgar_env.image_kwargs(env_id, obs_size),
                         **({"randomize": True} if randomize else {}))
     if randomize:
-        raise ValueError(f"{env_id} has no randomisation option (--randomize: ALOHA placement and drawer)")
-    return gym.make(env_id, obs_type="pixels_agent_pos", observation_width=obs_size, observation_height=obs_size)
+        raise UserError(f"{env_id} has no randomisation option (--randomize: ALOHA placement and drawer)")
+    return gym.make(env_id, obs_type="pixels_agent_pos", **hgar_env.image_kwargs(env_id, obs_size))
 
 
 def _conventions(env, env_id: str) -> dict:
@@ -156,7 +157,7 @@ class Staging:
         if settings_file.exists():
             saved = json.loads(settings_file.read_text())
             if saved != settings:
-                raise ValueError(
+                raise UserError(
                     f"{self.dir} holds an interrupted collection with other settings ({saved}); "
                     "rerun with those, or pass --overwrite to start again"
                 )
@@ -200,12 +201,12 @@ def collect(task: str, episodes: int, out: Path, seed_start: int = 0, obs_size: 
     other settings, and KeyboardInterrupt, naming what was kept, on Ctrl-C."""
     env_id = hgar_env.env_id(task)
     if episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {episodes}")
+        raise UserError(f"--episodes must be at least 1, got {episodes}")
     out = Path(out)
     if out.exists() and not overwrite:
-        raise ValueError(f"{out} exists; pass --overwrite to replace it, or another --out")
+        raise UserError(f"{out} exists; pass --overwrite to replace it, or another --out")
     if not (action_noise >= 0 and noise_steps > 0):
-        raise ValueError(f"--action-noise must be 0 or more and --noise-steps positive, got {action_noise} and {noise_steps}")
+        raise UserError(f"--action-noise must be 0 or more and --noise-steps positive, got {action_noise} and {noise_steps}")
     noise = {"scale": action_noise, "steps": noise_steps} if action_noise else None
     settings = {"env_id": env_id, "seed_start": seed_start, "obs_size": obs_size, "keep_failures": keep_failures,
                 "randomize": randomize, **({"action_noise": noise} if noise else {})}
@@ -343,12 +344,12 @@ class CollectArgs:
     def __post_init__(self):
         hgar_env.env_id(self.task)  # ValueError naming the valid tasks
         if self.episodes < 1:
-            raise ValueError(f"--episodes must be at least 1, got {self.episodes}")
+            raise UserError(f"--episodes must be at least 1, got {self.episodes}")
         if self.obs_size < 8:
-            raise ValueError(f"--obs-size must be at least 8 px, got {self.obs_size}")
+            raise UserError(f"--obs-size must be at least 8 px, got {self.obs_size}")
         if not (self.action_noise >= 0 and self.noise_steps > 0):  # also refuses NaN
-            raise ValueError(f"--action-noise must be 0 or more and --noise-steps positive, got {self.action_noise} "
-                             f"and {self.noise_steps}")
+            raise UserError(f"--action-noise must be 0 or more and --noise-steps positive, got {self.action_noise} "
+                            f"and {self.noise_steps}")
         if self.out is None:
             self.out = str(Path("runs") / "demos" / f"{self.task}.zarr")
 

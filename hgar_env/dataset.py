@@ -33,13 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
+from hgar_env.errors import UserError
+
 FORMAT = "hgar-demo"
 FORMAT_VERSION = 1
 # Write every chunk, even one equal to the fill value, so that a missing chunk file means damage.
 _ALL_CHUNKS = {"write_empty_chunks": True}
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset file that is missing, truncated, foreign or inconsistent."""
 
 
@@ -76,12 +78,12 @@ class Demos:
 def write(path: str | os.PathLike, episodes: list[dict[str, np.ndarray]], meta: dict[str, np.ndarray], attrs: dict) -> Path:
     """Write episodes (dicts of per-step arrays) as one dataset, atomically (``write_parts``)."""
     if not episodes:
-        raise ValueError("no episodes to write")
+        raise UserError("no episodes to write")
     keys = episodes[0].keys()
     lengths = [len(ep["action"]) for ep in episodes]
     for i, ep in enumerate(episodes):
         if ep.keys() != keys or any(len(v) != lengths[i] for v in ep.values()):
-            raise ValueError(f"episode {i} has keys or lengths unlike the others")
+            raise UserError(f"episode {i} has keys or lengths unlike the others")
     return write_parts(path, {key: [ep[key] for ep in episodes] for key in keys}, np.cumsum(lengths), meta, attrs)
 
 
@@ -101,7 +103,7 @@ def write_parts(path: str | os.PathLike, data: dict[str, list], episode_ends: np
         for key, parts in data.items():
             held = sum(part.shape[0] for part in parts)
             if held != n:
-                raise ValueError(f"data/{key}'s parts hold {held} steps, not {n}")
+                raise UserError(f"data/{key}'s parts hold {held} steps, not {n}")
             shape = (n, *parts[0].shape[1:])
             # chunks of ~100 steps for images (a training batch reads few chunks), whole arrays otherwise
             chunk = (min(n, 100 if len(shape) >= 3 else 100_000), *shape[1:])

@@ -31,6 +31,8 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 
+from hgar_env.errors import UserError
+
 
 
 @dataclass
@@ -71,7 +73,7 @@ def replay(env: gym.Env, seed: int, actions: np.ndarray, success: bool) -> dict:
     ended = False
     for t, action in enumerate(actions):
         if ended:
-            raise ValueError(f"the replay of seed {seed} ended at step {t} of the {len(actions)} recorded")
+            raise UserError(f"the replay of seed {seed} ended at step {t} of the {len(actions)} recorded")
         obs, reward, terminated, truncated, info = env.step(action)
         observations.append(obs)
         rewards.append(float(reward))
@@ -79,7 +81,7 @@ def replay(env: gym.Env, seed: int, actions: np.ndarray, success: bool) -> dict:
         truncations.append(bool(truncated))
         ended = terminated or truncated
     if bool(info.get("is_success")) != success:
-        raise ValueError(f"the replay of seed {seed} ended {'without' if success else 'with'} the recorded success")
+        raise UserError(f"the replay of seed {seed} ended {'without' if success else 'with'} the recorded success")
     if not ended:  # the recording ended here (collection stops at the end): the time limit, as a truncation
         truncations[-1] = True
     stack = (lambda xs: {k: np.stack([x[k] for x in xs]) for k in xs[0]}) if isinstance(obs, dict) else np.stack
@@ -93,7 +95,7 @@ def export_minari(args: ExportArgs) -> str:
     try:
         import minari  # noqa: F401 (here, so that a missing install is said before any work)
     except ImportError as err:
-        raise ValueError(f"--format minari needs Minari: pip install -e \".[minari]\" ({err})") from None
+        raise UserError(f"--format minari needs Minari: pip install -e \".[minari]\" ({err})") from None
     from tqdm import tqdm
 
     from hgar_env import dataset
@@ -107,7 +109,7 @@ def export_minari(args: ExportArgs) -> str:
     root = Path(args.out)
     final = root / dataset_id  # where Minari keeps a dataset: <root>/<namespace>/<name>-v<N>
     if final.exists() and not args.overwrite:
-        raise ValueError(f"{final} already holds the Minari dataset {dataset_id}; pass --overwrite to replace it")
+        raise UserError(f"{final} already holds the Minari dataset {dataset_id}; pass --overwrite to replace it")
     episodes = []
     for i in tqdm(range(demos.n_episodes), desc=f"replay {env_id}", disable=not args.progress, file=sys.stderr):
         ep = demos.episode(i)

@@ -39,6 +39,7 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 
+from hgar_env.errors import MissingInputError, UserError
 from hgar_env import dataset
 
 SIDECAR, EPISODES_FILE = "meta/hgar.json", "meta/hgar_episodes.npz"
@@ -62,8 +63,8 @@ def lerobot_dataset_class():
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
     except ImportError as err:
-        raise ValueError(f"--format lerobot needs LeRobot: pip install -e \".[lerobot]\" in a venv of its own "
-                         f"(README, LeRobot) ({err})") from None
+        raise UserError(f"--format lerobot needs LeRobot: pip install -e \".[lerobot]\" in a venv of its own "
+                        f"(README, LeRobot) ({err})") from None
     return LeRobotDataset
 
 
@@ -144,7 +145,7 @@ def export_lerobot(args) -> str:
     repo_id = args.dataset_id or f"hgar/{task or env_id.removeprefix('HGAR-').removesuffix('-v0').lower()}"
     final = Path(args.out)
     if final.exists() and not args.overwrite:
-        raise ValueError(f"{final} exists; pass --overwrite to replace it")
+        raise UserError(f"{final} exists; pass --overwrite to replace it")
     feats, columns = features(demos, aloha, args.video, args.env_state, args.images)
     env = gym.make(env_id)
     fps = int(env.metadata["render_fps"])
@@ -251,8 +252,8 @@ def _theirs(ds, env_id: str) -> dict[str, tuple[str, tuple, str]]:
     if bad:
         have = ", ".join(f"{k} {list(ft['shape'])}" for k, ft in feats.items() if k.startswith(("observation", "action")))
         need = ", ".join(k + (f" {s}" if s else "") for k, s in want.items())
-        raise ValueError(f"{ds.root} does not fit {env_id}: it needs {need}; "
-                         f"it lacks or differs in {', '.join(bad)} (it holds {have})")
+        raise UserError(f"{ds.root} does not fit {env_id}: it needs {need}; "
+                        f"it lacks or differs in {', '.join(bad)} (it holds {have})")
     columns = {ours: (key, tuple(feats[key]["shape"]), "uint8") for ours, key in cameras.items()}
     columns["action"] = (ACTION, (action_dim,), "float32")
     columns["agent_pos" if aloha else "state"] = (STATE, (agent_dim,), "float32")
@@ -270,19 +271,19 @@ def import_lerobot(args: ImportArgs) -> Path:
     _quiet()
     root = Path(args.data)
     if not (root / "meta" / "info.json").exists():
-        raise FileNotFoundError(f"{root} is not a LeRobotDataset (no meta/info.json)")
+        raise MissingInputError(f"{root} is not a LeRobotDataset (no meta/info.json)")
     out = Path(args.out)
     if out.exists() and not args.overwrite:
-        raise ValueError(f"{out} exists; pass --overwrite to replace it")
+        raise UserError(f"{out} exists; pass --overwrite to replace it")
     ds = LeRobotDataset(args.repo_id or f"local/{root.name}", root=root)
     sidecar = json.loads((root / SIDECAR).read_text()) if (root / SIDECAR).exists() else None
     if sidecar is not None:
         attrs = dict(sidecar["attrs"])
         if args.task and hgar_env.env_id(args.task) != attrs["env_id"]:
-            raise ValueError(f"{root} holds {attrs['env_id']} episodes, not {hgar_env.env_id(args.task)} (--task)")
+            raise UserError(f"{root} holds {attrs['env_id']} episodes, not {hgar_env.env_id(args.task)} (--task)")
         columns = {ours: (key, tuple(shape), dtype) for ours, (key, shape, dtype) in sidecar["columns"].items()}
     elif args.task is None:
-        raise ValueError(f"{root} was not written by hgar export: give the task its episodes are of (--task)")
+        raise UserError(f"{root} was not written by hgar export: give the task its episodes are of (--task)")
     else:
         env_id = hgar_env.env_id(args.task)
         attrs = {"env_id": env_id, "task": hgar_env.task_name(env_id), "source": f"LeRobotDataset {ds.repo_id} ({root})"}
@@ -294,7 +295,7 @@ def import_lerobot(args: ImportArgs) -> Path:
         _our_state(data, attrs["env_id"])
     episode = raw["episode_index"]
     if np.any(np.diff(episode) < 0):
-        raise ValueError(f"{root}: frames are not in episode order")
+        raise UserError(f"{root}: frames are not in episode order")
     lengths = np.diff(np.flatnonzero(np.r_[True, np.diff(episode) != 0, True]))
     if sidecar is not None:
         with np.load(root / EPISODES_FILE) as f:

@@ -21,6 +21,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+from hgar_env.errors import UserError
 import hgar_env
 from hgar_env import dataset
 
@@ -40,12 +41,12 @@ class MergeArgs:
 
     def __post_init__(self):
         if len(self.data) < 2:
-            raise ValueError(f"--data needs two or more datasets to pool, got {len(self.data)}")
+            raise UserError(f"--data needs two or more datasets to pool, got {len(self.data)}")
         paths = [str(Path(p).resolve()) for p in self.data]
         if len(set(paths)) < len(paths):
-            raise ValueError("--data names one dataset twice")
+            raise UserError("--data names one dataset twice")
         if str(Path(self.out).resolve()) in paths:
-            raise ValueError(f"--out {self.out} is one of the datasets being pooled")
+            raise UserError(f"--out {self.out} is one of the datasets being pooled")
         if self.task is not None:
             hgar_env.env_id(self.task)  # ValueError naming the valid tasks
 
@@ -93,7 +94,7 @@ def merge(paths: list[str], out: str | Path, task: str | None = None, overwrite:
     pooled: episodes, steps, the arrays kept and those left out."""
     out = Path(out)
     if out.exists() and not overwrite:
-        raise ValueError(f"{out} exists; pass --overwrite to replace it, or another --out")
+        raise UserError(f"{out} exists; pass --overwrite to replace it, or another --out")
     sources = [_Source(p) for p in paths]
     env_id = hgar_env.env_id(task) if task else sources[0].env_id
     for s in sources:

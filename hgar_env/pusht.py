@@ -10,6 +10,7 @@ import pymunk
 from pymunk._chipmunk import lib as _cp
 from gymnasium import spaces
 
+from hgar_env.errors import UserError
 from hgar_env import pusht_geometry as geom
 from hgar_env.pusht_render import PushTRenderer
 
@@ -109,11 +110,11 @@ class PushTEnv(gym.Env):
         render_height: int = 512,
     ):
         if obs_type not in OBS_TYPES:
-            raise ValueError(f"unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
+            raise UserError(f"unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"unknown render_mode {render_mode!r}; valid: None, 'rgb_array'")
+            raise UserError(f"unknown render_mode {render_mode!r}; valid: None, 'rgb_array'")
         if not 0.0 < success_threshold <= 1.0:
-            raise ValueError(f"success_threshold must lie in (0, 1], got {success_threshold}")
+            raise UserError(f"success_threshold must lie in (0, 1], got {success_threshold}")
         self.obs_type = obs_type
         self.render_mode = render_mode
         self.success_threshold = float(success_threshold)
@@ -324,7 +325,7 @@ class PushTEnv(gym.Env):
         if state is not None:
             state = np.asarray(state, dtype=np.float64)
             if state.shape != (5,) or not np.all(np.isfinite(state)):
-                raise ValueError(
+                raise UserError(
                     "reset_to_state must be 5 finite numbers [agent_x, agent_y, block_x, block_y, "
                     f"block_angle], got {options['reset_to_state']!r}"
                 )
@@ -385,10 +386,10 @@ class PushTEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         act = np.asarray(action, dtype=np.float64)
         if act.shape != (2,):
-            raise ValueError(f"action must have shape (2,) (target x, y in px), got shape {act.shape}")
+            raise UserError(f"action must have shape (2,) (target x, y in px), got shape {act.shape}")
         tx, ty = float(act[0]), float(act[1])
         if not (math.isfinite(tx) and math.isfinite(ty)):
-            raise ValueError(f"action must be finite, got {action!r}")
+            raise UserError(f"action must be finite, got {action!r}")
         tx, ty = min(max(tx, 0.0), TABLE), min(max(ty, 0.0), TABLE)
         self._episode_actions.append((tx, ty))
         self._wall_holds = 0

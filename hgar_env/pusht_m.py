@@ -7,6 +7,7 @@ import math
 import numpy as np
 from gymnasium import spaces
 
+from hgar_env.errors import UserError
 from hgar_env import pusht_geometry as geom
 from hgar_env.pusht import GOAL_POSE, TABLE, PushTEnv
 
@@ -105,10 +106,10 @@ class PushTMEnv(PushTEnv):
 
     def __init__(self, obs_type: str = "state", frame: str = "table", **kwargs):
         if frame not in FRAMES:
-            raise ValueError(f"unknown frame {frame!r}; valid: {', '.join(FRAMES)}")
+            raise UserError(f"unknown frame {frame!r}; valid: {', '.join(FRAMES)}")
         if frame == "goal" and obs_type not in ("state", "keypoints"):
-            raise ValueError(f"frame='goal' maps the low-dim observations (state, keypoints); obs_type {obs_type!r} "
-                             "holds images, which stay in the table frame")
+            raise UserError(f"frame='goal' maps the low-dim observations (state, keypoints); obs_type {obs_type!r} "
+                            "holds images, which stay in the table frame")
         self.frame = frame
         super().__init__(obs_type=obs_type, **kwargs)
         if frame == "goal":
@@ -147,7 +148,7 @@ class PushTMEnv(PushTEnv):
         if goal is not None:
             goal = np.asarray(goal, dtype=np.float64)
             if goal.shape != (3,) or not np.all(np.isfinite(goal)):
-                raise ValueError(f"goal_pose must be 3 finite numbers (x, y, angle), got {options['goal_pose']!r}")
+                raise UserError(f"goal_pose must be 3 finite numbers (x, y, angle), got {options['goal_pose']!r}")
             self._set_goal(tuple(goal))
             return
         x, y = self._block.position

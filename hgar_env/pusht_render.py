@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from hgar_env.errors import UserError
 from hgar_env.pusht_geometry import HULL, to_world
 
 WORKSPACE = 512.0
@@ -28,7 +29,7 @@ class PushTRenderer:
 
     def __init__(self, width: int, height: int):
         if width < 1 or height < 1:
-            raise ValueError(f"image size must be positive, got {width} x {height}")
+            raise UserError(f"image size must be positive, got {width} x {height}")
         self.width, self.height = width, height
         self._sx, self._sy = WORKSPACE / width, WORKSPACE / height
         self._inv_px = 2.0 / (self._sx + self._sy)  # signed distance (px of workspace) -> image pixels

@@ -36,6 +36,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, create_shared_memory, read_from_shared_memory
 
+from hgar_env.errors import UserError
+
 _STEP, _RESET, _CALL, _SETATTR, _CLOSE = range(5)
 _OK, _ERROR = 0, 1
 # Per worker, one float64 row of control values: these columns, then the info's numbers.
@@ -170,9 +172,9 @@ class ProcessVectorEnv(VectorEnv):
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP, spin_s: float = 0.002,
                  context: str | None = None, copy: bool = True):
         if len(env_fns) == 0:
-            raise ValueError("ProcessVectorEnv needs at least one env_fn")
+            raise UserError("ProcessVectorEnv needs at least one env_fn")
         if spin_s < 0:
-            raise ValueError(f"spin_s must be >= 0, got {spin_s}")
+            raise UserError(f"spin_s must be >= 0, got {spin_s}")
         self.num_envs = len(env_fns)
         self.autoreset_mode = AutoresetMode(autoreset_mode)
         self.spin_s, self.copy = float(spin_s), copy
@@ -226,14 +228,14 @@ class ProcessVectorEnv(VectorEnv):
         else:
             seeds = list(seed)
             if len(seeds) != self.num_envs:
-                raise ValueError(f"reset: {len(seeds)} seeds for num_envs={self.num_envs}")
+                raise UserError(f"reset: {len(seeds)} seeds for num_envs={self.num_envs}")
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
         if mask is not None:
             mask = np.asarray(mask)
             if mask.shape != (self.num_envs,) or mask.dtype != np.bool_ or not mask.any():
-                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},) "
-                                 f"with at least one True, got {mask!r}")
+                raise UserError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},) "
+                                f"with at least one True, got {mask!r}")
         envs = [i for i in range(self.num_envs) if mask is None or mask[i]]
         infos = self._command(envs, _RESET, [{"seed": seeds[i], "options": options or None} for i in envs])
         return self._observations(), self._merge_infos(envs, infos)
@@ -242,11 +244,11 @@ class ProcessVectorEnv(VectorEnv):
         self._check_open()
         actions = np.asarray(actions)
         if actions.shape != self.action_space.shape:
-            raise ValueError(f"step: actions of shape {actions.shape}, expected {self.action_space.shape} "
-                             f"(num_envs, *single action shape)")
+            raise UserError(f"step: actions of shape {actions.shape}, expected {self.action_space.shape} "
+                            f"(num_envs, *single action shape)")
         if not np.isfinite(actions).all():  # refused before any env steps, so the batch stays in lockstep
             bad = np.flatnonzero(~np.isfinite(actions).reshape(self.num_envs, -1).all(axis=1)).tolist()
-            raise ValueError(f"step: actions must be finite; envs {bad} are not")
+            raise UserError(f"step: actions must be finite; envs {bad} are not")
         np.copyto(self._actions, actions, casting="unsafe")
         envs = range(self.num_envs)
         infos = self._merge_infos(envs, self._command(envs, _STEP))
@@ -258,7 +260,7 @@ class ProcessVectorEnv(VectorEnv):
         """``name(*args, **kwargs)`` in every sub-env (an attribute's value if it is not callable)."""
         self._check_open()
         if name in ("reset", "step", "close"):
-            raise ValueError(f"call({name!r}): use the vector env's own {name}()")
+            raise UserError(f"call({name!r}): use the vector env's own {name}()")
         return tuple(self._command(range(self.num_envs), _CALL, [(name, args, kwargs)] * self.num_envs))
 
     def get_attr(self, name: str) -> tuple:
@@ -270,7 +272,7 @@ class ProcessVectorEnv(VectorEnv):
         if not isinstance(values, (list, tuple)):
             values = [values] * self.num_envs
         if len(values) != self.num_envs:
-            raise ValueError(f"set_attr: {len(values)} values for num_envs={self.num_envs}")
+            raise UserError(f"set_attr: {len(values)} values for num_envs={self.num_envs}")
         self._command(range(self.num_envs), _SETATTR, [(name, v) for v in values])
 
     def render(self):

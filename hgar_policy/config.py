@@ -14,6 +14,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Literal
 
+from hgar_env.errors import UserError
+
 OBS_MODES = ("pixels", "lowdim")
 BANK_STRATEGIES = ("similarity", "fifo", "random")
 GOAL_STRATEGIES = ("goal", "random", "uniform")
@@ -97,7 +99,7 @@ class HGARConfig:
     def __post_init__(self):
         def need(ok, what):
             if not ok:
-                raise ValueError(f"HGARConfig: {what}")
+                raise UserError(f"HGARConfig: {what}")
 
         need(self.type == "hgar", f"type must be 'hgar', got {self.type!r}")
         need(self.obs_mode in OBS_MODES, f"obs_mode {self.obs_mode!r} is not one of {OBS_MODES}")
@@ -160,15 +162,15 @@ class HGARConfig:
     def from_json(cls, text: str) -> "HGARConfig":
         raw = json.loads(text)
         if raw.get("type") != "hgar":
-            raise ValueError(f"not an H-GAR config (type {raw.get('type')!r})")
+            raise UserError(f"not an H-GAR config (type {raw.get('type')!r})")
         if raw.get("version") != 1:
-            raise ValueError(f"H-GAR config version {raw.get('version')} is not supported (expected 1)")
+            raise UserError(f"H-GAR config version {raw.get('version')} is not supported (expected 1)")
         if "train_steps" in raw:  # its name before version 1's rename; the same number
             raw["diffusion_steps"] = raw.pop("train_steps")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(raw) - known
         if unknown:
-            raise ValueError(f"unknown H-GAR config keys: {sorted(unknown)}")
+            raise UserError(f"unknown H-GAR config keys: {sorted(unknown)}")
         for key in ("instructions", "state_keys", "cameras"):  # JSON lists back to the frozen config's tuples
             if key in raw:
                 raw[key] = tuple(raw[key])
@@ -185,8 +187,8 @@ class HGARConfig:
     def with_bank(self, strategy: str | None = None, size: int | None = None) -> "HGARConfig":
         """This config with another memory bank: ``strategy`` and ``size`` entries, each kept when None."""
         if self.bank is None:
-            raise ValueError(f"this policy has no memory bank to change (ablation {self.extra.get('ablation')!r}: "
-                             f"use_iaar {self.use_iaar}, use_bank {self.use_bank})")
+            raise UserError(f"this policy has no memory bank to change (ablation {self.extra.get('ablation')!r}: "
+                            f"use_iaar {self.use_iaar}, use_bank {self.use_bank})")
         return self.replace(bank_strategy=strategy or self.bank_strategy, bank_size=size or self.bank_size)
 
 
@@ -231,7 +233,7 @@ AblationName = Literal[tuple(ABLATIONS)]
 def preset(name: str, ablation: str = "full", **overrides) -> HGARConfig:
     """The named preset, changed by one of the paper's ablations, then by ``overrides``."""
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
+        raise UserError(f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
     if ablation not in ABLATIONS:
-        raise ValueError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
+        raise UserError(f"unknown ablation {ablation!r}; valid: {', '.join(ABLATIONS)}")
     return HGARConfig(**{**PRESETS[name], **ABLATIONS[ablation], **overrides})

@@ -11,12 +11,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from hgar_env.errors import UserError
 from hgar_env import pusht_geometry as geom
 from hgar_env.dataset import Demos, Windows
 from hgar_env.pusht_m import keypoints_in_goal_frame, to_goal_frame
 from hgar_policy.config import HGARConfig
 from hgar_policy.normalize import Normalizer
-from hgar_policy.vae import patchify, unpatchify
 
 
 # where each camera's frames are in a dataset (hgar_env.collect): PushT's one image and ALOHA's top camera
@@ -109,36 +109,16 @@ def fit_normalizer(demos: Demos, cfg: HGARConfig) -> Normalizer:
     return Normalizer.fit(arrays)
 
 
-def shift_tokens(tokens: np.ndarray, shift: int, cfg: HGARConfig, rng: np.random.Generator) -> np.ndarray:
-    """Random-shift augmentation of pixel tokens in latent space (DrQ's and Diffusion Policy's image shift,
-    applied to the VAE latents, which are encoded once): each window's latent grids, every frame and camera
-    of it alike, are padded by ``shift`` latent pixels (edge values) and cropped back at an offset drawn
-    per window, so that the past frames, the predicted future frames and the goal move together.
-    ``tokens`` (B, T, N, C p p) -> the same shape; offset ``shift`` in both axes is the identity."""
-    B, T, N, D = tokens.shape
-    per_image = (cfg.image_size // cfg.vae_downsample // cfg.patch_size) ** 2
-    images = torch.from_numpy(tokens).reshape(-1, per_image, D)  # (B T cams, tokens per image, C p p)
-    grids = unpatchify(images, cfg.patch_size, cfg.latent_channels)
-    g = grids.shape[-1]
-    padded = torch.nn.functional.pad(grids.reshape(B, -1, g, g), (shift,) * 4, mode="replicate")
-    dy, dx = rng.integers(0, 2 * shift + 1, size=(2, B))
-    out = torch.stack([padded[b, :, dy[b] : dy[b] + g, dx[b] : dx[b] + g] for b in range(B)])
-    return patchify(out.reshape(grids.shape), cfg.patch_size).reshape(tokens.shape).numpy()
-
-
 class TrainingData:
     def __init__(self, demos: Demos, cfg: HGARConfig, normalizer: Normalizer, episodes: np.ndarray,
-                 obs_tokens: np.ndarray | None = None, shift: int = 0):
+                 obs_tokens: np.ndarray | None = None):
         """``obs_tokens`` (T, N, Dt): per-step observation tokens (VAE latents for pixels); for lowdim
-        they are built here from the state. ``shift`` > 0: pixel batches drawn with a generator get the
-        random-shift augmentation (``shift_tokens``)."""
-        if shift and cfg.obs_mode != "pixels":
-            raise ValueError("the shift augmentation moves camera images: it needs --obs-mode pixels")
-        self.cfg, self.episodes, self.shift = cfg, episodes, shift
+        they are built here from the state."""
+        self.cfg, self.episodes = cfg, episodes
         norm = lambda key, a: normalizer.normalize(key, torch.as_tensor(a, dtype=torch.float32)).numpy()  # noqa: E731
         if obs_tokens is None:
             if cfg.obs_mode != "lowdim":
-                raise ValueError("pixel training needs the frames' latent tokens")
+                raise UserError("pixel training needs the frames' latent tokens")
             obs_tokens = norm("obs", lowdim_obs(demos.data, frame_of(cfg)))[:, None, :]  # (T, 1, lowdim_dim)
         action = norm("action", actions(demos.data, frame_of(cfg)))
         data = {"tokens": obs_tokens.astype(np.float32), "action": action, "past_action": action,
@@ -159,11 +139,9 @@ class TrainingData:
     def __len__(self) -> int:
         return len(self.windows)
 
-    def batch(self, index: np.ndarray, device="cpu", rng: np.random.Generator | None = None) -> dict:
-        """The windows at ``index``; with ``rng`` and a shift, augmented (validation passes no rng)."""
+    def batch(self, index: np.ndarray, device="cpu") -> dict:
+        """The windows at ``index``."""
         w = self.windows.get(index)
-        if self.shift and rng is not None:
-            w["tokens"] = shift_tokens(w["tokens"], self.shift, self.cfg, rng)
         To = self.cfg.n_obs_steps
         t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
         return {

@@ -11,13 +11,15 @@ import math
 
 import torch
 
+from hgar_env.errors import UserError
+
 
 class NoiseSchedule:
     """A discrete diffusion of ``train_steps`` (K) steps with the squared-cosine beta schedule."""
 
     def __init__(self, train_steps: int = 100, clip_sample: float | None = None):
         if train_steps < 2:
-            raise ValueError(f"train_steps must be at least 2, got {train_steps}")
+            raise UserError(f"train_steps must be at least 2, got {train_steps}")
         self.train_steps = train_steps
         self.clip_sample = clip_sample
         # Nichol & Dhariwal's cosine schedule, betas capped at 0.999
@@ -39,7 +41,7 @@ class NoiseSchedule:
     def timesteps(self, n_steps: int) -> list[int]:
         """``n_steps`` steps from K-1 down to 0, evenly spaced (DDIM respacing)."""
         if not 1 <= n_steps <= self.train_steps:
-            raise ValueError(f"sampling steps must lie in [1, {self.train_steps}], got {n_steps}")
+            raise UserError(f"sampling steps must lie in [1, {self.train_steps}], got {n_steps}")
         return [int(round(x)) for x in torch.linspace(self.train_steps - 1, 0, n_steps).tolist()]
 
     def step(self, eps: torch.Tensor, x_t: torch.Tensor, t: int, t_prev: int, eta: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -72,13 +74,13 @@ class NoiseSchedule:
         which is what RL fine-tuning scores (``finetune.dppo``). ``x_T`` gives the initial noise instead of
         drawing it (DSRL steers it: ``finetune.dsrl``)."""
         if x_T is not None and tuple(x_T.shape) != tuple(shape):
-            raise ValueError(f"x_T has shape {tuple(x_T.shape)}, the sample {tuple(shape)}")
+            raise UserError(f"x_T has shape {tuple(x_T.shape)}, the sample {tuple(shape)}")
         x = randn(shape, generator, device, dtype) if x_T is None else x_T.to(device=device, dtype=dtype)
         chain, gaussians = [x], []
         steps = self.timesteps(n_steps)
         floors = list(min_std) if isinstance(min_std, (list, tuple)) else [min_std] * n_steps
         if len(floors) != n_steps:
-            raise ValueError(f"min_std gives {len(floors)} floors for {n_steps} steps")
+            raise UserError(f"min_std gives {len(floors)} floors for {n_steps} steps")
         for t, t_prev, floor in zip(steps, steps[1:] + [-1], floors):
             eps = eps_fn(x, torch.full((shape[0],), t, dtype=torch.long, device=x.device))
             mean, std = self.step(eps, x, t, t_prev, eta)
@@ -99,7 +101,7 @@ def randn(shape, generator=None, device=None, dtype=torch.float32) -> torch.Tens
     if generator is None or isinstance(generator, torch.Generator):
         return torch.randn(shape, generator=generator, device=device, dtype=dtype)
     if len(generator) != shape[0]:
-        raise ValueError(f"{len(generator)} generators for {shape[0]} rows")
+        raise UserError(f"{len(generator)} generators for {shape[0]} rows")
     return torch.stack([torch.randn(tuple(shape[1:]), generator=g, device=device, dtype=dtype) for g in generator])
 
 
@@ -120,5 +122,5 @@ def randint(high: int, rows: int, generator=None) -> torch.Tensor:
     if isinstance(generator, torch.Generator):
         return torch.randint(0, high, (rows,), generator=generator, device=generator.device).cpu()
     if len(generator) != rows:
-        raise ValueError(f"{len(generator)} generators for {rows} rows")
+        raise UserError(f"{len(generator)} generators for {rows} rows")
     return torch.cat([torch.randint(0, high, (1,), generator=g, device=g.device).cpu() for g in generator])

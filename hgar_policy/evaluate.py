@@ -29,6 +29,7 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 
+from hgar_env.errors import MissingInputError, UserError
 import hgar_env
 from hgar_policy.policy import HGARPolicy
 
@@ -60,7 +61,10 @@ class Agent:
 class HGARAgent(Agent):
     def __init__(self, policy: HGARPolicy, batch_invariant: bool = True, keep_frames: bool = False):
         self.policy, self.obs_type = policy, policy.obs_type
-        self.env_kwargs = dict(policy.cfg.env_kwargs)  # PushT-M's goal frame, for a policy trained in it
+        cfg = policy.cfg
+        self.env_kwargs = dict(cfg.env_kwargs)  # PushT-M's goal frame, for a policy trained in it
+        if cfg.obs_mode == "pixels":  # the camera images at the size the policy was trained on
+            self.env_kwargs = {**hgar_env.image_kwargs(cfg.env_id, cfg.image_size), **self.env_kwargs}
         policy.batch_invariant, policy.keep_frames = batch_invariant, keep_frames
         policy.chunk_seconds.clear()
         self._starting: dict[int, int] = {}  # env -> seed of the episode it starts
@@ -143,7 +147,7 @@ def make_agent(policy, env_id: str, obs_type: str | None = None, batch_invariant
     if isinstance(policy, (str, Path)) and str(policy) == "random":
         return RandomAgent(_action_space(env_id)), {"kind": "random"}
     if isinstance(policy, (str, Path)):
-        raise ValueError(f"unknown policy {str(policy)!r}: load checkpoints with HGARPolicy.from_pretrained")
+        raise UserError(f"unknown policy {str(policy)!r}: load checkpoints with HGARPolicy.from_pretrained")
     return ObjectAgent(policy, obs_type or "state"), {"kind": type(policy).__name__}
 
 
@@ -208,7 +212,7 @@ def run_episodes(agent: Agent, env_id: str, seeds: list[int], num_envs: int = 1,
     from tqdm import tqdm
 
     if vectorization not in VECTORIZATIONS:
-        raise ValueError(f"vectorization must be one of {', '.join(VECTORIZATIONS)}, got {vectorization!r}")
+        raise UserError(f"vectorization must be one of {', '.join(VECTORIZATIONS)}, got {vectorization!r}")
     num_envs = max(1, min(num_envs, len(seeds)))
     record = set(seeds[:video_episodes])
     kwargs = {"obs_type": agent.obs_type, **agent.env_kwargs, **(env_kwargs or {})}
@@ -343,14 +347,14 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     from hgar_policy.provenance import git_revision, package_versions
 
     if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
+        raise UserError(f"episodes must be at least 1, got {episodes}")
     if num_envs < 1:
-        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        raise UserError(f"num_envs must be at least 1, got {num_envs}")
     policy, path = _load_policy(policy, task, device)
     trained_cfg = getattr(policy, "cfg", None)  # the checkpoint's card describes the policy as trained
     if bank_strategy is not None or bank_size is not None:
         if not isinstance(policy, HGARPolicy):
-            raise ValueError("--bank-strategy and --bank-size change an H-GAR policy's memory bank; this policy has none")
+            raise UserError("--bank-strategy and --bank-size change an H-GAR policy's memory bank; this policy has none")
         policy.keep_bank(bank_strategy, bank_size)
     env_id = hgar_env.env_id(task) if task else policy.cfg.env_id
     agent, desc = make_agent(policy, env_id, obs_type, batch_invariant=not batched, keep_frames=videos > 0)
@@ -401,18 +405,18 @@ def _load_policy(policy, task: str | None, device: str):
         from hgar_policy.lerobot_agent import PREFIX, LeRobotAgent
 
         if task is None:
-            raise ValueError("give the task (--task) for a LeRobot policy")
+            raise UserError("give the task (--task) for a LeRobot policy")
         policy = LeRobotAgent(str(policy)[len(PREFIX):], hgar_env.env_id(task), device)
     elif isinstance(policy, (str, Path)) and str(policy) not in ("expert", "random"):
         from hgar_policy.hub import resolve
 
         path = resolve(policy)  # a directory, or a Hub repo id's snapshot
         if not path.exists():
-            raise FileNotFoundError(f"no policy at {path}: give an H-GAR checkpoint directory, a Hub repo id, "
+            raise MissingInputError(f"no policy at {path}: give an H-GAR checkpoint directory, a Hub repo id, "
                                     "lerobot:DIR, 'expert' or 'random'")
         policy = HGARPolicy.from_pretrained(path, env_id=hgar_env.env_id(task) if task else None, device=device)
     if task is None and not isinstance(policy, HGARPolicy):
-        raise ValueError("give the task (--task) for a policy that is not an H-GAR checkpoint")
+        raise UserError("give the task (--task) for a policy that is not an H-GAR checkpoint")
     return policy, path
 
 
@@ -444,7 +448,7 @@ def _check_action_space(policy, env_id: str) -> None:
     else:
         return
     if theirs != tuple(space.shape):
-        raise ValueError(f"the policy's actions have shape {theirs}; {env_id} takes {tuple(space.shape)} ({space})")
+        raise UserError(f"the policy's actions have shape {theirs}; {env_id} takes {tuple(space.shape)} ({space})")
 
 
 def _action_space(env_id: str) -> gym.spaces.Space:
@@ -520,7 +524,7 @@ class EvalArgs:
                                 ("max_steps", self.max_steps is None or self.max_steps >= 1, "at least 1"),
                                 ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2")):
             if not ok:
-                raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
+                raise UserError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
         if self.out is None:
             from hgar_policy.runs import run_name
 
@@ -528,7 +532,7 @@ class EvalArgs:
                 name = self.policy
             elif self.policy.startswith("lerobot:"):
                 if self.task is None:
-                    raise ValueError("give the task (--task) for a LeRobot policy")
+                    raise UserError("give the task (--task) for a LeRobot policy")
                 name = "lerobot-" + run_name(self.policy.removeprefix("lerobot:"))
             else:
                 name = run_name(self.policy)

@@ -22,6 +22,8 @@ import re
 import tempfile
 from pathlib import Path
 
+from hgar_env.errors import MissingInputError, UserError
+
 CARD, EVALS = "README.md", "evaluations.json"
 _REPO_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+(@[\w./-]+)?$")
 
@@ -30,7 +32,7 @@ def _hub():
     try:
         import huggingface_hub
     except ImportError as err:
-        raise ValueError(f"a Hub repo id needs huggingface_hub: pip install -e \".[hub]\" ({err})") from None
+        raise UserError(f"a Hub repo id needs huggingface_hub: pip install -e \".[hub]\" ({err})") from None
     return huggingface_hub
 
 
@@ -46,7 +48,7 @@ def resolve(name_or_path: str | os.PathLike) -> Path:
     try:
         hub = _hub()
     except ValueError:  # most likely a mistyped path: say both
-        raise FileNotFoundError(f"{name_or_path}: no such checkpoint directory (and, without huggingface_hub, not "
+        raise MissingInputError(f"{name_or_path}: no such checkpoint directory (and, without huggingface_hub, not "
                                 "looked up as a Hub repo id: pip install -e \".[hub]\")") from None
     repo_id, _, revision = str(name_or_path).partition("@")
     try:
@@ -56,7 +58,7 @@ def resolve(name_or_path: str | os.PathLike) -> Path:
     try:
         return Path(hub.snapshot_download(repo_id, revision=revision or None))
     except Exception as err:  # offline, unknown repo, no network: one line, what was tried
-        raise FileNotFoundError(f"{name_or_path}: no such checkpoint directory, and the Hub repo is neither in the "
+        raise MissingInputError(f"{name_or_path}: no such checkpoint directory, and the Hub repo is neither in the "
                                 f"local cache ({_cache_dir()}) nor reachable "
                                 f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from None
 

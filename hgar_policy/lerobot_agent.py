@@ -25,6 +25,7 @@ import copy
 import gymnasium as gym
 import numpy as np
 
+from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.evaluate import Agent
 
 PREFIX = "lerobot:"
@@ -39,10 +40,10 @@ def load(path: str, device: str = "cpu"):
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     except ImportError as err:
-        raise ValueError(f"--policy lerobot:DIR needs LeRobot: pip install -e \".[lerobot]\" in a venv of its own "
-                         f"(README, LeRobot) ({err})") from None
+        raise UserError(f"--policy lerobot:DIR needs LeRobot: pip install -e \".[lerobot]\" in a venv of its own "
+                        f"(README, LeRobot) ({err})") from None
     if not (Path(path) / "config.json").exists():
-        raise FileNotFoundError(f"no LeRobot policy at {path} (no config.json): give a pretrained_model directory, "
+        raise MissingInputError(f"no LeRobot policy at {path} (no config.json): give a pretrained_model directory, "
                                 "e.g. outputs/train/<run>/checkpoints/last/pretrained_model")
     cfg = PreTrainedConfig.from_pretrained(path)
     cfg.device = device
@@ -74,9 +75,9 @@ def plan(env_id: str, inputs: dict) -> tuple[str, dict, dict]:
     if len(shapes) > 1 or any(len(s) != 3 or s[1] != s[2] for s in shapes):
         unknown += [f"{k} {list(inputs[k].shape)}" for k in cameras]
     if unknown:
-        raise ValueError(f"{env_id} cannot provide the LeRobot policy's inputs {', '.join(unknown)}: it gives "
-                         f"{IMAGE if not aloha else 'observation.images.' + '/'.join(scene.CAMERAS)} (square), "
-                         f"{STATE} and {ENV_STATE}; the policy reads {', '.join(inputs)}")
+        raise UserError(f"{env_id} cannot provide the LeRobot policy's inputs {', '.join(unknown)}: it gives "
+                        f"{IMAGE if not aloha else 'observation.images.' + '/'.join(scene.CAMERAS)} (square), "
+                        f"{STATE} and {ENV_STATE}; the policy reads {', '.join(inputs)}")
     size = next(iter(shapes))[1] if shapes else 96
     if not aloha:  # images and agent_pos from the observation, the block (and goal) pose from info
         with_goal = ENV_STATE in inputs and tuple(inputs[ENV_STATE].shape) == (6,)
@@ -105,7 +106,7 @@ class LeRobotAgent(Agent):
         env.close()
         theirs = tuple(cfg.output_features["action"].shape)
         if theirs != tuple(space.shape):
-            raise ValueError(f"the LeRobot policy's actions have shape {theirs}; {env_id} takes {tuple(space.shape)}")
+            raise UserError(f"the LeRobot policy's actions have shape {theirs}; {env_id} takes {tuple(space.shape)}")
         self.action_space = space
         self.idle = ((space.low + space.high) / 2).astype(space.dtype)  # for an env whose seeds are used up
         self.slots: dict[int, list] = {}  # env slot -> [policy copy, torch RNG state]

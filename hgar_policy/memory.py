@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from hgar_env.errors import UserError
 from hgar_policy.diffusion import randint
 
 
@@ -27,7 +28,7 @@ class MemoryBank:
         """``generator`` (the ``random`` strategy's draws): None, one ``torch.Generator``, or a list with one
         per sample, so that a sample's bank does not depend on the samples beside it."""
         if strategy not in ("similarity", "fifo", "random"):
-            raise ValueError(f"unknown bank strategy {strategy!r}; valid: similarity, fifo, random")
+            raise UserError(f"unknown bank strategy {strategy!r}; valid: similarity, fifo, random")
         self.capacity, self.strategy, self.generator = capacity, strategy, generator
         self.entries = torch.zeros(batch, capacity, dim, device=device, dtype=dtype)  # (B, C, D)
         self.count = torch.zeros(batch, dtype=torch.long, device=device)  # (B,)

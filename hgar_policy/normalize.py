@@ -11,6 +11,8 @@ import os
 import numpy as np
 import torch
 
+from hgar_env.errors import UserError
+
 
 class Normalizer:
     def __init__(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]):
@@ -22,7 +24,7 @@ class Normalizer:
         for key, a in arrays.items():
             flat = torch.as_tensor(np.asarray(a, dtype=np.float64)).reshape(len(a), -1)
             if not torch.isfinite(flat).all():
-                raise ValueError(f"normaliser: {key} holds NaN or inf")
+                raise UserError(f"normaliser: {key} holds NaN or inf")
             stats[key] = (flat.min(0).values, flat.max(0).values)
         return cls(stats)
 
@@ -31,7 +33,7 @@ class Normalizer:
             raise KeyError(f"normaliser has no statistics for {key!r}; it has {sorted(self.stats)}")
         lo, hi = (s.to(device=x.device, dtype=x.dtype) for s in self.stats[key])
         if x.shape[-1] != lo.numel():
-            raise ValueError(f"{key}: last dimension {x.shape[-1]} does not match the normaliser's {lo.numel()}")
+            raise UserError(f"{key}: last dimension {x.shape[-1]} does not match the normaliser's {lo.numel()}")
         return lo, hi - lo
 
     def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
@@ -60,11 +62,11 @@ class Normalizer:
             with safe_open(str(path), framework="pt") as f:
                 meta = f.metadata() or {}
                 if meta.get("type") != "hgar-normalizer":
-                    raise ValueError(f"{path}: not an hgar normaliser file")
+                    raise UserError(f"{path}: not an hgar normaliser file")
                 tensors = {k: f.get_tensor(k) for k in f.keys()}
         except ValueError:
             raise
         except Exception as err:
-            raise ValueError(f"{path}: unreadable normaliser file ({err})") from err
+            raise UserError(f"{path}: unreadable normaliser file ({err})") from err
         keys = {k.rsplit(".", 1)[0] for k in tensors}
         return cls({k: (tensors[f"{k}.min"], tensors[f"{k}.max"]) for k in keys})

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.config import HGARConfig
 from hgar_policy.memory import MemoryBank
 from hgar_policy.model import HGARModel
@@ -151,8 +152,8 @@ class HGARPolicy(nn.Module):
             obs = obs[:, :, None]
         B, To, n_cameras = obs.shape[:3]
         if n_cameras != len(self.cfg.cameras):
-            raise ValueError(f"{n_cameras} camera images per frame; this policy reads {len(self.cfg.cameras)} "
-                             f"({', '.join(self.cfg.cameras)})")
+            raise UserError(f"{n_cameras} camera images per frame; this policy reads {len(self.cfg.cameras)} "
+                            f"({', '.join(self.cfg.cameras)})")
         latents = self.vae.encode(images_to_tensor(obs.flatten(0, 2)))  # (B To C, c, h, w)
         tokens = patchify(latents, self.cfg.patch_size).view(B, To, self.cfg.tokens_per_frame, -1)
         return tokens, self.normalizer.normalize("agent_pos", agent_pos.float())
@@ -302,25 +303,25 @@ class HGARPolicy(nn.Module):
         directory = resolve(directory)
         for name in (CONFIG, WEIGHTS, NORMALIZER):
             if not (directory / name).exists():
-                raise FileNotFoundError(f"{directory}: not an H-GAR checkpoint (missing {name})")
+                raise MissingInputError(f"{directory}: not an H-GAR checkpoint (missing {name})")
         try:
             cfg = HGARConfig.from_json((directory / CONFIG).read_text())
         except (ValueError, TypeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{directory / CONFIG}: {err}") from err
+            raise UserError(f"{directory / CONFIG}: {err}") from err
         if env_id is not None and env_id != cfg.env_id:
-            raise ValueError(f"{directory} was trained on {cfg.env_id}, not {env_id}")
+            raise UserError(f"{directory} was trained on {cfg.env_id}, not {env_id}")
         policy = cls(cfg, Normalizer.load(directory / NORMALIZER))
         try:
             state = load_file(str(directory / WEIGHTS), device=str(device))
         except Exception as err:
-            raise ValueError(f"{directory / WEIGHTS}: unreadable weights ({err})") from err
+            raise UserError(f"{directory / WEIGHTS}: unreadable weights ({err})") from err
         try:
             missing, unexpected = policy.load_state_dict(state, strict=False)
         except RuntimeError as err:  # a tensor of another shape
-            raise ValueError(f"{directory / WEIGHTS}: weights do not fit {directory / CONFIG} ({err})") from err
+            raise UserError(f"{directory / WEIGHTS}: weights do not fit {directory / CONFIG} ({err})") from err
         if missing or unexpected:
-            raise ValueError(f"{directory / WEIGHTS}: weights do not fit the config "
-                             f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
+            raise UserError(f"{directory / WEIGHTS}: weights do not fit the config "
+                            f"(missing {missing[:3]}, unexpected {unexpected[:3]})")
         return policy.to(device).eval()
 
 
@@ -332,29 +333,38 @@ def check_observation(cfg: HGARConfig, obs):
         if cfg.state_keys:  # a dict of arrays, concatenated in the config's order
             if not isinstance(obs, dict) or any(k not in obs for k in cfg.state_keys):
                 got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
-                raise ValueError(f"this policy takes obs_type 'state' observations of {cfg.env_id} (a dict with "
-                                 f"{', '.join(cfg.state_keys)}), got {got}")
+                raise UserError(f"this policy takes obs_type 'state' observations of {cfg.env_id} (a dict with "
+                                f"{', '.join(cfg.state_keys)}), got {got}")
             vec = np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in cfg.state_keys])
         elif isinstance(obs, dict):
-            raise ValueError(f"this policy takes obs_type 'keypoints' observations of {cfg.env_id} (an array of "
-                             f"{want} numbers), got a dict with keys {sorted(obs)}")
+            raise UserError(f"this policy takes obs_type 'keypoints' observations of {cfg.env_id} (an array of "
+                            f"{want} numbers), got a dict with keys {sorted(obs)}")
         else:
             vec = np.asarray(obs, dtype=np.float32).reshape(-1)
         if vec.shape != (want,):
-            raise ValueError(f"observation has {vec.size} numbers; this policy takes {want} "
-                             f"(obs_type '{obs_type_of(cfg)}' of {cfg.env_id})")
+            raise UserError(f"observation has {vec.size} numbers; this policy takes {want} "
+                            f"(obs_type '{obs_type_of(cfg)}' of {cfg.env_id})")
         return vec
     keys = (*cfg.cameras, "agent_pos")
     if not isinstance(obs, dict) or any(k not in obs for k in keys):
         got = f"a dict with keys {sorted(obs)}" if isinstance(obs, dict) else type(obs).__name__
-        raise ValueError(f"this policy takes obs_type 'pixels_agent_pos' observations of {cfg.env_id} (a dict "
-                         f"with {', '.join(keys)}), got {got}")
+        raise UserError(f"this policy takes obs_type 'pixels_agent_pos' observations of {cfg.env_id} (a dict "
+                        f"with {', '.join(keys)}), got {got}")
     images = [np.asarray(obs[c]) for c in cfg.cameras]
     agent, size = np.asarray(obs["agent_pos"], dtype=np.float32), cfg.image_size
     if any(im.shape != (size, size, 3) for im in images) or agent.shape != (cfg.agent_pos_dim,):
-        raise ValueError(f"observation images {[im.shape for im in images]} and agent_pos {agent.shape} do not "
-                         f"match this policy's ({size}, {size}, 3) per camera and ({cfg.agent_pos_dim},)")
+        raise UserError(f"observation images {[im.shape for im in images]} and agent_pos {agent.shape} do not "
+                        f"match this policy's ({size}, {size}, 3) per camera and ({cfg.agent_pos_dim},)")
     return np.stack(images), agent
+
+
+def observation_target(cfg: HGARConfig, obs) -> np.ndarray:
+    """One env's observation in the form a policy of ``cfg`` predicts future ones (``decode_frames``): the
+    low-dim vector (lowdim_dim,), or the camera images side by side (H, cameras x W, 3) uint8."""
+    checked = check_observation(cfg, obs)
+    if cfg.obs_mode == "lowdim":
+        return checked
+    return np.concatenate(list(checked[0]), axis=1)
 
 
 def obs_type_of(cfg: HGARConfig) -> str:

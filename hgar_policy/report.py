@@ -21,28 +21,55 @@ from pathlib import Path
 
 import numpy as np
 
+from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.runs import replace_dir
 
 VIDEO_SIZE = 256
 
 
 def write_run(results: dict, recordings: dict, out: Path, cfg=None, i3d: str | Path | None = None) -> Path:
+    """The run directory ``out`` of an evaluation's ``results`` and ``recordings`` (``run_episodes``), for
+    an H-GAR policy with its config ``cfg``. The episodes are written first: should the videos or the
+    prediction picture fail, the directory still lands with results.json, episodes.csv and summary.md
+    (results.json saying what failed), and the error is raised after."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    write_episodes_csv(tmp / "episodes.csv", results["episodes"])
+    try:
+        _write_media(tmp, results, recordings, cfg, i3d)
+    except Exception as err:
+        results["report_error"] = f"{type(err).__name__}: {err}"
+        raise
+    finally:
+        (tmp / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
+        (tmp / "summary.md").write_text(summary_markdown(results))
+        replace_dir(tmp, out)
+    return out
+
+
+def _write_media(tmp: Path, results: dict, recordings: dict, cfg, i3d) -> None:
+    """The videos, and for an H-GAR policy its prediction quality and picture, into ``tmp`` and ``results``."""
     if recordings:
         (tmp / "videos").mkdir()
         written = [write_video(tmp / "videos" / f"seed_{seed}.gif", seed, rec) for seed, rec in sorted(recordings.items())]
         results["videos"] = [str(p.relative_to(tmp)) for p in written]
-    if cfg is not None:
-        pairs = prediction_pairs(recordings, cfg.future_offsets)
-        if pairs:
-            results["prediction"] = prediction_quality(pairs, cfg.obs_mode, i3d)
-            prediction_figure(tmp / "prediction.png", pairs, cfg)
-    (tmp / "results.json").write_text(json.dumps(results, indent=1, default=_json_default))
-    with (tmp / "episodes.csv").open("w", newline="") as f:
-        rows = results["episodes"]
-        stage_names = list(dict.fromkeys(k for r in rows for k in r["stages"]))
+    if cfg is None:
+        return
+    pairs = prediction_pairs(recordings, cfg)
+    if not pairs:
+        return
+    results["prediction"] = prediction_quality(pairs, cfg, i3d)
+    if predicts_pictures(cfg):
+        prediction_figure(tmp / "prediction.png", pairs, cfg)
+    else:
+        results["prediction"]["figure"] = None  # state vectors (joint angles, object poses) have no picture
+
+
+def write_episodes_csv(path: Path, rows: list[dict]) -> Path:
+    """One row per episode (``Episode`` as a dict), each stage's completion and its first step as columns."""
+    stage_names = list(dict.fromkeys(k for r in rows for k in r["stages"]))
+    with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["seed", "success", "score", "return", "length", "terminated", "truncated", "first_success",
                          *[f"stage_{k}" for k in stage_names], *[f"stage_{k}_step" for k in stage_names]])
@@ -50,9 +77,13 @@ def write_run(results: dict, recordings: dict, out: Path, cfg=None, i3d: str | P
             writer.writerow([r["seed"], int(r["success"]), r["score"], r["ret"], r["length"], int(r["terminated"]),
                              int(r["truncated"]), r["first_success"], *[int(r["stages"].get(k, False)) for k in stage_names],
                              *[r.get("stage_steps", {}).get(k) for k in stage_names]])
-    (tmp / "summary.md").write_text(summary_markdown(results))
-    replace_dir(tmp, out)
-    return out
+    return path
+
+
+def predicts_pictures(cfg) -> bool:
+    """Whether what a policy of ``cfg`` predicts can be drawn: frames (pixels) or PushT's keypoints (a
+    low-dim vector of image coordinates); a state vector (ALOHA's joints and object poses) cannot."""
+    return cfg.obs_mode == "pixels" or not cfg.state_keys
 
 
 def _json_default(x):
@@ -116,7 +147,13 @@ def summary_markdown(results: dict) -> str:
             lines.append(f"| t+{row['offset']} | " + " | ".join(f"{v:.3f}" for k, v in row.items() if k != "offset") + " |")
         if pred.get("fvd") is not None:
             lines += ["", f"FVD over {pred['predictions']} predicted clips of {pred['fvd_clip_frames']} frames: {pred['fvd']:.1f}"]
-        lines += ["", "![goal and intermediate prediction](prediction.png)"]
+        if pred.get("figure", "prediction.png") is None:
+            lines += ["", "No prediction picture: this policy predicts state vectors (joint angles, object poses), "
+                      "not frames or keypoints; their error is in the table above."]
+        else:
+            lines += ["", "![goal and intermediate prediction](prediction.png)"]
+    if results.get("report_error"):
+        lines += ["", f"The videos and prediction picture failed: {results['report_error']}"]
     for video in results.get("videos", []):
         lines += ["", f"![{video}]({video})"]
     return "\n".join(lines) + "\n"
@@ -148,23 +185,28 @@ def write_video(path: Path, seed: int, rec: dict) -> Path:
 
 
 # -- predicted future observations ---------------------------------------------------------------------
-def prediction_pairs(recordings: dict, offsets: list[int]) -> list[dict]:
-    """Each prediction whose future frames all lie inside its episode, with the real ones."""
+def prediction_pairs(recordings: dict, cfg) -> list[dict]:
+    """Each prediction whose future frames all lie inside its episode, with the real ones in the form the
+    policy predicts them (``observation_target``: the cameras side by side, or the low-dim vector)."""
+    from hgar_policy.policy import observation_target
+
+    offsets = list(cfg.future_offsets)
     pairs = []
     for seed, rec in sorted(recordings.items()):
         obs, frames = rec["obs"], rec["frames"]
         for t, pred in rec["predictions"]:
             if t < 0 or t + offsets[-1] >= len(obs):
                 continue
-            real = [obs[t + o] for o in offsets]
             pairs.append({"seed": seed, "t": t, "offsets": offsets, "pred": pred,
-                          "real": np.stack([r["pixels"] if isinstance(r, dict) else r for r in real]),
+                          "real": np.stack([observation_target(cfg, obs[t + o]) for o in offsets]),
                           "render": [frames[t + o] for o in offsets]})
     return pairs
 
 
-def prediction_quality(pairs: list[dict], obs_mode: str, i3d: str | Path | None = None) -> dict:
-    offsets = pairs[0]["offsets"]
+def prediction_quality(pairs: list[dict], cfg, i3d: str | Path | None = None) -> dict:
+    """Predicted against real future observations, per offset: PSNR (dB) and SSIM for frames, the RMSE for
+    low-dim vectors (``rmse_px`` for PushT's keypoints, ``rmse`` in the state's own units otherwise)."""
+    offsets, obs_mode = pairs[0]["offsets"], cfg.obs_mode
     rows = []
     if obs_mode == "pixels":
         import torch
@@ -177,10 +219,11 @@ def prediction_quality(pairs: list[dict], obs_mode: str, i3d: str | Path | None 
             mse = ((a - b) ** 2).flatten(1).mean(1).clamp(min=1e-10)
             rows.append({"offset": off, "psnr_db": float((10 * torch.log10(1 / mse)).mean()),
                          "ssim": float(ssim(a, b, data_range=1.0))})
-    else:  # predicted observation vectors (keypoints, px)
+    else:  # predicted observation vectors: keypoints (px) or a state
         pred, real = np.stack([p["pred"] for p in pairs]), np.stack([p["real"] for p in pairs])
+        key = "rmse" if cfg.state_keys else "rmse_px"
         for j, off in enumerate(offsets):
-            rows.append({"offset": off, "rmse_px": float(np.sqrt(((pred[:, j] - real[:, j]) ** 2).mean()))})
+            rows.append({"offset": off, key: float(np.sqrt(((pred[:, j] - real[:, j]) ** 2).mean()))})
     out = {"predictions": len(pairs), "per_offset": rows}
     if obs_mode == "pixels" and i3d is not None:
         out["fvd"] = fvd(np.stack([p["pred"] for p in pairs]), np.stack([p["real"] for p in pairs]), i3d)
@@ -199,11 +242,11 @@ def fvd(pred: np.ndarray, real: np.ndarray, i3d: str | Path) -> float:
 
     path = Path(i3d)
     if not path.exists():
-        raise FileNotFoundError(f"no I3D checkpoint at {path}")
+        raise MissingInputError(f"no I3D checkpoint at {path}")
     try:
         model = torch.jit.load(str(path), map_location="cpu").eval()
     except RuntimeError as err:
-        raise ValueError(f"{path}: not a TorchScript I3D feature extractor ({err})") from err
+        raise UserError(f"{path}: not a TorchScript I3D feature extractor ({err})") from err
 
     def features(clips: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(clips).float().div(127.5).sub(1.0)  # (P, T, H, W, 3)
@@ -298,21 +341,21 @@ def compare(runs: list[Path], out: Path, labels: list[str] | None = None, overwr
     for run in runs:
         f = Path(run) / "results.json"
         if not f.exists():
-            raise FileNotFoundError(f"{run}: no results.json (not an evaluation run directory)")
+            raise MissingInputError(f"{run}: no results.json (not an evaluation run directory)")
         results.append(json.loads(f.read_text()))
     labels = labels or [Path(r).name for r in runs]
     if len(labels) != len(runs):
-        raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
+        raise UserError(f"{len(labels)} labels for {len(runs)} runs")
     out = Path(out)
     made = {"runs": [str(Path(r).resolve()) for r in runs], "labels": labels}
     if out.exists():
         if not out.is_dir() or (not (out / "compare.md").exists() and any(out.iterdir())):
-            raise ValueError(f"{out} holds something that is not a comparison (never replaced); give another --out")
+            raise UserError(f"{out} holds something that is not a comparison (never replaced); give another --out")
         held = out / "compare.json"
         if (out / "compare.md").exists() and not overwrite and (
                 not held.exists() or json.loads(held.read_text()) != made):
-            raise ValueError(f"{out} already holds a comparison of other runs; give another --out, or --overwrite "
-                             "to replace it")
+            raise UserError(f"{out} already holds a comparison of other runs; give another --out, or --overwrite "
+                            "to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     lines = ["| run | env | seeds | success rate (95% CI) | stages (95% CI) | score | mean length | against the first, seed by seed |",
@@ -361,7 +404,7 @@ def cli(args: CompareArgs) -> int:
     try:
         out = compare([Path(r) for r in args.runs], Path(args.out), args.labels, args.overwrite)
     except KeyError as err:
-        raise ValueError(f"a results.json lacks {err} (not written by hgar eval?)") from err
+        raise UserError(f"a results.json lacks {err} (not written by hgar eval?)") from err
     print((out / "compare.md").read_text())
     print(f"wrote {out / 'compare.md'} and {out / 'compare.png'}")
     return 0

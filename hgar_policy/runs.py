@@ -22,32 +22,41 @@ import signal
 import sys
 from pathlib import Path
 
+from hgar_env.errors import UserError
+
 RUN_FILES = ("run.json", "log.csv", "checkpoint", "best")  # any of them: the directory holds a run
 
 
-def start_run(out: Path, args: dict, state_file: str, resume: bool, overwrite: bool, ignore: set[str]) -> None:
-    """Check that ``out`` may take this run, before any work; raise ValueError naming the way out.
+def start_run(out: Path, args: dict, state_file: str, resume: bool, overwrite: bool, ignore: set[str],
+              removed: dict | None = None) -> None:
+    """Check that ``out`` may take this run, before any work; raise UserError naming the way out.
 
     ``args``: this run's settings (saved in ``run.json``); on resume, those not in ``ignore`` (budgets,
-    progress bars) must equal the saved ones. ``overwrite`` removes the old run.
+    progress bars) must equal the saved ones. ``removed``: options no longer offered, each with the value
+    that turned it off; a run saved with one on cannot be resumed as it ran. ``overwrite`` removes the old
+    run.
     """
     if resume and overwrite:
-        raise ValueError("--resume and --overwrite exclude each other")
+        raise UserError("--resume and --overwrite exclude each other")
     holds_run = any((out / name).exists() for name in RUN_FILES)
     if resume:
         if not (out / "checkpoint" / state_file).exists():
-            raise ValueError(f"nothing to resume in {out} (no {out / 'checkpoint' / state_file}); "
-                             "run without --resume to start it")
+            raise UserError(f"nothing to resume in {out} (no {out / 'checkpoint' / state_file}); "
+                            "run without --resume to start it")
         saved = json.loads((out / "run.json").read_text()).get("args", {}) if (out / "run.json").exists() else {}
         changed = {k: (saved[k], v) for k, v in args.items()
                    if k in saved and k not in ignore and not _same_setting(saved[k], v)}
+        gone = {k: saved[k] for k, off in (removed or {}).items() if k in saved and saved[k] != off}
+        if gone:
+            raise UserError(f"{out} was started with options this version no longer has "
+                            f"({', '.join(f'{k}={v!r}' for k, v in gone.items())}); start a new run elsewhere")
         if changed:
             diff = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in changed.items())
-            raise ValueError(f"{out} was started with other settings ({diff}); resume with the run's own, "
-                             "or start a new run elsewhere")
+            raise UserError(f"{out} was started with other settings ({diff}); resume with the run's own, "
+                            "or start a new run elsewhere")
     elif holds_run:
         if not overwrite:
-            raise ValueError(f"{out} already holds a run; pass --resume to continue it or --overwrite to replace it")
+            raise UserError(f"{out} already holds a run; pass --resume to continue it or --overwrite to replace it")
         for name in RUN_FILES + ("tb", "evals", "curve.png"):
             path = out / name
             if path.is_dir():

@@ -16,6 +16,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
+from hgar_env.errors import MissingInputError, UserError
+
 
 class LearnedInstructions(nn.Module):
     """One learned vector per instruction seen in training; an unseen one gets the 'unknown' vector."""
@@ -42,7 +44,7 @@ class PretrainedText(nn.Module):
             raise ImportError('pretrained text encoders need transformers: pip install "hgar[text]"') from err
         directory = Path(directory)
         if not (directory / "config.json").exists():
-            raise FileNotFoundError(f"no text encoder at {directory} (missing config.json)")
+            raise MissingInputError(f"no text encoder at {directory} (missing config.json)")
         self.kind = kind
         self.tokenizer = AutoTokenizer.from_pretrained(directory, local_files_only=True)
         model_cls = CLIPTextModel if kind == "clip" else AutoModel
@@ -87,4 +89,4 @@ def make_text_encoder(spec: str, instructions: tuple[str, ...]) -> nn.Module:
         return PretrainedText("minilm", directory or _packaged_minilm())
     if kind == "clip" and directory:
         return PretrainedText("clip", directory)
-    raise ValueError(f"unknown text encoder {spec!r}; valid: learned, minilm, minilm:<dir>, clip:<dir>")
+    raise UserError(f"unknown text encoder {spec!r}; valid: learned, minilm, minilm:<dir>, clip:<dir>")

@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from hgar_env.errors import MissingInputError, UserError
 import hgar_env
 from hgar_env import dataset
 from hgar_policy.config import ABLATIONS, AblationName, PresetName, preset
@@ -38,6 +39,8 @@ STATE = "train_state.pt"
 # settings a resumed run may change: budgets, display and where the run lives (a copied run resumes), never
 # what shapes the model or its data
 RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "steps", "val_every", "log_every", "progress"}
+# options removed once measured to give nothing (docs/results.md), with the value that turned each off
+REMOVED_OPTIONS = {"shift": 0}
 # the optimiser's settings per preset: ours for the CPU presets; for "paper", those of UVA, whose code
 # H-GAR's extends (AdamW, lr 1e-4, weight decay 0.02, 1000 warm-up steps; docs/reference.md, section 4)
 OPTIMIZERS = {"tiny": dict(lr=3e-4, weight_decay=1e-6, warmup=500), "small": dict(lr=3e-4, weight_decay=1e-6, warmup=500),
@@ -108,8 +111,6 @@ class TrainArgs:
     """gradient norm clip"""
     patch_size: int = 0
     """pixels: latent patch per token (0: the preset's; tiny's 6 gives 4 tokens per 96 x 96 frame)"""
-    shift: int = 0
-    """pixels: random-shift augmentation, in latent pixels (one is 8 image pixels with the own VAE): each training window's latent grids, all its frames and cameras alike, padded by this many and cropped back at a random offset (0: none)"""
     vae_steps: int = 800
     """pixels: optimiser steps of the image tokeniser's own training (stage 1)"""
     vae_batch_size: int = 32
@@ -150,31 +151,28 @@ class TrainArgs:
             ("log_every", self.log_every >= 1, "at least 1"),
             ("val_episodes", 0 < self.val_episodes < 1, "in (0, 1)"), ("vae_steps", self.vae_steps >= 0, "0 or more"),
             ("vae_batch_size", self.vae_batch_size >= 1, "at least 1"), ("patch_size", self.patch_size >= 0, "0 or more"),
-            ("shift", self.shift >= 0, "0 or more"),
             ("minutes", self.minutes is None or self.minutes > 0, "positive"),
             ("bank_dropout", 0 <= self.bank_dropout < 1, "in [0, 1)"),
             ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
         ):
             if not ok:
-                raise ValueError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
+                raise UserError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
         for name in ("bank_dropout", "bank_strategy", "bank_size"):
             if getattr(self, name) and not keeps_bank:
-                raise ValueError(f"--{name.replace('_', '-')} needs a memory bank, which --ablation {self.ablation} has not")
-        if self.shift and self.obs_mode != "pixels":
-            raise ValueError("--shift moves camera images: it is for --obs-mode pixels")
+                raise UserError(f"--{name.replace('_', '-')} needs a memory bank, which --ablation {self.ablation} has not")
         if self.goal_image and (self.obs_mode != "pixels" or hgar_env.env_id(self.task) != hgar_env.TASKS["pusht-m"]):
-            raise ValueError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
-                             "keypoints already)")
+            raise UserError("--goal-image is for --obs-mode pixels on pusht-m (the low-dim observation holds the goal's "
+                            "keypoints already)")
         if self.goal_frame and not goal_frame_applies(self.task, self.obs_mode):
-            raise ValueError("--goal-frame is for --obs-mode lowdim on pusht-m (the frame maps PushT-M's low-dim "
-                             "observations and actions; images stay in the table frame)")
+            raise UserError("--goal-frame is for --obs-mode lowdim on pusht-m (the frame maps PushT-M's low-dim "
+                            "observations and actions; images stay in the table frame)")
         if self.goal_frame is None:
             self.goal_frame = goal_frame_applies(self.task, self.obs_mode)
         if self.vae != "own" and not self.vae.startswith("diffusers:"):
-            raise ValueError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
+            raise UserError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
         kind, _, directory = self.text_encoder.partition(":")
         if not (self.text_encoder == "learned" or kind == "minilm" or (kind == "clip" and directory)):
-            raise ValueError(f"--text-encoder must be learned, minilm, minilm:<dir> or clip:<dir>, got {self.text_encoder!r}")
+            raise UserError(f"--text-encoder must be learned, minilm, minilm:<dir> or clip:<dir>, got {self.text_encoder!r}")
 
 
 def _lr_lambda(args: TrainArgs):
@@ -269,9 +267,9 @@ def train(args: TrainArgs) -> dict:
     world, rank = int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("RANK", 0))
     device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
     if world > 1 and args.minutes is not None:
-        raise ValueError("--minutes cannot stop several torchrun processes together; use --steps")
+        raise UserError("--minutes cannot stop several torchrun processes together; use --steps")
     if rank == 0:
-        start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES)
+        start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES, REMOVED_OPTIONS)
     if world > 1:
         torch.distributed.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     torch.manual_seed(args.seed)  # every rank builds the same model (DDP also broadcasts rank 0's)
@@ -323,8 +321,7 @@ class _Trainer:
 
     def train_step(self) -> tuple[torch.Tensor, dict]:
         args = self.args
-        batch = self.train_data.batch(self.rng.integers(0, len(self.train_data), args.batch_size), device=self.device,
-                                      rng=self.rng)
+        batch = self.train_data.batch(self.rng.integers(0, len(self.train_data), args.batch_size), device=self.device)
         with autocast(self.amp, self.device):
             loss, info = self.model(batch)
         self.optim.zero_grad(set_to_none=True)
@@ -414,16 +411,16 @@ def init_weights(policy: HGARPolicy, checkpoint: str | Path) -> None:
 
     source = Path(checkpoint)
     if not (source / WEIGHTS).exists():
-        raise FileNotFoundError(f"--init {checkpoint}: not an H-GAR checkpoint (no {WEIGHTS})")
+        raise MissingInputError(f"--init {checkpoint}: not an H-GAR checkpoint (no {WEIGHTS})")
     try:
         theirs = load_file(str(source / WEIGHTS))
     except Exception as err:
-        raise ValueError(f"--init {source / WEIGHTS}: unreadable weights ({err})") from err
+        raise UserError(f"--init {source / WEIGHTS}: unreadable weights ({err})") from err
     ours = policy.state_dict()
     only = sorted(set(ours) ^ set(theirs))
     if only:
-        raise ValueError(f"--init {checkpoint}: its weights do not match this model's ({len(only)} named by one side "
-                         f"only, e.g. {only[:3]}); give a checkpoint of the same preset, ablation and observation mode")
+        raise UserError(f"--init {checkpoint}: its weights do not match this model's ({len(only)} named by one side "
+                        f"only, e.g. {only[:3]}); give a checkpoint of the same preset, ablation and observation mode")
     merged = {}
     for name, mine in ours.items():
         other = theirs[name]
@@ -434,8 +431,8 @@ def init_weights(policy: HGARPolicy, checkpoint: str | Path) -> None:
             wide[tuple(slice(0, o) for o in other.shape)] = other.to(mine.dtype)
             merged[name] = wide
         else:
-            raise ValueError(f"--init {checkpoint}: {name} is {tuple(other.shape)} there and {tuple(mine.shape)} here; "
-                             "only a weight wider here (more observation dimensions) can be widened")
+            raise UserError(f"--init {checkpoint}: {name} is {tuple(other.shape)} there and {tuple(mine.shape)} here; "
+                            "only a weight wider here (more observation dimensions) can be widened")
     policy.load_state_dict(merged)
 
 
@@ -453,10 +450,10 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     needed = required_arrays(args.obs_mode, aloha=env_id in hgar_env.ALOHA_IDS, goal=env_id == hgar_env.TASKS["pusht-m"])
     demos = dataset.load(args.data, keys=needed)  # a low-dim run leaves the images on disk
     if demos.attrs.get("env_id") != env_id:
-        raise ValueError(f"{args.data} holds {demos.attrs.get('env_id')} demonstrations, not {env_id} (--task)")
+        raise UserError(f"{args.data} holds {demos.attrs.get('env_id')} demonstrations, not {env_id} (--task)")
     demos.require(needed, f"--obs-mode {args.obs_mode} training on {env_id}")
     if args.goal_image and "episode_goal_img" not in demos.meta:
-        raise ValueError(f"{args.data} holds no goal images (meta/episode_goal_img), which --goal-image reads")
+        raise UserError(f"{args.data} holds no goal images (meta/episode_goal_img), which --goal-image reads")
     split = np.random.default_rng(args.seed).permutation(demos.n_episodes)
     n_val = max(1, int(round(args.val_episodes * demos.n_episodes)))
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
@@ -505,7 +502,7 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
         tokens = np.concatenate([_per_step(encode_frames(policy.vae, im, cfg.patch_size, device), at)
                                  for im, at in cameras], axis=1)
         _say(f"encoded in {(time.perf_counter() - began) / 60:.1f} min; H-GAR's steps begin")
-    train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens, shift=args.shift)
+    train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
     val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
     ema = copy.deepcopy(policy).eval()
     for p in ema.parameters():

@@ -13,6 +13,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hgar_env.errors import MissingInputError
+
 
 class ResBlock(nn.Module):
     def __init__(self, ch: int):
@@ -83,7 +85,7 @@ class DiffusersVAE(nn.Module):
             self.vae = AutoencoderKL.from_config(config)
         else:
             if directory is None or not (Path(directory) / "config.json").exists():
-                raise FileNotFoundError(f"no diffusers AutoencoderKL at {directory} (missing config.json)")
+                raise MissingInputError(f"no diffusers AutoencoderKL at {directory} (missing config.json)")
             self.vae = AutoencoderKL.from_pretrained(directory, local_files_only=True)
         self.vae.eval().requires_grad_(False)
         self.latent_channels = self.vae.config.latent_channels

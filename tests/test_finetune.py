@@ -502,26 +502,7 @@ def test_a_run_prints_its_recipe_and_saves_the_settings_it_used(tmp_path, capsys
     assert float(last["time/collect_s"]) > 0 and float(last["time/update_s"]) > 0 and float(last["time/eval_s"]) >= 0
 
 
-def test_the_denoising_discount_weighs_the_early_steps_less():
-    policy = tiny_policy()
-    actor = ChainActor(policy, ft_steps=3)
-    env = ChunkEnv(policy)
-    critic = Critic(actor, env.observation_space["state"].shape[0])
-    loss_fn = DPPOLoss(actor, critic, normalize_advantage=False, step_discount=0.5)
-    torch.testing.assert_close(loss_fn.step_weights, torch.tensor([0.25, 0.5, 1.0]))
-    td = actor(obs_batch(env, [0, 1]))
-    td["state"] = torch.zeros(2, env.observation_space["state"].shape[0])
-    td["advantage"], td["value_target"] = torch.ones(2, 1), torch.zeros(2, 1)
-    # ratios of 1 (the chain is scored by the weights that drew it): the surrogate is the weights' mean
-    assert float(loss_fn(td)["loss_objective"]) == pytest.approx(-(0.25 + 0.5 + 1.0) / 3, abs=1e-5)
-
-
-def test_the_per_step_clip_schedule_holds_the_early_steps_tightest():
-    from finetune.dppo import step_clips
-
-    rise = math.expm1(1.5) / math.expm1(3.0)  # t = 1/2 of DPPO's exp(3 t) schedule
-    torch.testing.assert_close(step_clips(3, 0.01, 0.001), torch.tensor([0.001, 0.001 + 0.009 * rise, 0.01]))
-    torch.testing.assert_close(step_clips(3, 0.01), torch.full((3,), 0.01))  # no base: one clip for all
+def test_ratios_beyond_the_clip_are_held_at_it():
     policy = tiny_policy()
     actor = ChainActor(policy, ft_steps=3)
     env = ChunkEnv(policy)
@@ -532,12 +513,10 @@ def test_the_per_step_clip_schedule_holds_the_early_steps_tightest():
     with torch.no_grad():
         td["sample_log_prob"] = actor.chain_log_prob(td) - 0.005  # every ratio exp(0.005), about 1.005
     ratio = math.exp(0.005)
-    flat = DPPOLoss(actor, critic, clip_epsilon=0.01, normalize_advantage=False)(td)
-    assert float(flat["clip_fraction"]) == 0.0 and float(flat["loss_objective"]) == pytest.approx(-ratio, abs=1e-5)
-    out = DPPOLoss(actor, critic, clip_epsilon=0.01, normalize_advantage=False, clip_base=0.001)(td)
-    # the first two steps are held at 1 + their clip, the last moves freely within its 0.01
-    assert float(out["clip_fraction"]) == pytest.approx(2 / 3)
-    assert float(out["loss_objective"]) == pytest.approx(-(1.001 + 1 + 0.001 + 0.009 * rise + ratio) / 3, abs=1e-5)
+    free = DPPOLoss(actor, critic, clip_epsilon=0.01, normalize_advantage=False)(td)
+    assert float(free["clip_fraction"]) == 0.0 and float(free["loss_objective"]) == pytest.approx(-ratio, abs=1e-5)
+    held = DPPOLoss(actor, critic, clip_epsilon=0.001, normalize_advantage=False)(td)
+    assert float(held["clip_fraction"]) == 1.0 and float(held["loss_objective"]) == pytest.approx(-1.001, abs=1e-5)
 
 
 def test_target_kl_stops_an_iterations_epochs_before_the_chain_moves_too_far(tmp_path, monkeypatch):
@@ -604,37 +583,6 @@ def test_minutes_stop_before_an_iteration_that_would_end_past_the_budget(tmp_pat
                                 max_episode_steps=24, progress=False, reward="dense"))
     assert (result["stopped"], result["iterations"]) == ("minutes", 1)  # the first iteration always runs
     assert HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg.extra["finetune"]["iterations"] == 1
-
-
-def test_reward_scaling_divides_by_the_running_std_of_the_discounted_return():
-    from finetune.dppo import ReturnScaler
-
-    scaler = ReturnScaler(2, gamma=1.0)
-    reward = torch.tensor([[1.0, 1.0, 1.0], [2.0, -2.0, 2.0]])
-    done = torch.tensor([[False, False, False], [False, True, False]])
-    scaled = scaler(reward, done)
-    returns = torch.tensor([1.0, 2.0, 3.0, 2.0, 0.0, 2.0])  # env 1's return restarts after its episode ends
-    assert scaler.std == pytest.approx(float(returns.std(unbiased=False)), rel=1e-3)  # the prior weighs 1e-4
-    torch.testing.assert_close(scaled, reward / scaler.std)  # signs kept: no mean is taken off
-    torch.testing.assert_close(scaler.ret, torch.tensor([3.0, 2.0], dtype=torch.float64))
-    again = ReturnScaler(2, gamma=1.0)
-    again.load_state_dict(scaler.state_dict())
-    torch.testing.assert_close(again(reward, done), scaler(reward, done))  # a resumed run scales the same
-    with pytest.raises(ValueError, match="kept 2 envs' returns, not 3"):
-        ReturnScaler(3, gamma=1.0).load_state_dict(scaler.state_dict())
-
-
-def test_a_run_with_reward_scaling_keeps_its_scaler_across_a_resume(tmp_path):
-    tiny_policy().save_pretrained(tmp_path / "pre")
-    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
-                        num_envs=2, epochs=1, minibatch=4, critic_warmup=0, eval_every=0, max_episode_steps=24,
-                        progress=False, reward="dense", reward_scale=True)
-    train(args)
-    first = torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True)["reward_scaler"]
-    assert float(first["stats"][0]) == pytest.approx(8 + 1e-4)  # the 8 chunks' returns
-    train(FinetuneArgs(**{**vars(args), "iterations": 2, "resume": True}))
-    second = torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True)["reward_scaler"]
-    assert float(second["stats"][0]) == pytest.approx(16 + 1e-4)  # went on from the first iteration's
 
 
 def test_best_holds_the_policy_of_the_best_in_run_evaluation_and_survives_a_resume(tmp_path, monkeypatch, capsys):

@@ -65,59 +65,6 @@ def test_pixels_run_trains_its_vae_first(demo_path, tmp_path, capsys):
         policy.select_action(np.zeros(20))
 
 
-def _grid_tokens(cfg, B, T, cams):
-    """Tokens whose latent grids hold each pixel's own coordinates, so a shift can be read back."""
-    from hgar_policy.vae import patchify
-
-    g = cfg.image_size // cfg.vae_downsample
-    yy, xx = np.meshgrid(np.arange(g), np.arange(g), indexing="ij")
-    grid = np.zeros((B * T * cams, cfg.latent_channels, g, g), np.float32)
-    grid[:, 0], grid[:, 1] = yy, xx
-    grid[:, 2] = np.arange(B * T * cams)[:, None, None]  # which window, frame and camera
-    tokens = patchify(torch.from_numpy(grid), cfg.patch_size).numpy()
-    return tokens.reshape(B, T, cams * tokens.shape[1], tokens.shape[2]), g
-
-
-def test_the_shift_augmentation_moves_every_frame_and_camera_of_a_window_alike():
-    from hgar_policy.config import preset
-    from hgar_policy.data import shift_tokens
-    from hgar_policy.vae import unpatchify
-
-    cfg = preset("tiny", obs_mode="pixels", env_id="HGAR-AlohaMouse-v0", cameras=("pixels_top", "pixels_left_wrist"))
-    B, T, cams = 16, 6, 2
-    tokens, g = _grid_tokens(cfg, B, T, cams)
-    out = shift_tokens(tokens, 1, cfg, np.random.default_rng(0))
-    assert out.shape == tokens.shape and out.dtype == tokens.dtype
-    per_image = tokens.shape[2] // cams
-    grids = unpatchify(torch.from_numpy(out.reshape(B * T * cams, per_image, -1)), cfg.patch_size,
-                       cfg.latent_channels).numpy().reshape(B, T * cams, cfg.latent_channels, g, g)
-    offsets = set()
-    for b in range(B):
-        # the interior's coordinates are those of the source shifted by one offset in [-1, 1] per axis
-        dy = grids[b, :, 0, 1:-1, 1:-1] - np.arange(1, g - 1)[None, :, None]
-        dx = grids[b, :, 1, 1:-1, 1:-1] - np.arange(1, g - 1)[None, None, :]
-        assert len(np.unique(dy)) == 1 and len(np.unique(dx)) == 1  # every frame and camera alike
-        assert abs(dy.flat[0]) <= 1 and abs(dx.flat[0]) <= 1
-        offsets.add((int(dy.flat[0]), int(dx.flat[0])))
-        # the edges repeat the border (edge padding), never another window's pixels
-        assert grids[b, :, 0].min() >= 0 and grids[b, :, 0].max() <= g - 1
-        assert np.array_equal(grids[b, :, 2, 0, 0], b * T * cams + np.arange(T * cams))
-    assert len(offsets) > 3  # offsets are drawn per window
-    # the generator's state decides the draw: the same seed, the same batch
-    assert np.array_equal(out, shift_tokens(tokens, 1, cfg, np.random.default_rng(0)))
-
-
-def test_a_pixel_run_with_the_shift_trains_and_a_low_dim_one_refuses_it(demo_path, tmp_path):
-    result = train(TrainArgs(data=str(demo_path), out=str(tmp_path / "pix"), obs_mode="pixels", shift=1, steps=2,
-                             vae_steps=2, vae_batch_size=4, **SMALL))
-    assert result["steps"] == 2 and np.isfinite(result["val/action_l2"])
-    assert json.loads((tmp_path / "pix" / "run.json").read_text())["args"]["shift"] == 1
-    with pytest.raises(ValueError, match="--shift .* --obs-mode pixels"):
-        TrainArgs(data=str(demo_path), shift=1)
-    with pytest.raises(ValueError, match="--shift must be 0 or more"):
-        TrainArgs(data=str(demo_path), obs_mode="pixels", shift=-1)
-
-
 def test_ctrl_c_saves_a_resumable_state_and_resume_equals_an_uninterrupted_run(demo_path, tmp_path, monkeypatch):
     import signal
 

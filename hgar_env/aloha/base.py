@@ -33,6 +33,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from hgar_env.errors import UserError
 from hgar_env.aloha import scene
 
 ACTION_LOW = np.append(scene.JOINT_RANGES[:, 0], scene.GRIPPER_RANGE[0]).astype(np.float32)
@@ -58,20 +59,20 @@ class AlohaTask(gym.Env):
                  randomize: bool = False, render_width: int = 640, render_height: int = 480,
                  terminate_on_success: bool = True, obs_type: str = "pixels_agent_pos"):
         if obs_type not in OBS_TYPES:
-            raise ValueError(f"unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
+            raise UserError(f"unknown obs_type {obs_type!r}; valid: {', '.join(OBS_TYPES)}")
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+            raise UserError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
         for cam in cameras:
             if cam not in scene.CAMERAS:
-                raise ValueError(f"unknown camera {cam!r}; valid: {', '.join(scene.CAMERAS)}")
+                raise UserError(f"unknown camera {cam!r}; valid: {', '.join(scene.CAMERAS)}")
         if reward not in REWARDS:
-            raise ValueError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
+            raise UserError(f"unknown reward {reward!r}; valid: {', '.join(REWARDS)}")
         if randomize and not self.randomizable:
-            raise ValueError(f"{type(self).__name__} has no randomisation option")
+            raise UserError(f"{type(self).__name__} has no randomisation option")
         size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
         if len(size) != 2 or min(size) < 8:
-            raise ValueError(f"image_size must be an int or (height, width) of at least 8, got {image_size!r}")
+            raise UserError(f"image_size must be an int or (height, width) of at least 8, got {image_size!r}")
         self._init_kwargs = dict(render_mode=render_mode, image_size=image_size, cameras=cameras,
                                  environment_state=environment_state, reward=reward, randomize=randomize,
                                  render_width=render_width, render_height=render_height,
@@ -136,7 +137,7 @@ class AlohaTask(gym.Env):
     def _build(self) -> None:
         objects, assets, extra = self._scene(self.layout)
         if not math.isclose(self.timestep * self.substeps, scene.TIMESTEP * scene.SUBSTEPS):
-            raise ValueError(f"{type(self).__name__}: timestep x substeps must be the 20 ms control period")
+            raise UserError(f"{type(self).__name__}: timestep x substeps must be the 20 ms control period")
         self.model = mujoco.MjModel.from_xml_string(scene.scene_xml(
             objects, assets, extra, self.render_size, self.integrator, self.timestep, self.sleep_tolerance))
         self.data = mujoco.MjData(self.model)
@@ -187,15 +188,15 @@ class AlohaTask(gym.Env):
         {name: value} (a drawer's slide, or arm joints) override the drawn start."""
         unknown = set(options) - {"object_poses", "joints"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: object_poses, joints")
+            raise UserError(f"unknown reset options {sorted(unknown)}; valid: object_poses, joints")
         for body, pose in options.get("object_poses", {}).items():
             if body not in self.state_bodies:
-                raise ValueError(f"unknown object {body!r}; valid: {', '.join(self.state_bodies)}")
+                raise UserError(f"unknown object {body!r}; valid: {', '.join(self.state_bodies)}")
             self.data.joint(f"{body}_joint").qpos[:] = np.asarray(pose, dtype=np.float64)
         valid = (*self.state_joints, *scene.ARM_JOINTS)
         for name, value in options.get("joints", {}).items():
             if name not in valid:
-                raise ValueError(f"unknown joint {name!r}; valid: {', '.join(valid)}")
+                raise UserError(f"unknown joint {name!r}; valid: {', '.join(valid)}")
             self.data.joint(name).qpos[0] = float(value)
             if name in scene.ARM_JOINTS:
                 self.data.ctrl[scene.ARM_JOINTS.index(name)] = float(value)
@@ -203,9 +204,9 @@ class AlohaTask(gym.Env):
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
         if action.shape != self.action_space.shape:
-            raise ValueError(f"an action has shape {self.action_space.shape}, got {action.shape}")
+            raise UserError(f"an action has shape {self.action_space.shape}, got {action.shape}")
         if not np.isfinite(action).all():
-            raise ValueError(f"the action has a non-finite entry: {action}")
+            raise UserError(f"the action has a non-finite entry: {action}")
         clipped, unstable = self._advance(action)
         success = self._success()
         reward, terms = self._reward()
