@@ -469,7 +469,7 @@ def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
     if recipe.settings.get("ft_steps", 0) > cfg.sample_steps and args.ft_steps is None:
         filled = replace(filled, ft_steps=cfg.sample_steps)
     taken = {k: getattr(filled, k) for k in recipe.settings if getattr(args, k) is None}
-    print(f"hgar finetune: recipe {recipe.name} for {env_id} ({recipe.evidence}); from it: "
+    print(f"hgar finetune: recipe {recipe.name} for {env_id} (finetune/recipes.py says why); from it: "
           + ", ".join(f"{k}={v}" for k, v in taken.items()) if taken else
           f"hgar finetune: every recipe setting given by flags (recipe {recipe.name} for {env_id})", flush=True)
     return filled

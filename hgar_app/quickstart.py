@@ -2,6 +2,7 @@
 
     hgar quickstart                      # PushT, about 24 minutes on a 2-core CPU: runs/quickstart/pusht
     hgar quickstart --budget smoke       # every stage in under a minute: runs/quickstart/pusht-smoke
+    hgar quickstart --task aloha-mouse   # any registered task; ALOHA's budget is its own (``BUDGETS``)
 
 Stages: collect expert demonstrations -> pretrain H-GAR (tiny preset, low-dim) -> evaluate closed loop ->
 fine-tune the refiner with RL (DPPO) -> evaluate again -> write ``report.md`` (metrics table, learning
@@ -37,16 +38,42 @@ class Budget(NamedTuple):
     eval_max_steps: int | None  # None: the env's own limit
 
 
+SMOKE = Budget(3, 4, 1, 8, 2, 2, 24)  # a check that every stage runs, in about a minute; its figures mean nothing
+# family ("pusht": PushT and PushT-M; "aloha": the four ALOHA tasks) -> budget name -> budget. ALOHA's
+# default is the low-dim mouse row of the README (200 demonstrations, 6,000 steps), with fewer
+# fine-tuning iterations: its episodes are longer and its recipe's std floor smaller.
 BUDGETS = {
-    "default": Budget(200, 3000, 20, 256, 4, 50, None),
-    "smoke": Budget(3, 4, 1, 8, 2, 2, 24),  # a check that every stage runs, in about a minute; its figures mean nothing
+    "pusht": {"default": Budget(200, 3000, 20, 256, 4, 50, None), "smoke": SMOKE},
+    "aloha": {"default": Budget(200, 6000, 10, 256, 4, 50, None), "smoke": SMOKE},
 }
-# Rates measured on the 2-core CPU by the default quickstart (24.6 min in all): expert PushT episodes
-# 0.27 s each, tiny low-dim pretraining 0.29 s per step (3,000 in 14.7 min), 50 evaluation episodes 90 s
-# with 2 envs (a weak policy's episodes run to the time limit), about 20 s of set-up for the fine-tuning
-# stage (its envs load the checkpoint), then 16 s per DPPO iteration of 256 chunks (20 in 346 s).
-SEC_PER_DEMO, SEC_PER_STEP, SEC_PER_EVAL_EPISODE, FINETUNE_SETUP_S, SEC_PER_FT_CHUNK = 0.27, 0.29, 90 / 50, 20, 16 / 256
+
+
+class Rates(NamedTuple):
+    """Seconds per unit of each stage, measured on the 2-core CPU (``expected_minutes``)."""
+    demo: float  # one expert demonstration
+    step: float  # one pretraining step (tiny, low-dim)
+    eval_episode: float  # one evaluation episode at the env's time limit, 2 envs
+    finetune_setup: float  # the fine-tuning stage's set-up (its envs load the checkpoint)
+    ft_chunk: float  # one collected and learned chunk
+
+
+# PushT: the default quickstart (24.6 min in all): expert episodes 0.27 s each, 3,000 steps in 14.7 min,
+# 50 evaluation episodes in 90 s (a weak policy's episodes run to the time limit), 20 DPPO iterations of
+# 256 chunks in 346 s. ALOHA: measured on the mouse (docs/results.md, "The quickstart's ALOHA rates").
+RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, 16 / 256),
+         "aloha": Rates(2.0, 0.30, 12.0, 20, 0.25)}
 STATE_FILE = "quickstart.json"
+
+
+def family(task: str) -> str:
+    """The budget family of a task: "aloha" for the ALOHA tasks, else "pusht"."""
+    import hgar_env
+
+    return "aloha" if hgar_env.env_id(task) in hgar_env.ALOHA_IDS else "pusht"
+
+
+def budget_of(task: str, budget: str) -> Budget:
+    return BUDGETS[family(task)][budget]
 
 
 @dataclass
@@ -54,9 +81,9 @@ class QuickstartArgs:
     """``hgar quickstart``'s options."""
 
     task: str = "pusht"
-    """task name or env id (pusht, pusht-m)"""
+    """task name or env id: pusht, pusht-m, aloha-placement, aloha-drawer, aloha-mouse, aloha-towel"""
     budget: Literal["default", "smoke"] = "default"
-    """default: the real run (about 24 min); smoke: every stage on a tiny budget, to check the install (under a minute, its figures mean nothing)"""
+    """default: the real run (PushT about 24 min); smoke: every stage on a tiny budget, a check of the install"""
     out: str | None = None
     """run directory (default: runs/quickstart/<task>, or runs/quickstart/<task>-<budget> for other budgets)"""
     overwrite: bool = False
@@ -65,18 +92,22 @@ class QuickstartArgs:
     def __post_init__(self):
         import hgar_env
 
-        hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+        hgar_env.env_id(self.task)  # UserError naming the valid tasks
         if self.out is None:
             name = self.task if self.budget == "default" else f"{self.task}-{self.budget}"
             self.out = f"runs/quickstart/{name}"
 
 
-def expected_minutes(budget: str) -> float:
-    b = BUDGETS[budget]
-    short = 1.0 if b.eval_max_steps is None else b.eval_max_steps / 300  # evaluation time scales with episode length
-    seconds = (b.demos * SEC_PER_DEMO + b.pretrain_steps * SEC_PER_STEP
-               + 2 * b.eval_episodes * SEC_PER_EVAL_EPISODE * short
-               + FINETUNE_SETUP_S + b.ft_iterations * b.ft_chunks * SEC_PER_FT_CHUNK)
+def expected_minutes(task: str, budget: str) -> float:
+    """The quickstart's expected wall time on the 2-core CPU, from its family's measured ``RATES``."""
+    import gymnasium as gym
+    import hgar_env
+
+    b, r = budget_of(task, budget), RATES[family(task)]
+    limit = gym.spec(hgar_env.env_id(task)).max_episode_steps
+    short = 1.0 if b.eval_max_steps is None else min(1.0, b.eval_max_steps / limit)  # episodes cut short
+    seconds = (b.demos * r.demo + b.pretrain_steps * r.step + 2 * b.eval_episodes * r.eval_episode * short
+               + r.finetune_setup + b.ft_iterations * b.ft_chunks * r.ft_chunk)
     return seconds / 60
 
 
@@ -87,7 +118,7 @@ def stage_args(task: str, budget: str, out: Path):
     from finetune.train import FinetuneArgs
     from hgar_policy.train import TrainArgs
 
-    b = BUDGETS[budget]
+    b = budget_of(task, budget)
     # float32 (amp off): the README's quickstart figures were measured so, and a step budget reproduces them
     pre = TrainArgs(task=task, data=str(out / "demos.zarr"), out=str(out / "pretrain"), obs_mode="lowdim",
                     steps=b.pretrain_steps, val_every=max(1, b.pretrain_steps // 4), amp=False)
@@ -109,7 +140,7 @@ def settings(task: str, budget: str, pre, ft, ev: dict) -> dict:
     import hgar_env
 
     paths = {"data", "out", "checkpoint", "resume", "overwrite", "progress"}
-    return {"env_id": hgar_env.env_id(task), "budget": budget, **BUDGETS[budget]._asdict(),
+    return {"env_id": hgar_env.env_id(task), "budget": budget, **budget_of(task, budget)._asdict(),
             "pretrain": {k: v for k, v in asdict(pre).items() if k not in paths},
             "finetune": {k: v for k, v in asdict(ft).items() if k not in paths}, "eval": ev}
 
@@ -120,13 +151,13 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path | None = N
     import hgar_env
 
     args = QuickstartArgs(task, budget, None if out is None else str(out), overwrite)
-    env_id, b, out = hgar_env.env_id(task), BUDGETS[budget], Path(args.out)
+    env_id, b, out = hgar_env.env_id(task), budget_of(task, budget), Path(args.out)
     pre, ft, ev_kw = stage_args(task, budget, out)
     state = RunState(out, settings(task, budget, pre, ft, ev_kw), overwrite, STATE_FILE, "quickstart")
-    minutes = expected_minutes(budget)
-    expect = f"about {minutes:.0f} min" if minutes >= 1 else "under a minute"
+    minutes = expected_minutes(task, budget)
+    expect = f"about {minutes:.0f} min" if minutes >= 1 else "about a minute"
     print(f"hgar quickstart: {env_id}, budget {budget!r}: {expect} on a 2-core CPU "
-          f"(more on PushT-M, whose episodes are longer); results in {out}", flush=True)
+          f"(more where a policy's episodes run to the time limit); results in {out}", flush=True)
     iterations = f"{b.ft_iterations} iteration{'s' if b.ft_iterations != 1 else ''}"
     pre_ckpt, ft_ckpt = out / "pretrain" / "checkpoint", out / "finetune" / "checkpoint"
     work = [
@@ -163,30 +194,54 @@ def _plot_pretrain(log_csv: Path, out_png: Path) -> Path:
     return out_png
 
 
+def _metrics_table(before: dict, after: dict) -> list[str]:
+    """Success, score and length before and after fine-tuning, then each stage's rate where the task has
+    stages (ALOHA's, in order, each counted with every earlier one done)."""
+    stages = list(before["metrics"].get("stage_rates", {}))
+    head = "| policy | success rate (95% CI) | score | mean length |" + "".join(f" {s} |" for s in stages)
+    lines = [head, "|---" * (4 + len(stages)) + "|"]
+    for name, r in (("pretrained (imitation)", before), ("fine-tuned (DPPO)", after)):
+        m = r["metrics"]
+        lo, hi = m["success_ci95"]
+        score = f"{m['score']:.3f}" if "score" in m else "-"
+        cells = "".join(f" {m['stage_rates'][s]:.0%} ({m['stage_ci95'][s][0]:.0%}-{m['stage_ci95'][s][1]:.0%}) |"
+                        for s in stages)
+        lines.append(f"| {name} | {m['success_rate']:.1%} ({lo:.1%}-{hi:.1%}) | {score} | {m['mean_length']:.1f} |{cells}")
+    return lines
+
+
+def _time_table(out: Path) -> list[str]:
+    """Each stage's wall time as ``quickstart.json`` recorded it (a stage reused from an earlier run shows
+    that run's time)."""
+    done = json.loads((out / STATE_FILE).read_text())["done"]
+    return ["| " + " | ".join(done) + " |", "|---" * len(done) + "|",
+            "| " + " | ".join(f"{d['minutes']:.1f}" for d in done.values()) + " |"]
+
+
 def write_report(out: Path, task: str, budget: str) -> Path:
     """``report.md``: what was run, the metrics before and after fine-tuning, what they can and cannot
     show, the curves, a video of each policy, the prediction picture, and what to run next."""
     from finetune.train import plot_curve
     from hgar_policy.report import summary_line
 
-    b = BUDGETS[budget]
-    env_id = __import__("hgar_env").env_id(task)
+    import hgar_env
+
+    b = budget_of(task, budget)
+    env_id = hgar_env.env_id(task)
     before, after = (json.loads((out / run / "results.json").read_text()) for run in ("eval_pretrained", "eval_finetuned"))
     lines = [f"# hgar quickstart: {env_id}, budget `{budget}`", ""]
     if budget == "smoke":
         lines += ["**A smoke run**: it checks that every stage runs on this machine. Its numbers mean nothing "
                   f"({b.demos} demonstrations, {b.pretrain_steps} pretraining steps, {b.eval_episodes} evaluation "
-                  "episodes); `hgar quickstart` runs the real budget.", ""]
+                  f"episodes cut at {b.eval_max_steps} steps); `hgar quickstart` runs the real budget.", ""]
+    plural = "s" if b.ft_iterations != 1 else ""
+    limit = b.eval_max_steps or before["max_episode_steps"]
+    cap = f"the smoke budget's {limit}" if b.eval_max_steps else f"the env's {limit}"
     lines += [f"Budget: {b.demos} expert demonstrations, {b.pretrain_steps} pretraining steps (tiny preset, low-dim), "
-              f"{b.ft_iterations} DPPO iteration{'s' if b.ft_iterations != 1 else ''} of {b.ft_chunks} chunks, {b.eval_episodes} evaluation seeds from "
-              f"{before['seeds']['start']} before and after.", "",
-              "| policy | success rate (95% CI) | score | mean length |", "|---|---|---|---|"]
-    for name, r in (("pretrained (imitation)", before), ("fine-tuned (DPPO)", after)):
-        m = r["metrics"]
-        lo, hi = m["success_ci95"]
-        score = f"{m['score']:.3f}" if "score" in m else "-"
-        lines.append(f"| {name} | {m['success_rate']:.1%} ({lo:.1%}-{hi:.1%}) | {score} | {m['mean_length']:.1f} |")
-    lines += ["", f"- before: {summary_line(before)}", f"- after: {summary_line(after)}", "",
+              f"{b.ft_iterations} DPPO iteration{plural} of {b.ft_chunks} chunks, {b.eval_episodes} evaluation seeds from "
+              f"{before['seeds']['start']} before and after, episodes of at most {limit} steps ({cap}).", "",
+              *_metrics_table(before, after), "", "Run by stage, in minutes of this machine:", "",
+              *_time_table(out), "", f"- before: {summary_line(before)}", f"- after: {summary_line(after)}", "",
               "What these numbers can show: how this budget's policy does on these seeds, with the 95 % "
               "(Wilson) interval of its success rate. What they cannot: a difference whose intervals overlap "
               f"is not resolved by {b.eval_episodes} episodes; the tiny model after {b.pretrain_steps} steps is "
@@ -197,7 +252,7 @@ def write_report(out: Path, task: str, budget: str) -> Path:
     if iterations >= 2:
         lines += ["", f"![finetune_curve]({plot_curve(out / 'finetune' / 'log.csv', out / 'finetune_curve.png').name})"]
     else:
-        lines += ["", f"(no fine-tuning curve: the run has {iterations} iteration)"]
+        lines += ["", f"(no fine-tuning curve: the run has {iterations} iteration{'s' if iterations != 1 else ''})"]
     for label, run in (("pretrained", "eval_pretrained"), ("fine-tuned", "eval_finetuned")):
         for video in sorted((out / run).glob("videos/*.gif"))[:1]:
             lines += ["", f"## A {label} episode", "", f"![{video.name}]({run}/videos/{video.name})"]

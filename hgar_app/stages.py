@@ -109,7 +109,9 @@ def run_stages(state: RunState, work: list[Stage], always: tuple[str, ...] = ())
             kept = str(stop) or "nothing of this stage was kept"
             raise KeyboardInterrupt(f"stage {k}/{len(work)} ({name}): {kept}; run the same command again to "
                                     "resume") from None
-        state.mark(name, time.perf_counter() - began)
+        took = time.perf_counter() - began
+        state.mark(name, took)
+        print(f"[{k}/{len(work)}] {name}: done in {took / 60:.1f} min", flush=True)
     return (time.perf_counter() - start) / 60
 
 
@@ -145,4 +147,8 @@ def evaluate_stage(policy, task: str, out: Path, ev_kw: dict) -> None:
     from hgar_policy.evaluate import evaluate
 
     named = policy in ("expert", "random") or str(policy).startswith("lerobot:")
-    evaluate(policy if named else Path(policy), task, out=out, **ev_kw)
+    flags = {"episodes": "--episodes", "seed_start": "--seed-start", "num_envs": "--num-envs", "videos": "--videos",
+             "max_episode_steps": "--max-steps"}
+    command = " ".join(["hgar eval --policy", str(policy), "--task", task, "--out", str(out),
+                        *(f"{flags[k]} {v}" for k, v in ev_kw.items() if k in flags and v is not None)])
+    evaluate(policy if named else Path(policy), task, out=out, command=command, **ev_kw)

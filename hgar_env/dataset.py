@@ -129,12 +129,10 @@ def write_parts(path: str | os.PathLike, data: dict[str, list], episode_ends: np
     return path
 
 
-def open_arrays(path: str | os.PathLike) -> tuple[dict, dict, dict]:
-    """A dataset's attributes and its per-step (``data``) and per-episode (``meta``) arrays as zarr arrays,
-    read lazily, after checking that it is ours and that no array or chunk file is missing."""
+def _open_group(path: Path):
+    """The dataset's zarr group and its attributes, after checking that it is one of ours."""
     import zarr
 
-    path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such dataset")
     try:
@@ -146,6 +144,22 @@ def open_arrays(path: str | os.PathLike) -> tuple[dict, dict, dict]:
         raise DatasetError(f"{path}: not an hgar demonstration dataset (format {attrs.get('format')!r})")
     if attrs.get("format_version") != FORMAT_VERSION:
         raise DatasetError(f"{path}: format version {attrs.get('format_version')} is not {FORMAT_VERSION}")
+    return root, attrs
+
+
+def env_id_of(path: str | os.PathLike) -> str:
+    """The registered id of the task a dataset holds, read from its attributes alone (no array is read)."""
+    _, attrs = _open_group(Path(path))
+    if not attrs.get("env_id"):
+        raise DatasetError(f"{path}: the dataset does not say which task it holds; give --task")
+    return attrs["env_id"]
+
+
+def open_arrays(path: str | os.PathLike) -> tuple[dict, dict, dict]:
+    """A dataset's attributes and its per-step (``data``) and per-episode (``meta``) arrays as zarr arrays,
+    read lazily, after checking that it is ours and that no array or chunk file is missing."""
+    path = Path(path)
+    root, attrs = _open_group(path)
     try:
         with warnings.catch_warnings():  # zarr skips, with a warning, an entry it cannot read: found below
             warnings.simplefilter("ignore")

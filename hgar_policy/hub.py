@@ -98,7 +98,8 @@ def model_card(cfg, card: dict | None = None, evaluations: list[dict] | None = N
         card.setdefault("demonstration seeds", f"{lo} to {hi}")
     if "finetune" in extra:
         ft = extra["finetune"]
-        card.setdefault("RL fine-tuning", f"DPPO, {ft.get('iterations')} iterations, {ft.get('env_steps')} env steps, "
+        n = ft.get("iterations")
+        card.setdefault("RL fine-tuning", f"DPPO, {n} iteration{'' if n == 1 else 's'}, {ft.get('env_steps')} env steps, "
                                           f"{ft.get('reward')} reward, the last {ft.get('ft_steps')} denoising steps")
     lines += [f"- {k}: {v}" for k, v in card.items()] or ["- (no record of the run)"]
     lines += ["", "## Evaluations", ""]

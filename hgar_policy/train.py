@@ -67,8 +67,8 @@ class TrainArgs:
 
     data: str
     """the demonstration dataset, a .zarr directory written by `hgar collect`"""
-    task: str = "pusht"
-    """the dataset's task: a task name (pusht, pusht-m, aloha-placement, aloha-drawer, aloha-mouse, aloha-towel) or an env id"""
+    task: str | None = None
+    """the dataset's task, a task name or env id (default: the one the dataset records)"""
     out: str | None = None
     """run directory for the checkpoint, log.csv and tb/ (default: runs/pretrain/<task>-<obs-mode>)"""
     preset: PresetName = "tiny"
@@ -133,7 +133,9 @@ class TrainArgs:
     """show a progress bar"""
 
     def __post_init__(self):
-        hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+        if self.task is None:
+            self.task = hgar_env.task_name(dataset.env_id_of(self.data))
+        hgar_env.env_id(self.task)  # UserError naming the valid tasks
         if self.out is None:
             self.out = f"runs/pretrain/{self.task}-{self.obs_mode}"
         for name, value in OPTIMIZERS.get(self.preset, OPTIMIZERS["tiny"]).items():

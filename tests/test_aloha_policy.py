@@ -153,3 +153,16 @@ def test_fine_tuning_logs_each_stage_of_the_training_rollouts_and_the_evaluation
     # the mouse's one stage is its success: the same share of the same finished episodes
     assert float(last["train/mouse_on_pad"]) == float(last["train/success_rate"])
     assert float(last["eval/mouse_on_pad"]) == float(last["eval/success_rate"])
+
+
+def test_pretrain_without_task_trains_the_task_the_dataset_records(mouse, tmp_path, capsys):
+    from hgar_app.cli import main as hgar
+
+    out = tmp_path / "run"
+    assert hgar(["pretrain", "--data", str(mouse), "--steps", "2", "--batch-size", "4", "--warmup", "1",
+                 "--val-every", "2", "--val-episodes", "0.5", "--out", str(out), "--no-progress"]) == 0
+    assert HGARPolicy.from_pretrained(out / "checkpoint").cfg.env_id == "HGAR-AlohaMouse-v0"
+    assert TrainArgs(data=str(mouse)).out == "runs/pretrain/aloha-mouse-lowdim"
+    # a --task that contradicts the dataset is refused in one line
+    assert hgar(["pretrain", "--data", str(mouse), "--task", "pusht", "--out", str(tmp_path / "other")]) == 2
+    assert "holds HGAR-AlohaMouse-v0 demonstrations, not HGAR-PushT-v0" in capsys.readouterr().err

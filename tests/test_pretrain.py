@@ -223,10 +223,10 @@ def test_the_trainer_state_does_not_repeat_the_checkpoints_weights(demo_path, tm
 
 
 def test_each_preset_brings_its_optimiser_settings_and_flags_override_them():
-    tiny, paper = TrainArgs(data="d.zarr"), TrainArgs(data="d.zarr", preset="paper")
+    tiny, paper = TrainArgs(data="d.zarr", task="pusht"), TrainArgs(data="d.zarr", task="pusht", preset="paper")
     assert (tiny.lr, tiny.weight_decay, tiny.warmup) == (3e-4, 1e-6, 500)
     assert (paper.lr, paper.weight_decay, paper.warmup) == (1e-4, 0.02, 1000)  # UVA's, which H-GAR's code extends
-    assert TrainArgs(data="d.zarr", preset="paper", lr=5e-5).lr == 5e-5
+    assert TrainArgs(data="d.zarr", task="pusht", preset="paper", lr=5e-5).lr == 5e-5
 
 
 def test_the_bank_options_reach_the_checkpoint_s_config_and_refuse_an_ablation_without_a_bank(demo_path, tmp_path):
@@ -234,11 +234,11 @@ def test_the_bank_options_reach_the_checkpoint_s_config_and_refuse_an_ablation_w
         for flag, value in (("bank_dropout", 0.5), ("bank_strategy", "fifo"), ("bank_size", 8)):
             with pytest.raises(ValueError, match=f"--{flag.replace('_', '-')} needs a memory bank, which --ablation "
                                                  f"{ablation} has not"):
-                TrainArgs(data="d.zarr", ablation=ablation, **{flag: value})
+                TrainArgs(data="d.zarr", task="pusht", ablation=ablation, **{flag: value})
     with pytest.raises(ValueError, match=r"--bank-dropout must be in \[0, 1\), got 1.0"):
-        TrainArgs(data="d.zarr", bank_dropout=1.0)
+        TrainArgs(data="d.zarr", task="pusht", bank_dropout=1.0)
     with pytest.raises(ValueError, match="--bank-size must be at least 2, got 1"):
-        TrainArgs(data="d.zarr", bank_size=1)
+        TrainArgs(data="d.zarr", task="pusht", bank_size=1)
     out = tmp_path / "run"
     train(TrainArgs(data=str(demo_path), out=str(out), steps=2, bank_dropout=0.25, bank_strategy="fifo", bank_size=8,
                     **SMALL))

@@ -13,13 +13,18 @@ def test_smoke_budget_runs_says_so_and_reuses_its_own_stages(tmp_path, capsys):
     out = tmp_path / "qs"
     assert hgar(["quickstart", "--budget", "smoke", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "under a minute on a 2-core CPU" in printed and "[6/6] write the report" in printed
+    assert "about a minute on a 2-core CPU" in printed and "[6/6] write the report" in printed
+    assert "[2/6] pretrain: done in" in printed  # each stage says when it ends
     assert f"next: open {out / 'report.md'}" in printed
     report = (out / "report.md").read_text()
     assert "**A smoke run**" in report and "Its numbers mean nothing" in report
     assert "| pretrained (imitation) |" in report and "| fine-tuned (DPPO) |" in report
     assert "![pretrain_loss](pretrain_loss.png)" in report and "eval_pretrained/prediction.png" in report
     assert "(no fine-tuning curve: the run has 1 iteration)" in report and not (out / "finetune_curve.png").exists()
+    assert "episodes of at most 24 steps (the smoke budget's 24)" in report
+    assert "| collect | pretrain | eval_pretrained | finetune | eval_finetuned |" in report  # minutes per stage
+    card = (out / "pretrain" / "checkpoint" / "README.md").read_text()
+    assert f"`hgar eval --policy {out / 'pretrain' / 'checkpoint'} --task pusht" in card  # the evaluation's command
     assert "## Next" in report and "hgar eval --policy" in report
     assert (out / "finetune" / "checkpoint" / "config.json").exists()
     # a second run finds every stage done under the same settings
@@ -71,8 +76,21 @@ def test_ctrl_c_in_pretraining_resumes_and_ends_with_the_report(tmp_path, capsys
     assert [r.split(",")[0] for r in log] == ["step", "1", "2", "3", "4"]  # one header; steps 3, 4 after the resume
 
 
+@pytest.mark.parametrize("task", ["pusht", "aloha-towel"])
 @pytest.mark.parametrize("budget", ["default", "smoke"])
-def test_expected_minutes_are_stated(budget):
+def test_expected_minutes_are_stated(task, budget):
     from hgar_app.quickstart import expected_minutes
 
-    assert (expected_minutes(budget) > 15) == (budget == "default")
+    assert (expected_minutes(task, budget) > 15) == (budget == "default")
+
+
+def test_an_aloha_quickstart_runs_every_stage_and_reports_its_stages(tmp_path, capsys):
+    out = tmp_path / "qs"
+    assert hgar(["quickstart", "--task", "aloha-mouse", "--budget", "smoke", "--out", str(out)]) == 0
+    report = (out / "report.md").read_text()
+    assert "# hgar quickstart: HGAR-AlohaMouse-v0, budget `smoke`" in report
+    assert "| policy | success rate (95% CI) | score | mean length | mouse_on_pad |" in report  # the stage table
+    assert "(eval_pretrained/videos/seed_100000.gif)" in report
+    assert not (out / "eval_pretrained" / "prediction.png").exists()  # a state policy: no picture, and says so
+    assert "No prediction picture" in (out / "eval_pretrained" / "summary.md").read_text()
+    assert QuickstartArgs(task="aloha-mouse").out == "runs/quickstart/aloha-mouse"
