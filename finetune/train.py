@@ -24,7 +24,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -48,6 +48,9 @@ LOG_COLUMNS = ["iteration", "time/elapsed_s", "train/env_steps", "train/chunks",
 class FinetuneArgs:
     """The settings of one fine-tuning run: ``hgar finetune``'s options, saved in the run's ``run.json``."""
 
+    # the options --help shows first; the others are under "advanced options"
+    COMMON: ClassVar[tuple[str, ...]] = ("checkpoint", "task", "out", "iterations", "minutes", "resume", "overwrite")
+
     checkpoint: str
     """the H-GAR checkpoint to fine-tune (a directory written by hgar pretrain)"""
     task: str | None = None
@@ -55,11 +58,11 @@ class FinetuneArgs:
     out: str | None = None
     """run directory (default: runs/finetune/<the checkpoint's run>)"""
     reward: Literal["success", "dense", "progress"] | None = None
-    """success: 1 in the chunk that succeeds; dense: the env's reward summed; progress: the change of the task's progress (PushT's coverage, ALOHA's stages done) plus 1 on success (finetune.chunk_env) (default: the recipe's)"""
+    """success: 1 when the chunk succeeds; dense: the env's reward summed; progress: the change of the task's progress, plus 1 on success (default: the recipe's)"""
     iterations: int = 100
     """PPO iterations (collect, then update)"""
     minutes: float | None = None
-    """stop early, with a checkpoint, before an iteration that would end past this many minutes of wall time (the last iteration's collection, update and evaluation times predict the next's)"""
+    """stop early, with a checkpoint, before an iteration that would end past this many minutes of wall time"""
     frames_per_batch: int | None = None
     """chunks collected per iteration, over all envs (default: the recipe's)"""
     num_envs: int | None = None
@@ -71,7 +74,7 @@ class FinetuneArgs:
     minibatch: int | None = None
     """chunks per PPO minibatch (default: the recipe's)"""
     ft_steps: int | None = None
-    """denoising steps fine-tuned, the last K of the chain (the checkpoint's sample steps: all); the first ones run a frozen copy (default: the recipe's)"""
+    """the last K denoising steps fine-tuned; the earlier ones run a frozen copy (default: the recipe's)"""
     eta: float | None = None
     """DDIM eta of the stochastic chain (0: noise only from the std floor) (default: the recipe's)"""
     min_std: float | None = None
@@ -81,7 +84,7 @@ class FinetuneArgs:
     explore_frozen: bool | None = None
     """the std floor on the frozen early steps too (off: noise only where PPO learns) (default: the recipe's)"""
     eval_sampler: Literal["ddim", "mean", "train"] = "mean"
-    """the sampler of the saved (and evaluated) policy: ddim, the checkpoint's own DDIM; mean, the trained chain's step means without noise (DPPO's deterministic evaluation); train, the stochastic chain itself"""
+    """the saved policy's sampler: ddim, the checkpoint's own; mean, the trained chain without noise (DPPO's); train, the stochastic chain"""
     trainable: str = "iaar,fine_head"
     """comma-separated parts trained: iaar, fine_head"""
     actor_lr: float | None = None
@@ -95,7 +98,7 @@ class FinetuneArgs:
     clip_epsilon: float | None = None
     """PPO ratio clip (default: the recipe's)"""
     target_kl: float | None = None
-    """stop an iteration's PPO epochs at the first minibatch whose approximate KL to the rollout's chain exceeds this (none: every epoch runs)"""
+    """end an iteration's PPO epochs at the first minibatch whose approximate KL exceeds this (none: every epoch runs)"""
     grad_clip: float = 1.0
     """gradient norm clip of actor and critic"""
     critic_warmup: int | None = None
@@ -109,13 +112,13 @@ class FinetuneArgs:
     max_episode_steps: int | None = None
     """episode step limit (default: the env's)"""
     bank_strategy: Literal["similarity", "fifo", "random"] | None = None
-    """the memory bank the policy keeps in the rollouts, the evaluations and the fine-tuned checkpoint (default: the checkpoint's)"""
+    """the memory bank kept in rollouts, evaluations and the fine-tuned checkpoint (default: the checkpoint's)"""
     bank_size: int | None = None
     """that bank's entries (default: the checkpoint's)"""
     seed: int = 0
     """seed of the networks, the chain's noise and the envs"""
     amp: bool = False
-    """the networks under bf16 autocast (CUDA, CPUs with bf16 units); off by default: bf16's rounding of the chain's step means moves the PPO ratios past the clip at small std floors (the drawer at 0.005: over its first 3 iterations, 53 to 57 in 100 ratios clipped in bf16, 23 to 38 in float32)"""
+    """the networks under bf16 autocast (CUDA, CPUs with bf16 units); off: bf16 rounding moves PPO ratios past small clips"""
     resume: bool = False
     """continue the run in --out from its last checkpoint"""
     overwrite: bool = False

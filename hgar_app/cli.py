@@ -86,7 +86,13 @@ def build_parser(cls: type, prog: str, description: str = "") -> argparse.Argume
     """An argparse parser for the arguments dataclass ``cls`` (see the module docstring)."""
     parser = _Parser(prog=prog, description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     hints, docs = typing.get_type_hints(cls), field_docs(cls)
+    common = getattr(cls, "COMMON", None)  # the options most users need; the rest go under "advanced options"
+    names = {f.name for f in dataclasses.fields(cls)}
+    if common is not None and not set(common) <= names:
+        raise TypeError(f"{cls.__name__}.COMMON names no field {sorted(set(common) - names)}")
+    advanced = parser.add_argument_group("advanced options") if common is not None else parser
     for f in dataclasses.fields(cls):
+        group = parser if common is None or f.name in common else advanced
         kind, choices = _kind(hints[f.name])
         flag = "--" + f.name.replace("_", "-")
         help_ = docs.get(f.name, "").replace("%", "%%")  # argparse formats help texts: a % is literal here
@@ -96,7 +102,7 @@ def build_parser(cls: type, prog: str, description: str = "") -> argparse.Argume
         default = None if required else (f.default if f.default is not dataclasses.MISSING else f.default_factory())
         if kind is bool:  # a None default (decided later, e.g. by a recipe) says so in its help
             shown = "" if default is None and "default" in help_ else f" (default: {'on' if default else 'off'})"
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_ + shown)
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_ + shown)
             continue
         if typing.get_origin(kind) in (list, tuple):  # several values, e.g. run directories
             kind = typing.get_args(kind)[0]
@@ -115,8 +121,8 @@ def build_parser(cls: type, prog: str, description: str = "") -> argparse.Argume
         elif "default" not in help_:
             help_ += " (default: none)"
         metavar = None if choices else {int: "N", float: "X"}.get(kind, "STR")
-        parser.add_argument(flag, dest=f.name, type=kind, default=default, required=required, metavar=metavar,
-                            help=help_, **extra)
+        group.add_argument(flag, dest=f.name, type=kind, default=default, required=required, metavar=metavar,
+                           help=help_, **extra)
     return parser
 
 

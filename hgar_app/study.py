@@ -28,7 +28,7 @@ import json
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import ClassVar, Literal, NamedTuple
 
 from hgar_env.errors import UserError
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
@@ -115,12 +115,15 @@ BUDGETS = {
 class StudyArgs:
     """``hgar study``'s options."""
 
+    # the options --help shows first; the others are under "advanced options"
+    COMMON: ClassVar[tuple[str, ...]] = ("name", "task", "budget", "obs_mode", "out", "overwrite")
+
     name: StudyName = field(metadata={"positional": True})
-    """the study: table1 (H-GAR, UVA-like, expert, random), table4 (components), table5 (GOS's conditioning frame), table6 (the memory bank), ablations (tables 4, 5 and 6 in one run, each ablation trained once), paper (tables 1, 4, 5 and 6 in one run)"""
+    """table1 (H-GAR, UVA-like, expert, random), table4 (components), table5 (GOS's frame), table6 (the bank), ablations (4-6), paper (1, 4-6)"""
     task: str = "pusht-m"
     """task name or env id"""
     budget: Literal["default", "smoke"] = "default"
-    """default: 1,000 demonstrations, 6,600 pretraining steps per variant, 100 evaluation seeds; smoke: every stage on a tiny budget"""
+    """default: 1,000 demonstrations, 6,600 steps per variant, 100 evaluation seeds; smoke: every stage on a tiny budget"""
     steps: int | None = None
     """pretraining steps per variant (default: the budget's)"""
     demos: int | None = None
@@ -136,7 +139,7 @@ class StudyArgs:
     num_envs: int = 2
     """envs per evaluation"""
     lerobot_steps: int = 0
-    """table1: also train LeRobot's Diffusion Policy for this many steps with lerobot-train on the demonstrations exported to LeRobot's format, and evaluate it through hgar eval --policy lerobot: (run the study in LeRobot's venv: README, LeRobot); 0: no such row"""
+    """table1: also train LeRobot's Diffusion Policy for this many steps with lerobot-train (in LeRobot's venv); 0: none"""
     out: str | None = None
     """run directory (default: runs/study/<name>-<task>, or <name>-<task>-<budget> for other budgets)"""
     overwrite: bool = False

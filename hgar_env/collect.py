@@ -7,6 +7,8 @@ When enough episodes are in, they are written into ``<out>`` in one atomic renam
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import json
 import math
 import shutil
@@ -318,6 +320,9 @@ def _version() -> str:
 class CollectArgs:
     """``hgar collect``'s options."""
 
+    # the options --help shows first; the others are under "advanced options"
+    COMMON: ClassVar[tuple[str, ...]] = ("task", "episodes", "out", "seed_start", "obs_size", "overwrite")
+
     task: str = "pusht"
     """task name or env id: pusht, pusht-m, aloha-placement, aloha-drawer, aloha-mouse, aloha-towel"""
     episodes: int = 100
@@ -333,7 +338,7 @@ class CollectArgs:
     randomize: bool = False
     """the augmented scenes (ALOHA placement and drawer: colours, sizes, toys, layouts)"""
     action_noise: float = 0.0
-    """DART: the env executes the expert's action plus time-correlated Gaussian noise of this std, as a share of each action dimension's range (0.005: about 0.03 rad on an ALOHA joint, 2.6 px on PushT), while the dataset records the expert's own action, so the demonstrations show how to come back from a drift; 0: clean demonstrations"""
+    """DART: executed actions get time-correlated noise of this std (a share of each action's range) while the expert's own are recorded; 0: clean"""
     noise_steps: float = 10.0
     """--action-noise's correlation time, control steps"""
     overwrite: bool = False

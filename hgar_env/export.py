@@ -26,7 +26,7 @@ import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -39,12 +39,15 @@ from hgar_env.errors import UserError
 class ExportArgs:
     """``hgar export``'s options."""
 
+    # the options --help shows first; the others are under "advanced options"
+    COMMON: ClassVar[tuple[str, ...]] = ("data", "format", "out", "overwrite")
+
     data: str
     """the dataset to export (written by hgar collect)"""
     format: Literal["minari", "lerobot"] = "minari"
-    """minari: a Minari dataset (pip install -e ".[minari]"); lerobot: a LeRobotDataset v3.0 (pip install -e ".[lerobot]" in a venv of its own: README, LeRobot)"""
+    """minari: a Minari dataset (the minari extra); lerobot: a LeRobotDataset v3.0 (the lerobot extra, in a venv of its own)"""
     out: str | None = None
-    """minari: the Minari datasets root it goes into (set MINARI_DATASETS_PATH to it to load the dataset), default runs/minari; lerobot: the dataset's root directory, default runs/lerobot/<task>"""
+    """minari: the datasets root (default runs/minari; MINARI_DATASETS_PATH loads from it); lerobot: the dataset's root (default runs/lerobot/<task>)"""
     dataset_id: str | None = None
     """the dataset's id (default: minari hgar/<task>/expert-v0, lerobot hgar/<task>)"""
     obs_type: str = "state"
@@ -52,9 +55,9 @@ class ExportArgs:
     video: bool = False
     """lerobot: the frames as AV1 videos, as LeRobot's own datasets are (lossy; off: lossless PNG frames)"""
     images: bool = True
-    """lerobot: the camera frames (off: a low-dim dataset, as LeRobot's pusht_keypoints, which an import gives back without them)"""
+    """lerobot: the camera frames (off: a low-dim dataset, as LeRobot's pusht_keypoints)"""
     env_state: bool = False
-    """lerobot: the object state as observation.environment_state too, which LeRobot policies then read as an input (off: only in the hgar.state column)"""
+    """lerobot: the object state as observation.environment_state too, an input of LeRobot policies (off: only in hgar.state)"""
     overwrite: bool = False
     """replace a dataset of this id already in --out"""
     progress: bool = True

@@ -35,7 +35,7 @@ class MergeArgs:
     out: str
     """the pooled dataset's path"""
     task: str | None = None
-    """the pooled dataset's task (default: the first dataset's); pusht-m also takes PushT datasets, as PushT-M episodes whose goal is PushT's"""
+    """the pooled dataset's task (default: the first dataset's); pusht-m also takes PushT datasets"""
     overwrite: bool = False
     """replace a dataset already at --out (it stays in place until the new one is complete)"""
 

@@ -24,7 +24,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -483,8 +483,11 @@ def _timing(chunk_seconds: list[float], wall: float, eps: list[Episode]) -> dict
 class EvalArgs:
     """``hgar eval``'s options."""
 
+    # the options --help shows first; the others are under "advanced options"
+    COMMON: ClassVar[tuple[str, ...]] = ("policy", "task", "episodes", "seed_start", "num_envs", "out", "videos", "max_steps")
+
     policy: str
-    """an H-GAR checkpoint directory, 'expert' (the task's scripted expert), 'random', or lerobot:DIR (a LeRobot pretrained_model directory; needs --task)"""
+    """an H-GAR checkpoint directory, expert (the task's scripted expert), random, or lerobot:DIR (a LeRobot policy; needs --task)"""
     task: str | None = None
     """task name or env id (default: the checkpoint's; needed for expert and random)"""
     episodes: int = EPISODES
@@ -494,7 +497,7 @@ class EvalArgs:
     num_envs: int = 2
     """envs run side by side (the metrics are the same for any number)"""
     vectorization: Literal[VECTORIZATIONS] = "sync"
-    """sync: one process; async: Gymnasium's AsyncVectorEnv; process: the env's own worker-process vector env (hgar_env.vector.ProcessVectorEnv)"""
+    """sync: one process; async: Gymnasium's AsyncVectorEnv; process: hgar_env's shared-memory worker processes"""
     out: str | None = None
     """run directory (default: runs/eval/<the checkpoint's run, or the policy>-<task or 'own'>)"""
     max_steps: int | None = None

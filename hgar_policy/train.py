@@ -19,7 +19,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -65,6 +65,9 @@ def goal_frame_applies(task: str, obs_mode: str) -> bool:
 class TrainArgs:
     """The settings of one pretraining run: ``hgar pretrain``'s options, saved in the run's ``run.json``."""
 
+    # the options --help shows first; the others are under "advanced options"
+    COMMON: ClassVar[tuple[str, ...]] = ("data", "task", "out", "obs_mode", "preset", "steps", "minutes", "resume", "overwrite")
+
     data: str
     """the demonstration dataset, a .zarr directory written by `hgar collect`"""
     task: str | None = None
@@ -76,7 +79,7 @@ class TrainArgs:
     ablation: AblationName = "full"
     """one of the paper's ablations (Tables 4 to 6); full is H-GAR as published"""
     bank_dropout: float | None = None
-    """share of training windows whose memory bank is emptied, so that the policy cannot learn to continue the demonstrator's past actions instead of reading the observation (past-motion dropout; default: 0.5 on the tasks where it was measured to help, PushT-M and the ALOHA drawer and placement, where the model keeps a bank; 0, the paper's training, elsewhere)"""
+    """share of training windows whose memory bank is emptied (default: 0.5 for pusht-m, aloha-drawer and aloha-placement, else 0)"""
     bank_strategy: Literal["similarity", "fifo", "random"] | None = None
     """the memory bank's strategy when full, over the ablation's (default: the ablation's; full: similarity)"""
     bank_size: int | None = None
@@ -84,15 +87,15 @@ class TrainArgs:
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
     goal_image: bool = False
-    """pixels on PushT-M: also read the goal image (the env's goal_pixels: the T at the goal pose alone) as a second camera, beside the frame that already draws the goal"""
+    """pixels on PushT-M: also read the goal image (the env's goal_pixels) as a second camera"""
     goal_frame: bool | None = None
-    """low-dim on PushT-M: observe and act in the goal's frame (the env's frame='goal': the episode's goal T mapped onto PushT's goal pose), the dataset's table-frame arrays mapped the same way (default: on for low-dim PushT-M, where it learned with half the steps what the table frame did not: README, Results; --no-goal-frame: the table frame)"""
+    """low-dim on PushT-M: observe and act in the goal's frame (default: on for low-dim PushT-M; --no-goal-frame: the table frame)"""
     vae: str = "own"
     """pixels: own (a KL-VAE trained as stage 1) or diffusers:<dir> (a local pretrained AutoencoderKL)"""
     text_encoder: str = "learned"
     """instruction encoder: learned, minilm, minilm:<dir> or clip:<dir> (local directories only)"""
     init: str | None = None
-    """start from this checkpoint's weights (a PushT policy for PushT-M in the goal frame, say) instead of a random initialisation: each weight of the same shape is copied; one that is wider here (more observation dimensions) gets the checkpoint's values in its leading block and zeros beyond; the normaliser is fitted to --data"""
+    """start from this checkpoint's weights (same shapes copied, wider ones padded with zeros); the normaliser is fitted to --data"""
     steps: int = 7000
     """optimiser steps"""
     minutes: float | None = None
@@ -100,13 +103,13 @@ class TrainArgs:
     batch_size: int = 64
     """windows per optimiser step"""
     lr: float | None = None
-    """peak learning rate (AdamW; linear warm-up, then cosine decay to 0 at --steps) (default: the preset's: 3e-4 for tiny and small, 1e-4 for paper)"""
+    """peak learning rate (AdamW, linear warm-up, cosine decay to 0 at --steps) (default: the preset's: 3e-4 tiny and small, 1e-4 paper)"""
     weight_decay: float | None = None
     """AdamW weight decay (default: the preset's: 1e-6 for tiny and small, 0.02 for paper)"""
     warmup: int | None = None
     """learning-rate warm-up steps (default: the preset's: 500 for tiny and small, 1000 for paper)"""
     ema_decay: float = 0.999
-    """largest decay of the weights' exponential moving average (the checkpoint holds the average); step s uses min(this, 1 - (1 + s) ** -0.75), so the random initialisation is forgotten from the first step"""
+    """largest decay of the weights' moving average, which the checkpoint holds (step s uses min(this, 1 - (1 + s) ** -0.75))"""
     grad_clip: float = 1.0
     """gradient norm clip"""
     patch_size: int = 0

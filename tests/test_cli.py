@@ -4,6 +4,7 @@ Ctrl-C ends in one line saying what was kept, and what it kept resumes."""
 import dataclasses
 import importlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -60,7 +61,7 @@ def test_required_inputs_are_required(capsys):
 
 @pytest.mark.parametrize("argv, says", [
     (["pretrain", "--data", "/etc/passwd"], "/etc/passwd: not a zarr dataset"),
-    (["pretrain", "--data", "x.zarr", "--steps", "-1"], "--steps must be at least 1, got -1"),
+    (["pretrain", "--data", "x.zarr", "--task", "pusht", "--steps", "-1"], "--steps must be at least 1, got -1"),
     (["pretrain", "--data", "x.zarr", "--preset", "huge"], "invalid choice: 'huge' (choose from 'tiny', 'small', 'paper')"),
     (["pretrain", "--data", "x.zarr", "--task", "pushy"], "unknown task 'pushy'; valid: pusht, pusht-m"),
     (["pretrain", "--data", "missing.zarr"], "missing.zarr: no such dataset"),
@@ -131,3 +132,45 @@ def test_sigterm_stops_any_command_as_ctrl_c_does_and_the_old_handler_comes_back
         with _sigterm_as_ctrl_c():
             signal.raise_signal(signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+@pytest.mark.parametrize("name", list(COMMANDS))
+def test_help_texts_are_one_line_and_the_common_options_come_before_the_advanced(name, capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "10000")
+    module, cls_name, *_ = COMMANDS[name]
+    cls = getattr(importlib.import_module(module), cls_name)
+    for field, doc in cli.field_docs(cls).items():
+        assert len(doc) <= 160, f"hgar {name} --{field}: a help text of {len(doc)} characters"
+    assert hgar([name, "--help"]) == 0
+    text = capsys.readouterr().out
+    common = getattr(cls, "COMMON", None)
+    if common is None:
+        assert "advanced options" not in text
+        return
+    head, advanced = text.split("advanced options:")
+    for f in dataclasses.fields(cls):
+        if f.metadata.get("positional"):
+            continue
+        flag = re.compile(r"\n  --" + f.name.replace("_", "-") + r"[ ,\n]")  # "  --steps N", "  --resume, --no-resume"
+        assert flag.search(head if f.name in common else advanced), f"hgar {name}: --{f.name} in the wrong group"
+
+
+@pytest.mark.parametrize("argv", [["finetune", "--checkpoint", "c", "--clip-base", "0.001"],
+                                  ["finetune", "--checkpoint", "c", "--reward-scale"],
+                                  ["pretrain", "--data", "d", "--shift", "1"]])
+def test_options_measured_to_give_nothing_are_gone(argv, capsys):
+    assert hgar(argv) == 2
+    assert "unrecognized arguments" in capsys.readouterr().err
+
+
+def test_a_bug_inside_a_command_keeps_its_traceback_instead_of_posing_as_a_bad_input(monkeypatch):
+    import hgar_policy.evaluate as evaluate_module
+
+    def broken(*args, **kwargs):
+        import numpy as np
+
+        return np.zeros(3) + np.zeros(4)  # a library bug: numpy's ValueError, not a UserError
+
+    monkeypatch.setattr(evaluate_module, "evaluate", broken)
+    with pytest.raises(ValueError, match="could not be broadcast"):
+        hgar(["eval", "--policy", "random", "--task", "pusht", "--no-progress"])
