@@ -59,9 +59,16 @@ class Rates(NamedTuple):
 
 # PushT: the default quickstart (24.6 min in all): expert episodes 0.27 s each, 3,000 steps in 14.7 min,
 # 50 evaluation episodes in 90 s (a weak policy's episodes run to the time limit), 20 DPPO iterations of
-# 256 chunks in 346 s. ALOHA: measured on the mouse (docs/results.md, "The quickstart's ALOHA rates").
+# 256 chunks in 346 s. ALOHA, from the runs in docs/results.md (ALOHA policies): the mouse's 6,000 float32
+# steps in 38.0 min; 38 ms per chunk of 8 steps in closed loop, so about 3 s per 300-step episode; DPPO at
+# 16 envs 0.031 s per chunk (807k env steps in 52.5 min), and at the quickstart's 4 envs PushT's ratio
+# between the two (2.4x) makes it 0.075. An ALOHA default quickstart has not been run end to end.
 RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, 16 / 256),
-         "aloha": Rates(2.0, 0.30, 12.0, 20, 0.25)}
+         "aloha": Rates(3.6, 0.38, 3.0, 20, 0.075)}
+# seconds per expert demonstration, where a task's differs from its family's: 200 collected in 328 s
+# (mouse), 14 min (placement), 18 min (drawer), 10.4 min (towel)
+DEMO_SECONDS = {"HGAR-AlohaMouse-v0": 1.6, "HGAR-AlohaPlacement-v0": 4.2, "HGAR-AlohaDrawer-v0": 5.4,
+                "HGAR-AlohaTowel-v0": 3.1}
 STATE_FILE = "quickstart.json"
 
 
@@ -106,7 +113,8 @@ def expected_minutes(task: str, budget: str) -> float:
     b, r = budget_of(task, budget), RATES[family(task)]
     limit = gym.spec(hgar_env.env_id(task)).max_episode_steps
     short = 1.0 if b.eval_max_steps is None else min(1.0, b.eval_max_steps / limit)  # episodes cut short
-    seconds = (b.demos * r.demo + b.pretrain_steps * r.step + 2 * b.eval_episodes * r.eval_episode * short
+    demo = DEMO_SECONDS.get(hgar_env.env_id(task), r.demo)
+    seconds = (b.demos * demo + b.pretrain_steps * r.step + 2 * b.eval_episodes * r.eval_episode * short
                + r.finetune_setup + b.ft_iterations * b.ft_chunks * r.ft_chunk)
     return seconds / 60
 
