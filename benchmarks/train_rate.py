@@ -2,7 +2,7 @@
 
     python benchmarks/train_rate.py --data runs/demos/pusht1000.zarr [--steps 300] [--match-steps 6600]
 
-Run it in LeRobot's venv (README, LeRobot). It trains each for ``--steps`` steps at batch 64 on the CPU:
+Run it in LeRobot's venv (docs/datasets.md, LeRobot). It trains each for ``--steps`` steps at batch 64 on the CPU:
 ``hgar pretrain`` (low-dim, float32, as ``hgar study`` trains its rows) and ``lerobot-train`` with the size
 ``hgar study`` gives its Diffusion Policy row (a (64, 128, 256) U-Net, 10 inference steps), on the same
 demonstrations exported to LeRobot's format (low-dim: agent and block state). Each rate leaves out the

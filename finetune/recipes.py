@@ -31,11 +31,11 @@ PUSHT = Recipe(
                   critic_warmup=5, eval_every=20),
     evidence=("PushT, low-dim tiny checkpoint (1,000 demos, 70 % on seeds 100000-100049): 78 % after 2.42M env steps "
               "(68.6 min), 86 % (74-93) after 3.06M (86.1 min); on a rebuilt checkpoint, 62 % -> 68 % in 30 min "
-              "(README, RL fine-tuning; issue 17)"),
+              "(docs/finetuning.md; issue 17)"),
     tasks=("HGAR-PushT-v0",),
 )
 
-# PushT-M: PushT's recipe as it is, measured there (README, RL fine-tuning). From the low-dim goal-frame
+# PushT-M: PushT's recipe as it is, measured there (docs/finetuning.md). From the low-dim goal-frame
 # checkpoint pretrained with bank dropout (72 % (63-80), score 0.894 on 100 seeds from 200000), 105
 # iterations (846k env steps, 60.3 min: 28.5 alone, then 31.8 with --resume beside another job) give 85 %
 # (77-91), score 0.965, on the same seeds: the failures fall from 28 to 15. Its in-run evaluations (50 seeds
@@ -46,7 +46,7 @@ PUSHT_M = Recipe(
     settings=dict(PUSHT.settings),
     evidence=("PushT-M, low-dim goal-frame checkpoint trained with bank dropout (72 % (63-80), score 0.894 on seeds "
               "200000-200099): 85 % (77-91), score 0.965 after 846k env steps (60.3 min); from the one trained without "
-              "it, 63 % -> 64 % in 40 min (README, RL fine-tuning; issue 17)"),
+              "it, 63 % -> 64 % in 40 min (docs/finetuning.md; issue 17)"),
     tasks=("HGAR-PushT-M-v0",),
 )
 
@@ -74,7 +74,7 @@ ALOHA = Recipe(
               "0/10 on seeds 300000-300009, examples/chain_noise_floor.py), and the actor rate at 2.5e-6: at PushT's 2e-5 "
               "the drawer (DART checkpoint, 52 % closed on seeds 100000-100049) fell to 30 % in 20 iterations with 61-85 % "
               "of the ratios clipped, at 2.5e-6 it stayed at 52 % through 40 (17-43 % clipped); placement at 2e-5, 15 min: "
-              "cube 52 % -> 18 %, toy 12 % -> 2 % (README, RL fine-tuning; issue 17)"),
+              "cube 52 % -> 18 %, toy 12 % -> 2 % (docs/finetuning.md; issue 17)"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 

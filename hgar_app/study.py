@@ -19,7 +19,7 @@ and evaluated once, and ``table.md`` holds the three tables; ``paper`` adds Tabl
 
 On PushT-M the low-dim variants train in the goal frame (``hgar pretrain --goal-frame``) unless
 ``--no-goal-frame``: there the same 2,000 demonstrations gave 32 % success in 6,600 steps against 9 % in
-13,000 steps in the table frame (README, Results), and ablations measured near 0 % tell nothing apart.
+13,000 steps in the table frame (docs/policy_results.md), and ablations measured near 0 % tell nothing apart.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
     hgar import --data runs/lerobot/pusht --out runs/demos/pusht-again.zarr
 
 Both run where the ``lerobot`` package is installed (``pip install -e ".[lerobot]"`` in a venv of its own:
-README, "LeRobot"), and write through its own ``LeRobotDataset`` code, so what is written is what LeRobot
+docs/datasets.md, "LeRobot"), and write through its own ``LeRobotDataset`` code, so what is written is what LeRobot
 reads. The keys are LeRobot's PushT and ALOHA ones:
 
 | ours | LeRobot | |
@@ -64,7 +64,7 @@ def lerobot_dataset_class():
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
     except ImportError as err:
         raise UserError(f"--format lerobot needs LeRobot: pip install -e \".[lerobot]\" in a venv of its own "
-                        f"(README, LeRobot) ({err})") from None
+                        f"(docs/datasets.md, LeRobot) ({err})") from None
     return LeRobotDataset
 
 

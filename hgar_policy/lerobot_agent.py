@@ -5,7 +5,7 @@ pre/post-processor files that ``lerobot-train`` writes). It is loaded with LeRob
 class's ``from_pretrained`` and ``make_pre_post_processors``) and run as LeRobot's own evaluation runs it:
 each step the observation goes through the preprocessor, ``select_action`` (which keeps LeRobot's action
 queue: the policy predicts a chunk and plays ``n_action_steps`` of it) and the postprocessor. Needs the
-``lerobot`` package (``pip install -e ".[lerobot]"``, in a venv of its own: README, LeRobot).
+``lerobot`` package (``pip install -e ".[lerobot]"``, in a venv of its own: docs/datasets.md, LeRobot).
 
 Our observations map to its input keys as ``hgar export --format lerobot`` writes them:
 ``observation.image`` (PushT; ALOHA ``observation.images.top`` and ``.left_wrist``), ``observation.state``
@@ -41,7 +41,7 @@ def load(path: str, device: str = "cpu"):
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
     except ImportError as err:
         raise UserError(f"--policy lerobot:DIR needs LeRobot: pip install -e \".[lerobot]\" in a venv of its own "
-                        f"(README, LeRobot) ({err})") from None
+                        f"(docs/datasets.md, LeRobot) ({err})") from None
     if not (Path(path) / "config.json").exists():
         raise MissingInputError(f"no LeRobot policy at {path} (no config.json): give a pretrained_model directory, "
                                 "e.g. outputs/train/<run>/checkpoints/last/pretrained_model")

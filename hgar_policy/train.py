@@ -45,7 +45,7 @@ REMOVED_OPTIONS = {"shift": 0}
 # H-GAR's extends (AdamW, lr 1e-4, weight decay 0.02, 1000 warm-up steps; docs/reference.md, section 4)
 OPTIMIZERS = {"tiny": dict(lr=3e-4, weight_decay=1e-6, warmup=500), "small": dict(lr=3e-4, weight_decay=1e-6, warmup=500),
               "paper": dict(lr=1e-4, weight_decay=0.02, warmup=1000)}
-# past-motion dropout by default on the tasks where it was measured to help (README, "The H-GAR policy" and
+# past-motion dropout by default on the tasks where it was measured to help (docs/policy.md and
 # "ALOHA policies"; each against the same command without it, the held-out errors unchanged): the ALOHA drawer
 # closed in 100 % of the episodes instead of 46 %, placement's cube reached the plate in 98 % instead of 80 %,
 # PushT-M rose from 59 to 67 %; the towel fell from 66 to 52 % and PushT from 74 to 54 %, so they and the unmeasured

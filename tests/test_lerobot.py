@@ -1,7 +1,7 @@
 """LeRobot: ``hgar export/import --format lerobot`` through LeRobot's own dataset code, and a LeRobot
 Diffusion Policy trained by ``lerobot-train`` and evaluated by ``hgar eval --policy lerobot:DIR``.
 
-They need the ``lerobot`` package, which lives in a venv of its own (README, LeRobot;
+They need the ``lerobot`` package, which lives in a venv of its own (docs/datasets.md, LeRobot;
 ``.ci/run`` makes one and runs this file there)."""
 
 import json
@@ -18,7 +18,7 @@ from hgar_env import dataset
 from hgar_env.collect import collect
 
 
-lerobot = pytest.importorskip("lerobot", reason="LeRobot lives in a venv of its own (README, LeRobot)")
+lerobot = pytest.importorskip("lerobot", reason="LeRobot lives in a venv of its own (docs/datasets.md, LeRobot)")
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from hgar_env.export import ExportArgs  # noqa: E402
