@@ -32,6 +32,8 @@ CHECKPOINTS = {
     "pusht-lowdim": dict(obs_mode="lowdim"),
     "pusht-pixels": dict(obs_mode="pixels", image_size=32, patch_size=2),
     "pusht-m-lowdim": dict(obs_mode="lowdim", lowdim_dim=38, env_id="HGAR-PushT-M-v0"),
+    "pusht-m-pixels-goal-image": dict(obs_mode="pixels", image_size=32, patch_size=2, env_id="HGAR-PushT-M-v0",
+                                      cameras=("pixels", "goal_pixels")),
     "aloha-mouse-lowdim": dict(obs_mode="lowdim", lowdim_dim=14, state_keys=("agent_pos", "environment_state"), **ALOHA),
     "aloha-mouse-pixels": dict(obs_mode="pixels", image_size=32, patch_size=2,
                                cameras=("pixels_top", "pixels_left_wrist"), **ALOHA),
