@@ -37,7 +37,7 @@ def test_every_link_to_a_section_names_one_that_exists(doc):
 
 
 def test_sources_cite_no_file_outside_the_repository():
-    for path in [*ROOT.glob("hgar_*/**/*.py"), *ROOT.glob("finetune/*.py"), *ROOT.glob("benchmarks/*.py"),
+    for path in [*ROOT.glob("hgar_*/**/*.py"), *ROOT.glob("finetune/*.py"), *ROOT.glob("benchmarks/*.py"), *ROOT.glob("experiments/*.py"),
                  *ROOT.glob("tests/*.py"), *ROOT.glob("examples/*.py")]:
         if path.name == "test_docs.py":
             continue

@@ -1,6 +1,6 @@
 """Every example runs as a user runs it: ``python examples/NAME.py ...`` in a fresh process from the repo
 root, on tiny budgets (the script's folder then comes first on sys.path, so an example named after a
-package would hide it)."""
+package would hide it); so does every diagnostic of ``experiments/``, as ``python experiments/NAME.py``."""
 
 import importlib.util
 import json
@@ -13,24 +13,27 @@ import pytest
 
 ROOT = Path(__file__).parents[1]
 EXAMPLES = sorted(p.name for p in (ROOT / "examples").glob("*.py"))
+EXPERIMENTS = sorted(p.name for p in (ROOT / "experiments").glob("*.py"))
 
 
 def run_example(name, *args, timeout=600) -> str:
+    """``python examples/NAME ...`` (or ``experiments/NAME``, where the script is a diagnostic) from the root."""
+    script = f"examples/{name}" if name in EXAMPLES else f"experiments/{name}"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    done = subprocess.run([sys.executable, f"examples/{name}", *map(str, args)], cwd=ROOT, env=env,
+    done = subprocess.run([sys.executable, script, *map(str, args)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
-    assert done.returncode == 0, f"python examples/{name} failed:\n{done.stderr[-3000:]}"
+    assert done.returncode == 0, f"python {script} failed:\n{done.stderr[-3000:]}"
     return done.stdout
 
 
-@pytest.mark.parametrize("name", EXAMPLES)
+@pytest.mark.parametrize("name", EXAMPLES + EXPERIMENTS)
 def test_no_example_is_named_after_an_importable_module(name):
     stem = Path(name).stem
     assert stem not in ("hgar_env", "hgar_policy", "finetune", "hgar_app")
     assert importlib.util.find_spec(stem) is None, f"examples/{name} would shadow the module {stem!r}"
 
 
-@pytest.mark.parametrize("name", EXAMPLES)
+@pytest.mark.parametrize("name", EXAMPLES + EXPERIMENTS)
 def test_every_example_answers_help(name):
     assert "usage:" in run_example(name, "--help")
 
@@ -124,7 +127,7 @@ def test_empty_bank_evaluates_the_same_seeds_with_and_without_the_bank(tmp_path)
     assert out[0].startswith("with the bank:      HGAR-PushT-v0, 2 seeds from 100000: success")
     assert out[1].startswith("bank kept empty:    HGAR-PushT-v0, 2 seeds from 100000: success")
     assert out[2].startswith("success, empty minus as trained, seed by seed: ") and out[3].startswith("score, empty minus")
-    spec = importlib.util.spec_from_file_location("empty_bank", ROOT / "examples" / "empty_bank.py")
+    spec = importlib.util.spec_from_file_location("empty_bank", ROOT / "experiments" / "empty_bank.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     import torch
@@ -163,7 +166,7 @@ def tiny_aloha_checkpoint(path, env_id="HGAR-AlohaPlacement-v0", lowdim_dim=21):
 def test_bank_reset_at_stage_empties_the_bank_when_the_stage_is_done(tmp_path):
     import gymnasium as gym
 
-    spec = importlib.util.spec_from_file_location("bank_reset_at_stage", ROOT / "examples" / "bank_reset_at_stage.py")
+    spec = importlib.util.spec_from_file_location("bank_reset_at_stage", ROOT / "experiments" / "bank_reset_at_stage.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     from hgar_policy.policy import HGARPolicy
@@ -173,10 +176,10 @@ def test_bank_reset_at_stage_empties_the_bank_when_the_stage_is_done(tmp_path):
     # the expert has placed the cube by step 200; the policy takes over there and empties its bank at once
     stages, emptied = module.play(policy, env, 100000, "cube_in_plate", handover=200, task="aloha-placement")
     assert stages["cube_in_plate"] and emptied == 200
-    assert int(policy._bank.count[0]) == 3  # the chunks executed since: steps 208, 216, 224 (8 actions each)
+    assert int(policy.loop.bank.count[0]) == 3  # the chunks executed since: steps 208, 216, 224 (8 actions each)
     stages, emptied = module.play(policy, env, 100000, "toy_in_bowl", handover=200, task="aloha-placement")
     assert emptied is None and not stages["toy_in_bowl"]
-    done = subprocess.run([sys.executable, "examples/bank_reset_at_stage.py", str(tmp_path / "ckpt"), "--stage",
+    done = subprocess.run([sys.executable, "experiments/bank_reset_at_stage.py", str(tmp_path / "ckpt"), "--stage",
                            "drawer_open"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2
     assert "HGAR-AlohaPlacement-v0 has no stage 'drawer_open'; its stages: cube_in_plate, toy_in_bowl" in done.stderr
@@ -194,7 +197,7 @@ def test_open_loop_replays_a_dataset_s_observations_through_the_policy(tmp_path)
     assert all(x > 0 for x in per_chunk) and "over the 16 steps " in tail
     assert abs(float(tail.rsplit(" ", 1)[1]) - sum(per_chunk) / 2) < 1e-4  # the mean of the chunks (rounded)
     assert out == run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "16")  # seeded
-    done = subprocess.run([sys.executable, "examples/open_loop.py", str(ckpt), str(tmp_path / "d.zarr"), "--episodes",
+    done = subprocess.run([sys.executable, "experiments/open_loop.py", str(ckpt), str(tmp_path / "d.zarr"), "--episodes",
                            "3"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and "--episodes lie in 0..0" in done.stderr
     closed = run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "16", "--closed-loop")
@@ -212,7 +215,7 @@ def test_closed_loop_drift_is_zero_for_the_demonstrator_s_own_actions(tmp_path):
     from hgar_env.dataset import load
     from hgar_policy.policy import HGARPolicy
 
-    spec = importlib.util.spec_from_file_location("open_loop", ROOT / "examples" / "open_loop.py")
+    spec = importlib.util.spec_from_file_location("open_loop", ROOT / "experiments" / "open_loop.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     collect("aloha-mouse", 1, tmp_path / "d.zarr", obs_size=32, progress=False)
@@ -248,6 +251,6 @@ def test_chain_noise_floor_plays_the_named_seeds_each_repeat(tmp_path):
     # an untrained policy never puts the mouse on its pad: 2 seeds x 2 repeats, per floor
     assert out.splitlines() == ["std floor 0: 0/4 episodes succeed (seeds 5 6, 2 each)",
                                 "std floor 0.005: 0/4 episodes succeed (seeds 5 6, 2 each)"]
-    done = subprocess.run([sys.executable, "examples/chain_noise_floor.py", str(ckpt), "--ft-steps", "5"], cwd=ROOT,
+    done = subprocess.run([sys.executable, "experiments/chain_noise_floor.py", str(ckpt), "--ft-steps", "5"], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and "ft_steps must lie in [1, 2]" in done.stderr  # the tiny chain has 2 steps

@@ -1,8 +1,8 @@
 """Where an ALOHA policy's pick-and-place stage fails: it never reaches the object, reaches it and never
 lifts it, lifts it and lets it fall outside the target, or finishes the stage.
 
-    python examples/pick_failures.py runs/pretrain/aloha_drawer_lowdim/checkpoint --episodes 20
-    python examples/pick_failures.py expert --task aloha-drawer --episodes 5   # the expert: all placed
+    python experiments/pick_failures.py runs/pretrain/aloha_drawer_lowdim/checkpoint --episodes 20
+    python experiments/pick_failures.py expert --task aloha-drawer --episodes 5   # the expert: all placed
 
 Each episode runs to the env's limit with the policy's deterministic chain; the object and the stage are
 the task's pick (drawer: the toy into the drawer; placement: the cube into the plate and the toy into the
@@ -10,6 +10,9 @@ bowl; mouse: the mouse onto its pad). "Reached" means the grip site came within 
 object's centre, "lifted" that the object rose ``--lift`` above where it lay at the start.
 ``--seed-start 0`` plays the demonstrations' own seeds: a failure there is one of fitting, not of
 generalisation.
+
+A diagnostic of past runs, not a use of the library; it made docs/results.md, "ALOHA policies" (where the
+pixel mouse and placement fail).
 """
 
 import argparse

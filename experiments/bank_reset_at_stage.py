@@ -3,9 +3,9 @@ policy's deterministic chain: as trained, and with the bank emptied once, at the
 is first done; with ``--handover N``, a third time with the scripted expert acting for the first N steps
 and the policy (freshly reset) from there.
 
-    python examples/bank_reset_at_stage.py runs/pretrain/aloha_placement_lowdim_400dart/checkpoint \
+    python experiments/bank_reset_at_stage.py runs/pretrain/aloha_placement_lowdim_400dart/checkpoint \
         --stage cube_in_plate --episodes 20 --handover 200
-    python examples/bank_reset_at_stage.py runs/pretrain/aloha_drawer_lowdim_400dart/checkpoint \
+    python experiments/bank_reset_at_stage.py runs/pretrain/aloha_drawer_lowdim_400dart/checkpoint \
         --stage toy_in_drawer --episodes 20 --handover 330
 
 A probe, not a policy: the stage flags are evaluation labels and never reach a policy in training or
@@ -13,6 +13,9 @@ evaluation. If emptying the bank when the earlier stage ends lets the policy fin
 bank's contents (the policy's own past chunks, where training showed the demonstrator's) are what stops
 it; if only the expert's hand-over does, it is the state the policy's earlier stage leaves behind.
 Prints each mode's final-stage count and the seed-by-seed difference against the policy as trained.
+
+A diagnostic of past runs, not a use of the library; it made docs/results.md, "ALOHA policies" (the bank
+emptied at a stage, the expert's handover).
 """
 
 import argparse
@@ -39,8 +42,8 @@ def play(policy: HGARPolicy, env: gym.Env, seed: int, stage: str | None, handove
             action = expert.act(info)
         else:
             if stage is not None and emptied is None and info["stages"][stage]:
-                policy._bank.reset()  # this env's bank (the policy plays one env)
-                policy._executed[0] = []
+                policy.loop.bank.reset()  # this env's bank (the policy plays one env)
+                policy.loop.executed[0] = []
                 emptied = step
             action = policy.select_action(obs, episode_start=step == handover)
         obs, _, terminated, truncated, info = env.step(action)

@@ -1,14 +1,17 @@
 """How much exploration noise a checkpoint's denoising chain tolerates before fine-tuning: the success of
 the stochastic chain that ``hgar finetune`` collects with, at each std floor (``--min-std``).
 
-    python examples/chain_noise_floor.py runs/pretrain/aloha_mouse_lowdim/checkpoint --floors 0 0.002 0.005 0.01 0.02
-    python examples/chain_noise_floor.py <checkpoint> --floors 0 0.005 --seeds 2 3 8 9 --repeats 3   # chosen seeds, 3 episodes each
+    python experiments/chain_noise_floor.py runs/pretrain/aloha_mouse_lowdim/checkpoint --floors 0 0.002 0.005 0.01 0.02
+    python experiments/chain_noise_floor.py <checkpoint> --floors 0 0.005 --seeds 2 3 8 9 --repeats 3   # chosen seeds, 3 episodes each
 
 A floor at which the rollouts fail where the deterministic chain (floor 0) succeeds leaves PPO nothing to
 learn from; this is how the ALOHA recipe's floor was chosen (``finetune/recipes.py``). The episodes run in
 the fine-tuning chunk env, on seeds apart from the evaluation ranges (default 300000 on), or on the
 seeds ``--seeds`` names (those a policy fails in ``hgar eval``, say: does the chain that fine-tuning
 collects with ever succeed there?), each played ``--repeats`` times with fresh noise.
+
+A diagnostic of past runs, not a use of the library; it made docs/results.md, "Choosing the ALOHA recipe"
+(the std floor of the ALOHA recipe).
 """
 
 import argparse

@@ -1,7 +1,7 @@
 """Evaluate an H-GAR checkpoint twice on the same seeds: with its memory bank, and with the bank kept empty.
 
-    python examples/empty_bank.py results/study/paper-pusht-m/h-gar/pretrain/checkpoint --episodes 100
-    python examples/empty_bank.py runs/pretrain/aloha_drawer_lowdim/checkpoint --episodes 50
+    python experiments/empty_bank.py results/study/paper-pusht-m/h-gar/pretrain/checkpoint --episodes 100
+    python experiments/empty_bank.py runs/pretrain/aloha_drawer_lowdim/checkpoint --episodes 50
 
 The copycat probe. In pretraining the bank holds the demonstrator's own past actions, which predict its
 next ones well; a policy may learn to continue that history rather than read the observation, and then,
@@ -9,12 +9,15 @@ in closed loop, to continue its own mistakes (a stall goes on stalling). Kept em
 every training window at an episode's start saw, so the policy is still in its training distribution.
 Prints both evaluations and the seed-by-seed difference (empty minus as trained) of success, the score
 where the task has one and each stage where it has stages, with 95 % bootstrap intervals; nothing is written.
+
+A diagnostic of past runs, not a use of the library; it made docs/policy.md, the copycat probe (the bank
+kept empty against the bank as trained).
 """
 
 import argparse
 
 from hgar_app.study import bootstrap_ci
-from hgar_policy import policy as policy_module
+from hgar_policy import executor
 from hgar_policy.evaluate import evaluate
 from hgar_policy.memory import MemoryBank
 from hgar_policy.policy import HGARPolicy
@@ -48,14 +51,14 @@ def main(argv=None) -> None:
               max_episode_steps=args.max_steps)
     trained = evaluate(policy, **kw)
     print("with the bank:     ", summary_line(trained))
-    policy_module.MemoryBank = EmptyBank  # the policy builds its banks from this name when it resets
+    executor.MemoryBank = EmptyBank  # the policy's closed loop builds its banks from this name when it resets
     try:
         policy.reset(args.num_envs)
         empty = evaluate(policy, **kw)
-        if not isinstance(policy._bank, EmptyBank):
-            raise RuntimeError("HGARPolicy no longer builds its bank from hgar_policy.policy.MemoryBank: update this probe")
+        if not isinstance(policy.loop.bank, EmptyBank):
+            raise RuntimeError("the closed loop no longer builds its bank from hgar_policy.executor.MemoryBank: update this probe")
     finally:
-        policy_module.MemoryBank = MemoryBank
+        executor.MemoryBank = MemoryBank
     print("bank kept empty:   ", summary_line(empty))
     before = {e["seed"]: e for e in trained["episodes"]}
     first = trained["episodes"][0]

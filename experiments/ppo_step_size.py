@@ -1,7 +1,7 @@
 """How far one PPO iteration moves a checkpoint's chain at each actor learning rate: the share of ratios
 outside the clip range after the iteration's optimiser steps, at the std floor fine-tuning samples with.
 
-    python examples/ppo_step_size.py runs/pretrain/aloha_placement_lowdim/checkpoint --min-std 0.005 --lrs 2e-5 2e-6 5e-7
+    python experiments/ppo_step_size.py runs/pretrain/aloha_placement_lowdim/checkpoint --min-std 0.005 --lrs 2e-5 2e-6 5e-7
 
 An Adam step moves every weight by about the learning rate whatever the gradient's size, and a step's
 log-density changes as (shift / std)^2: so the same rate moves a chain at a std floor 4 times smaller about
@@ -11,6 +11,9 @@ momentum keeps moving the weights. This replays one iteration of ``hgar finetune
 chunks sampled from the start states of seeds 300000 on, with random advantages (fixed per chunk): it
 measures the step size, not learning. This is how the ALOHA recipe's actor rate was chosen
 (``finetune/recipes.py``).
+
+A diagnostic of past runs, not a use of the library; it made docs/results.md, "Choosing the ALOHA recipe"
+(the ALOHA recipe's actor rate).
 """
 
 import argparse

@@ -1,11 +1,14 @@
 """A PushT policy on PushT-M, untrained on it: PushT-M's goal frame (``frame="goal"``) maps each episode's
 goal T onto PushT's fixed goal, so a PushT-M observation reads as a PushT one with the walls moved.
 
-    python examples/pusht_policy_on_pusht_m.py runs/pretrain/pusht_lowdim_tiny_1000demos/checkpoint --episodes 50
+    python experiments/pusht_policy_on_pusht_m.py runs/pretrain/pusht_lowdim_tiny_1000demos/checkpoint --episodes 50
 
 The policy reads the goal-frame keypoints of the block and the agent (PushT's 20 numbers; the goal's 18,
 a constant in this frame, are dropped) and its targets are goal-frame targets, which the env maps back to
 the table. Evaluated by ``hgar eval``'s code on seeds from 100000, written to ``--out``.
+
+A diagnostic of past runs, not a use of the library; it made docs/results.md, "PushT and PushT-M policies"
+(the PushT policy through the goal frame: 54 %).
 """
 
 import argparse

@@ -1,7 +1,7 @@
 """DPPO (``hgar finetune``, the refiner's weights) against DSRL (SAC over the refiner's initial noise,
 ``finetune.dsrl``) from one checkpoint, on the same wall-time budget, side by side.
 
-    python examples/dsrl_vs_dppo.py runs/pretrain/pusht_lowdim_tiny_1000demos/checkpoint --minutes 30
+    python experiments/dsrl_vs_dppo.py runs/pretrain/pusht_lowdim_tiny_1000demos/checkpoint --minutes 30
 
 Each method runs for ``--minutes`` (evaluations included), one after the other, never at once. Both
 play the same chunk envs, rewards and training episode seeds, and evaluate on 50 seeds from 100000 as
@@ -10,6 +10,9 @@ looks at them while it trains). Writes into ``--out``: ``dppo/`` and ``dsrl/`` (
 ``curves.png`` (training-rollout success against env steps and against wall time, both methods on one
 plot, with the in-run evaluations) and ``table.md``. A finished stage is reused; ``--dppo-run`` reuses
 an ``hgar finetune`` run made elsewhere (say so when you report it).
+
+A diagnostic of past runs, not a use of the library; it made docs/finetuning.md, DSRL against DPPO
+(docs/dsrl_vs_dppo.png).
 """
 
 import argparse

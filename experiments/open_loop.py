@@ -1,7 +1,7 @@
 """Replay an ALOHA dataset's own observations through a policy and compare its actions with the demonstrator's.
 
-    python examples/open_loop.py runs/pretrain/aloha_mouse_pixels/checkpoint runs/demos/aloha-mouse.zarr --episodes 0 5 199
-    python examples/open_loop.py runs/pretrain/aloha_mouse_pixels/checkpoint runs/demos/aloha-mouse.zarr --episodes 0 1 2 --steps 300 --closed-loop
+    python experiments/open_loop.py runs/pretrain/aloha_mouse_pixels/checkpoint runs/demos/aloha-mouse.zarr --episodes 0 5 199
+    python experiments/open_loop.py runs/pretrain/aloha_mouse_pixels/checkpoint runs/demos/aloha-mouse.zarr --episodes 0 1 2 --steps 300 --closed-loop
 
 The policy's ``select_action`` sees the demonstration's observation at every step (the stored camera frames
 and joints for a pixel policy, the joints and object state for a low-dim one) and executes its chunks as in
@@ -14,6 +14,9 @@ reproduces the demonstration's first observation exactly) and the printed figure
 the largest absolute difference between the arm's joints and the demonstrator's at the same step (rad,
 and m for the gripper). Where it leaves the demonstration's path, and how far, tells a policy that drifts
 away at once from one that follows and fails late.
+
+A diagnostic of past runs, not a use of the library; it made docs/results.md, "ALOHA policies" (the pixel
+mouse's open-loop error and drift).
 """
 
 import argparse
