@@ -38,20 +38,19 @@ bootstrap at the time limit reads a value that nothing ever trained, and it stay
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 
-from hgar_env.errors import UserError
 import hgar_env
+from hgar_env.errors import UserError
 from hgar_policy.config import HGARConfig
-from hgar_policy.memory import MemoryBank
+from hgar_policy.executor import ClosedLoop
 from hgar_policy.model import chunk_encoder
 from hgar_policy.normalize import Normalizer
-from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, check_observation, encode_executed, history_frames, obs_type_of
+from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, check_observation, encode_executed, obs_type_of
 
 REWARDS = ("success", "dense", "progress")
 
@@ -161,22 +160,24 @@ class ChunkEnv(gym.Env):
         self.privileged = privileged_state(obs, info) is not None  # else the state is the time left alone
         obs_spaces["state"] = spaces.Box(-np.inf, np.inf, self._state(obs, info).shape, np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
-        self._history: deque = deque(maxlen=(To - 1) * cfg.obs_stride + 1)
-        self._bank = MemoryBank(1, cfg.bank_size, cfg.width, cfg.bank_strategy)
+        # the probe above reset with seed 0: an env made without seeds would otherwise play seed 0's episode
+        # first, as every other such env does; it starts from fresh entropy instead, as a Gymnasium env does
+        self.env.unwrapped.np_random, _ = gym.utils.seeding.np_random()
+        self.loop = ClosedLoop(cfg, 1)  # the observation history and memory bank, as HGARPolicy keeps them
 
     def _frame(self, obs):
         return check_observation(self.cfg, obs)
 
     def _obs(self, obs, info: dict) -> dict:
-        frames = history_frames(self._history, self.cfg.n_obs_steps, self.cfg.obs_stride)
+        frames = self.loop.frames(0)
         out = {}
         if self.cfg.obs_mode == "lowdim":
             out["observation"] = np.stack(frames)
         else:
             out["pixels"] = np.stack([p for p, _ in frames])
             out["agent_pos"] = np.stack([a for _, a in frames])
-        out["bank_entries"] = self._bank.entries[0].numpy().copy()
-        out["bank_count"] = self._bank.count.numpy().copy()
+        out["bank_entries"] = self.loop.bank.entries[0].numpy().copy()
+        out["bank_count"] = self.loop.bank.count.numpy().copy()
         out["state"] = self._state(obs, info)
         return out
 
@@ -198,9 +199,8 @@ class ChunkEnv(gym.Env):
         super().reset(seed=seed)
         obs, info = self.env.reset(seed=seed, options=options)
         self._t = 0
-        self._history.clear()
-        self._history.append(self._frame(obs))
-        self._bank.reset()
+        self.loop.reset_env(0)
+        self.loop.observe(0, self._frame(obs))
         self._phi = potential(info) or 0.0
         return self._obs(obs, info), self._info(info, bool(info.get("is_success")), 0, 0.0)
 
@@ -212,14 +212,15 @@ class ChunkEnv(gym.Env):
         self._stepped = True
         for action in chunk:
             obs, reward, terminated, truncated, info = self.env.step(action)  # a NaN is passed on: the learner stops
-            self._history.append(self._frame(obs))
+            self.loop.observe(0, self._frame(obs))
             total, executed, self._t = total + float(reward), executed + 1, self._t + 1
             success = success or bool(info.get("is_success"))
             if terminated or truncated:
                 break
-        if executed == len(chunk) and self.cfg.use_iaar and self.cfg.use_bank:
-            with torch.no_grad():  # the executed chunk enters the bank, as in HGARPolicy
-                self._bank.insert(self.policy.bank_entries(torch.as_tensor(chunk)[None]))
+        # the executed chunk enters the bank, as in HGARPolicy (a chunk cut short by the episode's end does not)
+        self.loop.executed[0] = list(chunk[:executed])
+        with torch.no_grad():
+            self.loop.bank_executed([0], self.policy.bank_entries if self.cfg.use_iaar and self.cfg.use_bank else None)
         if self.reward_mode == "success":
             reward = float(success)
         elif self.reward_mode == "dense":

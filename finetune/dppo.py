@@ -110,10 +110,7 @@ class ChainActor(nn.Module):
     def _bank(self, td) -> MemoryBank | None:
         if not self.cfg.use_bank:
             return None
-        entries, count = td["bank_entries"], td["bank_count"].reshape(-1)
-        bank = MemoryBank(entries.shape[0], self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=entries.device)
-        bank.load_state({"entries": entries.float(), "count": count.long()})
-        return bank
+        return MemoryBank.from_state(td["bank_entries"], td["bank_count"], self.cfg.bank_strategy)
 
     def _gaussian(self, head, a_fine, x, t, t_prev, floor: bool = True):
         """(mean, std) of one reverse step from x_t, std floored (with ``floor``)."""

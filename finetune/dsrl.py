@@ -12,9 +12,9 @@ seeds and time-limit bootstrapping as DPPO's):
     step          the chain from x_T (``HGARModel.predict(init_noise=...)``), its first Ta actions executed
 
 ``SteerVecEnv`` is an SB3 ``VecEnv`` that denoises all its envs' chunks in one batch. The result is the
-checkpoint plus the SAC actor: ``steer(policy, model)`` sets ``HGARPolicy.steering``, after which
+checkpoint plus the SAC actor: ``steer(policy, model)`` sets ``HGARPolicy.initial_noise``, after which
 ``hgar_policy.evaluate`` runs the steered policy like any other. ``train`` is the loop that
-``examples/dsrl_vs_dppo.py`` measures beside DPPO at equal env steps and wall time; it is not an
+``experiments/dsrl_vs_dppo.py`` measures beside DPPO at equal env steps and wall time; it is not an
 ``hgar finetune --algo`` (the issue's rule: only if it wins on the same budget).
 """
 
@@ -35,8 +35,9 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnv
 
-from hgar_env.errors import UserError
 from finetune.chunk_env import ChunkEnv
+from hgar_env.errors import UserError
+from hgar_env.seeds import FINETUNE
 from hgar_policy.memory import MemoryBank
 from hgar_policy.policy import HGARPolicy
 
@@ -71,9 +72,8 @@ def steered_chunks(policy: HGARPolicy, obs: dict[str, np.ndarray], noise: torch.
     tokens, agent = policy.observation_inputs(torch.as_tensor(obs["observation"], device=device))
     bank = None
     if cfg.use_bank:
-        entries = torch.as_tensor(obs["bank_entries"], device=device)
-        bank = MemoryBank(entries.shape[0], cfg.bank_size, cfg.width, cfg.bank_strategy, device=device)
-        bank.load_state({"entries": entries.float(), "count": torch.as_tensor(obs["bank_count"], device=device).reshape(-1).long()})
+        bank = MemoryBank.from_state(torch.as_tensor(obs["bank_entries"], device=device),
+                                     torch.as_tensor(obs["bank_count"], device=device), cfg.bank_strategy)
     text = policy.instruction_inputs(tokens.shape[0], device)
     out = policy.net.predict(tokens, text, agent, bank=bank, init_noise=noise.to(device))
     return policy.normalizer.unnormalize("action", out["action"])[:, : cfg.n_action_steps].cpu().numpy()
@@ -159,7 +159,7 @@ class SteerVecEnv(VecEnv):
 
 def steer(policy: HGARPolicy, sac) -> HGARPolicy:
     """Make ``policy`` sample its chains from the noise that SAC's actor gives (its mean, squashed and
-    scaled to the noise bound): ``HGARPolicy.steering``. Returns the policy."""
+    scaled to the noise bound): ``HGARPolicy.initial_noise``. Returns the policy."""
     actor = sac.policy.actor
     scale = torch.as_tensor(sac.action_space.high, dtype=torch.float32)
     cfg = policy.cfg
@@ -170,7 +170,7 @@ def steer(policy: HGARPolicy, sac) -> HGARPolicy:
             squashed = actor(x, deterministic=True).float().cpu()  # in [-1, 1]
         return (squashed * scale).view(tokens.shape[0], cfg.horizon, cfg.action_dim).to(tokens.device)
 
-    policy.steering = steering
+    policy.initial_noise = steering
     return policy
 
 
@@ -253,7 +253,7 @@ class _Progress(BaseCallback):
             m = evaluate(self.target, self.env_id, self.a.eval_episodes, videos=0, progress=False,
                          out=self.out / "evals" / f"chunks_{self.chunks:07d}")["metrics"]
         finally:
-            self.target.steering = None
+            self.target.initial_noise = None
         self.row({"eval/success_rate": m["success_rate"], "eval/score": m.get("score", ""),
                   "time/eval_s": round(time.perf_counter() - t, 1)})
         return m
@@ -307,7 +307,7 @@ def train(args: DSRLArgs) -> dict:
     policy = deterministic(HGARPolicy.from_pretrained(args.checkpoint).eval())
     env_id = hgar_env.env_id(args.task) if args.task else policy.cfg.env_id
     venv = SteerVecEnv(policy, env_id, args.num_envs, args.reward, args.noise_bound,
-                       first_seed=1_000_000 * (args.seed + 1))  # hgar finetune's episode seeds
+                       first_seed=FINETUNE * (args.seed + 1))  # hgar finetune's episode seeds
     (out / "run.json").write_text(json.dumps({"args": asdict(args), "env_id": env_id, "algo": "dsrl (SAC over x_T)",
                                               "git_revision": git_revision()}, indent=1))
     gradient_steps = max(1, round(args.updates_per_chunk * args.num_envs))

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from hgar_env.errors import UserError
 import hgar_env
 from finetune.chunk_env import privileged_state
+from hgar_env.errors import UserError
 from hgar_policy.policy import HGARPolicy
 
 

@@ -18,7 +18,10 @@ Ctrl-C keeps the checkpoint of the last finished iteration, which ``--resume`` c
 from __future__ import annotations
 
 import csv
+import functools
+import inspect
 import json
+import logging
 import math
 import sys
 import time
@@ -28,8 +31,24 @@ from typing import ClassVar, Literal
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+import hgar_env
+from finetune.chunk_env import BankEncoder, ChunkEnv
+from finetune.recipes import recipe_for
 from hgar_env.errors import MissingInputError, UserError
+from hgar_env.seeds import FINETUNE
+from hgar_policy.config import HGARConfig
+from hgar_policy.evaluate import evaluate
+from hgar_policy.policy import HGARPolicy
+from hgar_policy.precision import autocast_dtype
+from hgar_policy.provenance import git_revision
+from hgar_policy.report import figure
+from hgar_policy.runs import logged_seconds, open_log, replace_dir, run_name, start_run
+from hgar_policy.train import stream_seed
+
+# torchrl (and finetune.dppo, built on it) and TensorBoard load when a run starts, inside the functions
+# that use them, so that `hgar finetune --help` does not wait for them
 
 STATE = "finetune_state.pt"
 BEST = "selection.json"  # in best/: the iteration it holds and what chose it
@@ -127,10 +146,8 @@ class FinetuneArgs:
     """show a progress bar"""
 
     def __post_init__(self):
-        from hgar_policy.runs import run_name
-
         if self.task is not None:
-            __import__("hgar_env").env_id(self.task)  # ValueError naming the valid tasks
+            hgar_env.env_id(self.task)  # ValueError naming the valid tasks
         if self.out is None:
             self.out = f"runs/finetune/{run_name(self.checkpoint)}"
         self.check()
@@ -154,17 +171,14 @@ class FinetuneArgs:
 
     def with_recipe(self, env_id: str):
         """These settings with those left to the recipe (None) taken from ``env_id``'s; and the recipe."""
-        from finetune.recipes import recipe_for
-
         recipe = recipe_for(env_id)
         filled = replace(self, **{k: v for k, v in recipe.settings.items() if getattr(self, k) is None})
         filled.check()
         return filled, recipe
 
 
-# the episode seeds of fine-tuning's env slots: slot i plays SEED_BASE * (seed + 1) + i, then + the slot
-# count each episode; far from the evaluation seeds (100000 on) and the demonstrations' (0 on)
-SEED_BASE = 1_000_000
+# the episode seeds of fine-tuning's env slots (hgar_env.seeds): far from evaluation's and the demonstrations'
+SEED_BASE = FINETUNE
 
 
 def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[int], stride: int,
@@ -174,8 +188,6 @@ def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[i
     (strategy, size) of the memory bank kept instead of the checkpoint's (None: as trained)."""
     from torchrl.envs import GymWrapper, RewardSum, SerialEnv, TransformedEnv
     from torchrl.envs.gym_like import default_info_dict_reader
-
-    from finetune.chunk_env import BankEncoder, ChunkEnv
 
     encoder = BankEncoder.from_pretrained(checkpoint)  # config, normaliser, chunk encoder: not the policy
     if any(bank):
@@ -219,8 +231,6 @@ class _Run:
         return actor.export(sampler, {"finetune": info})
 
     def checkpoint(self) -> None:
-        from hgar_policy.runs import replace_dir
-
         tmp = self.out / "checkpoint.tmp-finetune"
         self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
                                                       "command": "hgar finetune (run.json holds its settings)"})
@@ -235,8 +245,6 @@ class _Run:
         """After an in-run evaluation: save the policy as ``best/`` when it beats every earlier one of this
         run (the pretrained policy's, at iteration 0, included) on ``selection_key``. The evaluations' seeds
         (from 100,000) are the ones the checkpoint is chosen on: report on others."""
-        from hgar_policy.runs import replace_dir
-
         key, kept = selection_key(metrics), self.best()
         if kept is not None and key <= tuple(kept["key"]):
             return
@@ -271,8 +279,6 @@ class _Run:
         self.seeds = seeds
 
     def evaluate(self) -> dict:
-        from hgar_policy.evaluate import evaluate
-
         args = self.args
         res = evaluate(self.finetuned_policy(), self.env_id, args.eval_episodes, num_envs=args.eval_envs, videos=0,
                        progress=False, device=self.device, out=self.out / "evals" / f"iter_{self.iteration:04d}",
@@ -283,8 +289,6 @@ class _Run:
 def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
     """Policy, actor, critic and optimisers, from the checkpoint (or the resumed run's policy)."""
     from finetune.dppo import ChainActor, Critic
-    from hgar_policy.policy import HGARPolicy
-    from hgar_policy.precision import autocast_dtype
 
     policy = HGARPolicy.from_pretrained(source, device=device)
     if args.bank_strategy or args.bank_size:  # before the actor reads the config (a resumed run's has it already)
@@ -292,13 +296,11 @@ def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
     actor = ChainActor(policy, args.ft_steps, args.eta, args.min_std, args.noise_clip,
                        tuple(s for s in args.trainable.split(",") if s), autocast_dtype(args.amp, device),
                        args.explore_frozen).to(device)
-    from finetune.chunk_env import ChunkEnv
-
     probe = ChunkEnv(policy, args.task, args.reward, args.max_episode_steps)  # one env, for the state's size
     state_dim, privileged, stage_names = probe.observation_space["state"].shape[-1], probe.privileged, probe.stage_names
     probe.close()
     critic = Critic(actor, state_dim, latents=not privileged).to(device)
-    env_id = policy.cfg.env_id if args.task is None else __import__("hgar_env").env_id(args.task)
+    env_id = policy.cfg.env_id if args.task is None else hgar_env.env_id(args.task)
     return _Run(args, out, source, policy, actor, critic, env_id, device, stage_names)
 
 
@@ -310,6 +312,8 @@ def _collector(args: FinetuneArgs, run: _Run):
     bank = (args.bank_strategy, args.bank_size)
     env_fns = [lambda i=i: make_env(source, args.task, args.reward, seeds[i * n : (i + 1) * n], len(seeds),
                                     args.max_episode_steps, bank) for i in range(args.num_collectors)]
+    if args.num_collectors > 1:  # each worker process draws the chain's noise from its own stream
+        env_fns = [functools.partial(_seeded, stream_seed(args.seed, run.iteration, i), fn) for i, fn in enumerate(env_fns)]
     kw = dict(frames_per_batch=args.frames_per_batch, total_frames=args.iterations * args.frames_per_batch,
               policy_device=device, env_device="cpu", storing_device=device, auto_register_policy_transforms=False)
     if args.num_collectors > 1:
@@ -330,9 +334,16 @@ def _collector(args: FinetuneArgs, run: _Run):
     return collector  # not collector.set_seed: each env plays its own episode seeds (make_env)
 
 
-def _atomic_weight_sync() -> bool:
-    import inspect
+def _seeded(seed: int, make_env):
+    """``make_env()``, run in a collector worker, after seeding that worker's torch RNG, which the actor
+    samples the chain's noise from: workers forked from one process would otherwise share one stream, and
+    spawned ones start from unseeded entropy. The seed depends on the run's seed, the iteration the
+    collector starts at (a resumed run does not replay its first noise) and the worker."""
+    torch.manual_seed(seed)
+    return make_env()
 
+
+def _atomic_weight_sync() -> bool:
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     return "atomic" in inspect.signature(SharedMemWeightSyncScheme.__init__).parameters
@@ -379,10 +390,6 @@ class _Log:
 
     def __init__(self, args: FinetuneArgs, run: _Run, start: float):
         from torch.utils.tensorboard import SummaryWriter
-        from tqdm import tqdm
-
-        from hgar_policy.runs import logged_seconds, open_log
-
         # the log's clock goes on from where a resumed run's kept rows stopped
         self.run, self.start = run, start - (logged_seconds(run.out / "log.csv", run.iteration) if args.resume else 0.0)
         # an ALOHA task's stages, each done in the training rollouts' finished episodes and in the evaluations
@@ -395,13 +402,14 @@ class _Log:
 
     def first_evaluation(self, m: dict) -> None:
         """The row of the evaluation before any update (iteration 0)."""
-        self._write([0, round(time.perf_counter() - self.start, 1), 0, 0, 0, "", "", "", "", "", "", "",
-                     m["success_rate"], m.get("score", ""), "", "", "", *[""] * len(self.run.stage_names),
-                     *self._eval_stages(m)])
+        self._write({"iteration": 0, "time/elapsed_s": round(time.perf_counter() - self.start, 1),
+                     "train/env_steps": 0, "train/chunks": 0, "train/episodes": 0, **self._evaluation(m)})
 
-    def _eval_stages(self, m: dict) -> list:
+    def _evaluation(self, m: dict) -> dict:
+        """An in-run evaluation's columns: success, score and each stage's rate."""
         rates = m.get("stage_rates", {})
-        return [rates.get(name, "") for name in self.run.stage_names]
+        return {"eval/success_rate": m.get("success_rate", ""), "eval/score": m.get("score", ""),
+                **{f"eval/{name}": rates.get(name, "") for name in self.run.stage_names}}
 
     def iteration(self, batch, stats, ev: dict, seconds: tuple[float, float, float]) -> None:
         """One iteration's row: the training rollouts' episodes, the losses, the evaluation if one ran, and
@@ -413,27 +421,35 @@ class _Log:
         success = float(after["is_success"].reshape(-1)[done].float().mean()) if episodes else float("nan")
         ret = float(after["episode_reward"].reshape(-1)[done].mean()) if episodes else float("nan")
         stages = after["stages_done"].reshape(-1)[done]
-        train_stages = [float((stages > k).float().mean()) if episodes else float("nan")
-                        for k in range(len(run.stage_names))]  # stage k+1 done: more than k done, in order
-        keys = ("kl_approx", "clip_fraction", "value_mse", "value_explained_variance")
-        losses = [float(stats[k]) for k in keys] if stats is not None else [""] * 4
-        self._write([run.iteration, round(time.perf_counter() - self.start, 1), run.frames, len(batch), episodes,
-                     success, ret, float(after["reward"].mean()), *losses, ev.get("success_rate", ""), ev.get("score", ""),
-                     *(round(x, 2) for x in seconds), *train_stages, *(self._eval_stages(ev) if ev else
-                                                                       [""] * len(run.stage_names))])
+        row = {"iteration": run.iteration, "time/elapsed_s": round(time.perf_counter() - self.start, 1),
+               "train/env_steps": run.frames, "train/chunks": len(batch), "train/episodes": episodes,
+               "train/success_rate": success, "train/return": ret, "train/reward_per_chunk": float(after["reward"].mean()),
+               **dict(zip(("time/collect_s", "time/update_s", "time/eval_s"), (round(x, 2) for x in seconds))),
+               # stage k+1 done: more than k stages done, as they are done in order
+               **{f"train/{name}": float((stages > k).float().mean()) if episodes else float("nan")
+                  for k, name in enumerate(run.stage_names)}}
+        if stats is not None:
+            row.update({"train/kl": float(stats["kl_approx"]), "train/clip_fraction": float(stats["clip_fraction"]),
+                        "train/value_mse": float(stats["value_mse"]),
+                        "train/value_ev": float(stats["value_explained_variance"])})
+        self._write({**row, **(self._evaluation(ev) if ev else {})})
         if ev:
             plot_curve(run.out / "log.csv", run.out / "curve.png")
         self.bar.update(1)
         self.bar.set_postfix(steps=run.frames, success=f"{success:.2f}",
                              **({"eval": f"{ev['success_rate']:.2f}"} if ev else {}))
 
-    def _write(self, row: list) -> None:
-        self.csv.writerow(row)
-        self.file.flush()
+    def _write(self, row: dict) -> None:
+        """One row of log.csv by column name (a column left out is empty), and its curves to TensorBoard."""
         columns = LOG_COLUMNS + self.stage_columns
+        unknown = set(row) - set(columns)
+        if unknown:
+            raise KeyError(f"log.csv has no column {sorted(unknown)}")
+        self.csv.writerow([row.get(c, "") for c in columns])
+        self.file.flush()
         for key in ("train/success_rate", "train/return", "train/kl", "train/clip_fraction", "train/value_mse",
                     "train/value_ev", "eval/success_rate", *self.stage_columns):
-            value = row[columns.index(key)]
+            value = row.get(key, "")
             if value != "" and not math.isnan(value):
                 self.writer.add_scalar(key, value, self.run.frames)
 
@@ -460,10 +476,8 @@ def _learner(args: FinetuneArgs, run: _Run, device: str):
 
 def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
     """The settings left to the recipe filled from the task's (``finetune.recipes``), said in one line."""
-    from hgar_policy.config import HGARConfig
-
     cfg = HGARConfig.from_json((source / "config.json").read_text())
-    env_id = cfg.env_id if args.task is None else __import__("hgar_env").env_id(args.task)
+    env_id = cfg.env_id if args.task is None else hgar_env.env_id(args.task)
     if args.ft_steps is None and cfg.frozen_refiner_steps:  # fine-tuned before: the same last steps again
         args = replace(args, ft_steps=cfg.sample_steps - cfg.frozen_refiner_steps)
     if args.ft_steps is not None and args.ft_steps > cfg.sample_steps:
@@ -485,11 +499,6 @@ def train(args: FinetuneArgs) -> dict:
     Raises ValueError for a checkpoint or run directory that does not fit (before any work), and
     KeyboardInterrupt, with what was kept as its message, on Ctrl-C.
     """
-    import logging
-
-    from hgar_policy.provenance import git_revision
-    from hgar_policy.runs import start_run
-
     import torchrl  # noqa: F401  its first import sets its logger to INFO: import it before quietening it
 
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines (colour codes) would fill every log
@@ -585,8 +594,6 @@ def out_of_time(elapsed_s: float, next_iteration_s: float, minutes: float) -> bo
 def plot_curve(log_csv: Path, out_png: Path) -> Path:
     """Success rate against env steps from a run's log.csv: closed-loop evaluations and the training
     rollouts (a moving average over 10 iterations)."""
-    from hgar_policy.report import figure
-
     with open(log_csv, newline="") as f:
         rows = list(csv.DictReader(f))
     ev = [(int(r["train/env_steps"]), float(r["eval/success_rate"])) for r in rows if r["eval/success_rate"] != ""]

@@ -59,16 +59,14 @@ class Rates(NamedTuple):
 
 # PushT: the default quickstart (24.6 min in all): expert episodes 0.27 s each, 3,000 steps in 14.7 min,
 # 50 evaluation episodes in 90 s (a weak policy's episodes run to the time limit), 20 DPPO iterations of
-# 256 chunks in 346 s. ALOHA, from the runs in docs/results.md (ALOHA policies): the mouse's 6,000 float32
-# steps in 38.0 min; 38 ms per chunk of 8 steps in closed loop, so about 3 s per 300-step episode; DPPO at
-# 16 envs 0.031 s per chunk (807k env steps in 52.5 min), and at the quickstart's 4 envs PushT's ratio
-# between the two (2.4x) makes it 0.075. An ALOHA default quickstart has not been run end to end.
+# 256 chunks in 346 s. ALOHA: the mouse's default quickstart (35.2 min in all, docs/results.md): 200
+# demonstrations in 4.05 min, 6,000 steps in 27.8, 50 evaluation episodes in 1.1 min, the fine-tuning stage
+# (10 iterations of 256 chunks) in 1.1.
 RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, 16 / 256),
-         "aloha": Rates(3.6, 0.38, 3.0, 20, 0.075)}
-# seconds per expert demonstration, where a task's differs from its family's: 200 collected in 328 s
-# (mouse), 14 min (placement), 18 min (drawer), 10.4 min (towel)
-DEMO_SECONDS = {"HGAR-AlohaMouse-v0": 1.6, "HGAR-AlohaPlacement-v0": 4.2, "HGAR-AlohaDrawer-v0": 5.4,
-                "HGAR-AlohaTowel-v0": 3.1}
+         "aloha": Rates(1.2, 0.278, 1.32, 20, 0.018)}
+# seconds per expert demonstration, where a task's differs from its family's: 200 collected in 14 min
+# (placement), 18 min (drawer), 10.4 min (towel)
+DEMO_SECONDS = {"HGAR-AlohaPlacement-v0": 4.2, "HGAR-AlohaDrawer-v0": 5.4, "HGAR-AlohaTowel-v0": 3.1}
 STATE_FILE = "quickstart.json"
 
 
@@ -112,9 +110,10 @@ def expected_minutes(task: str, budget: str) -> float:
 
     b, r = budget_of(task, budget), RATES[family(task)]
     limit = gym.spec(hgar_env.env_id(task)).max_episode_steps
-    short = 1.0 if b.eval_max_steps is None else min(1.0, b.eval_max_steps / limit)  # episodes cut short
+    # the rates were measured on 300-step tasks; an episode's time scales with the steps it may run
+    length = (limit if b.eval_max_steps is None else min(limit, b.eval_max_steps)) / 300
     demo = DEMO_SECONDS.get(hgar_env.env_id(task), r.demo)
-    seconds = (b.demos * demo + b.pretrain_steps * r.step + 2 * b.eval_episodes * r.eval_episode * short
+    seconds = (b.demos * demo + b.pretrain_steps * r.step + 2 * b.eval_episodes * r.eval_episode * length
                + r.finetune_setup + b.ft_iterations * b.ft_chunks * r.ft_chunk)
     return seconds / 60
 
@@ -253,7 +252,7 @@ def write_report(out: Path, task: str, budget: str) -> Path:
               "What these numbers can show: how this budget's policy does on these seeds, with the 95 % "
               "(Wilson) interval of its success rate. What they cannot: a difference whose intervals overlap "
               f"is not resolved by {b.eval_episodes} episodes; the tiny model after {b.pretrain_steps} steps is "
-              "far from what longer training reaches (the README's results tables).", "", "## Learning curves", ""]
+              "far from what longer training reaches (docs/policy_results.md).", "", "## Learning curves", ""]
     lines.append(f"![pretrain_loss]({_plot_pretrain(out / 'pretrain' / 'log.csv', out / 'pretrain_loss.png').name})")
     with open(out / "finetune" / "log.csv", newline="") as f:
         iterations = sum(1 for r in csv.DictReader(f) if int(r["iteration"]) >= 1)

@@ -30,8 +30,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal, NamedTuple
 
-from hgar_env.errors import UserError
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
+from hgar_env.errors import UserError
+from hgar_env.seeds import EVAL
 
 STATE_FILE = "study.json"
 
@@ -130,7 +131,7 @@ class StudyArgs:
     """expert demonstrations, shared by every variant (default: the budget's)"""
     episodes: int | None = None
     """evaluation seeds per variant, from --seed-start (default: the budget's)"""
-    seed_start: int = 100_000
+    seed_start: int = EVAL
     """first evaluation seed"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """what the policies observe"""

@@ -21,10 +21,10 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from hgar_env.errors import UserError
 import hgar_env
 from hgar_env import dataset
 from hgar_env import pusht_geometry as geom
+from hgar_env.errors import UserError
 
 
 def is_aloha(env_id: str) -> bool:

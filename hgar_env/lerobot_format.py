@@ -39,8 +39,8 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 
-from hgar_env.errors import MissingInputError, UserError
 from hgar_env import dataset
+from hgar_env.errors import MissingInputError, UserError
 
 SIDECAR, EPISODES_FILE = "meta/hgar.json", "meta/hgar_episodes.npz"
 STATE, ENV_STATE, ACTION = "observation.state", "observation.environment_state", "action"

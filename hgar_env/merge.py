@@ -21,9 +21,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from hgar_env.errors import UserError
 import hgar_env
 from hgar_env import dataset
+from hgar_env.errors import UserError
 
 
 @dataclass

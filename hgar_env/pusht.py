@@ -10,8 +10,8 @@ import pymunk
 from pymunk._chipmunk import lib as _cp
 from gymnasium import spaces
 
-from hgar_env.errors import UserError
 from hgar_env import pusht_geometry as geom
+from hgar_env.errors import UserError
 from hgar_env.pusht_render import PushTRenderer
 
 DT = 0.01  # physics step (s): 100 Hz

@@ -7,8 +7,8 @@ import math
 import numpy as np
 from gymnasium import spaces
 
-from hgar_env.errors import UserError
 from hgar_env import pusht_geometry as geom
+from hgar_env.errors import UserError
 from hgar_env.pusht import GOAL_POSE, TABLE, PushTEnv
 
 GOAL_XY_RANGE = (156.0, 356.0)

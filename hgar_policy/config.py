@@ -205,6 +205,10 @@ PRESETS = {
                   patch_size=1),
 }
 
+# each preset's optimiser (AdamW: peak learning rate, weight decay, warm-up steps), what hgar pretrain uses
+# unless a flag says otherwise
+OPTIMIZERS = {"tiny": dict(lr=3e-4, weight_decay=1e-6, warmup=500), "small": dict(lr=3e-4, weight_decay=1e-6, warmup=500),
+              "paper": dict(lr=1e-4, weight_decay=0.02, warmup=1000)}
 
 # The paper's ablations (Tables 4 to 6) as changes to a preset; "full" is H-GAR as published (GOS, IAAR
 # with a 32-entry similarity bank, goal-frame conditioning), the row each table compares against.

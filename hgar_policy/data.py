@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hgar_env.errors import UserError
 from hgar_env import pusht_geometry as geom
 from hgar_env.dataset import Demos, Windows
+from hgar_env.errors import UserError
 from hgar_env.pusht_m import keypoints_in_goal_frame, to_goal_frame
 from hgar_policy.config import HGARConfig
 from hgar_policy.normalize import Normalizer

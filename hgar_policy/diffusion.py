@@ -72,7 +72,7 @@ class NoiseSchedule:
         ``return_chain``, returns (x_0, the chain (B, n_steps + 1, ...) from x_T to x_0, each step's
         Gaussian (mean, std floored)): each chain entry was drawn from the Gaussian of the step before it,
         which is what RL fine-tuning scores (``finetune.dppo``). ``x_T`` gives the initial noise instead of
-        drawing it (DSRL steers it: ``finetune.dsrl``)."""
+        drawing it (``HGARPolicy.initial_noise``)."""
         if x_T is not None and tuple(x_T.shape) != tuple(shape):
             raise UserError(f"x_T has shape {tuple(x_T.shape)}, the sample {tuple(shape)}")
         x = randn(shape, generator, device, dtype) if x_T is None else x_T.to(device=device, dtype=dtype)

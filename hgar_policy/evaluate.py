@@ -12,7 +12,7 @@ async. An env whose seeds are used up is reset with its last seed and idles; its
 Policies: an H-GAR checkpoint directory, ``expert`` (the task's scripted expert), ``random`` (uniform
 actions), ``lerobot:<dir>`` (a LeRobot policy, run by LeRobot's code: ``hgar_policy.lerobot_agent``), or
 any object with ``select_action(obs, episode_start)`` or SB3's ``predict(obs, state, episode_start,
-deterministic)`` (through the Python function).
+deterministic)`` (through the Python function); the adapters are in ``hgar_policy.agents``.
 """
 
 from __future__ import annotations
@@ -29,136 +29,15 @@ from typing import ClassVar, Literal
 import gymnasium as gym
 import numpy as np
 
-from hgar_env.errors import MissingInputError, UserError
 import hgar_env
+from hgar_env.errors import MissingInputError, UserError
+from hgar_env.seeds import EVAL
+from hgar_policy.agents import Agent, action_space, make_agent
 from hgar_policy.policy import HGARPolicy
 
 VECTORIZATIONS = ("sync", "async", "process")
 
-SEED_START, EPISODES = 100000, 50
-
-
-# -- agents: one adapter per kind of policy, all driven the same way -----------------------------------
-class Agent:
-    """``start(i, seed)`` when env i begins an episode; ``act(obs, infos, active) -> (num_envs, Da)``."""
-
-    obs_type = "state"
-    env_kwargs: dict = {}  # what the env must be made with for this agent (image size, cameras)
-
-    def start(self, i: int, seed: int) -> None: ...
-
-    def act(self, obs, infos: list[dict], active: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
-
-    def predicted(self, i: int):
-        """The future observations env i's policy last predicted (H-GAR only), else None."""
-        return None
-
-    def chunk_seconds(self) -> list[float]:
-        return []
-
-
-class HGARAgent(Agent):
-    def __init__(self, policy: HGARPolicy, batch_invariant: bool = True, keep_frames: bool = False):
-        self.policy, self.obs_type = policy, policy.obs_type
-        cfg = policy.cfg
-        self.env_kwargs = dict(cfg.env_kwargs)  # PushT-M's goal frame, for a policy trained in it
-        if cfg.obs_mode == "pixels":  # the camera images at the size the policy was trained on
-            self.env_kwargs = {**hgar_env.image_kwargs(cfg.env_id, cfg.image_size), **self.env_kwargs}
-        policy.batch_invariant, policy.keep_frames = batch_invariant, keep_frames
-        policy.chunk_seconds.clear()
-        self._starting: dict[int, int] = {}  # env -> seed of the episode it starts
-
-    def start(self, i, seed):
-        self._starting[i] = seed
-
-    def act(self, obs, infos, active):
-        n = len(infos)
-        if self.policy._envs != n:
-            self.policy.reset(n)
-        for i, seed in self._starting.items():
-            self.policy.seed_env(i, seed)
-        starts = np.array([i in self._starting for i in range(n)])
-        self._starting = {}
-        return np.asarray(self.policy.select_action(obs, episode_start=starts))
-
-    def predicted(self, i):
-        return self.policy.predicted_frames.get(i)
-
-    def chunk_seconds(self):
-        return list(self.policy.chunk_seconds)
-
-
-class ExpertAgent(Agent):
-    """The task's scripted expert; it reads the simulator state from ``info``."""
-
-    def __init__(self, task: str):
-        self.task, self.experts = task, {}
-
-    def start(self, i, seed):
-        self.experts.setdefault(i, hgar_env.make_expert(self.task)).reset()
-
-    def act(self, obs, infos, active):
-        return np.stack([self.experts[i].act(info) for i, info in enumerate(infos)])
-
-
-class RandomAgent(Agent):
-    """Uniform actions in the action space, from a generator seeded per episode."""
-
-    def __init__(self, action_space: gym.spaces.Box):
-        self.space, self.rngs = action_space, {}
-
-    def start(self, i, seed):
-        self.rngs[i] = np.random.default_rng(seed)
-
-    def act(self, obs, infos, active):
-        lo, hi = self.space.low, self.space.high
-        return np.stack([self.rngs[i].uniform(lo, hi).astype(self.space.dtype) for i in range(len(infos))])
-
-
-class ObjectAgent(Agent):
-    """Any object with ``select_action(obs, episode_start)`` or SB3's ``predict``, on batched obs."""
-
-    def __init__(self, policy, obs_type: str):
-        if not (hasattr(policy, "select_action") or hasattr(policy, "predict")):
-            raise TypeError(f"{type(policy).__name__} has neither select_action() nor predict()")
-        self.policy, self.obs_type, self._starts = policy, obs_type, {}
-
-    def start(self, i, seed):
-        self._starts[i] = True
-
-    def act(self, obs, infos, active):
-        starts = np.array([self._starts.pop(i, False) for i in range(len(infos))])
-        if hasattr(self.policy, "select_action"):
-            return np.asarray(self.policy.select_action(obs, episode_start=starts))
-        return np.asarray(self.policy.predict(obs, state=None, episode_start=starts, deterministic=True)[0])
-
-
-def make_agent(policy, env_id: str, obs_type: str | None = None, batch_invariant: bool = True,
-               keep_frames: bool = False) -> tuple[Agent, dict]:
-    """A policy ("expert", "random", an ``HGARPolicy`` or any object with ``select_action``/``predict``)
-    -> (agent, description)."""
-    if isinstance(policy, HGARPolicy):
-        return HGARAgent(policy, batch_invariant, keep_frames), {"kind": "hgar", **_describe(policy)}
-    if isinstance(policy, Agent):  # an adapter already made (a LeRobot policy)
-        return policy, policy.describe()
-    if isinstance(policy, (str, Path)) and str(policy) == "expert":
-        return ExpertAgent(env_id), {"kind": "expert"}
-    if isinstance(policy, (str, Path)) and str(policy) == "random":
-        return RandomAgent(_action_space(env_id)), {"kind": "random"}
-    if isinstance(policy, (str, Path)):
-        raise UserError(f"unknown policy {str(policy)!r}: load checkpoints with HGARPolicy.from_pretrained")
-    return ObjectAgent(policy, obs_type or "state"), {"kind": type(policy).__name__}
-
-
-def _describe(policy: HGARPolicy) -> dict:
-    import hashlib
-
-    text = policy.cfg.to_json()
-    extra = policy.cfg.extra
-    return {"config_sha256": hashlib.sha256(text.encode()).hexdigest()[:16], "obs_mode": policy.cfg.obs_mode,
-            "preset": extra.get("preset"), "ablation": extra.get("ablation"), "demo_seeds": extra.get("demo_seeds"),
-            "bank": policy.cfg.bank}
+SEED_START, EPISODES = EVAL, 50
 
 
 # -- episodes ------------------------------------------------------------------------------------------
@@ -360,7 +239,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     agent, desc = make_agent(policy, env_id, obs_type, batch_invariant=not batched, keep_frames=videos > 0)
     if path is not None:
         desc["path"] = str(path)
-    _check_action_space(policy, env_id)
+    _checkaction_space(policy, env_id)
     seeds = list(range(seed_start, seed_start + episodes))
     _warn_demo_overlap(desc.get("demo_seeds"), seeds)
     start = time.perf_counter()
@@ -438,9 +317,9 @@ def _one_thread(pin: bool):
         torch.set_num_threads(threads)
 
 
-def _check_action_space(policy, env_id: str) -> None:
+def _checkaction_space(policy, env_id: str) -> None:
     """Refuse a policy whose actions do not fit the env's action space, naming both."""
-    space = _action_space(env_id)
+    space = action_space(env_id)
     if isinstance(policy, HGARPolicy):
         theirs = (policy.cfg.action_dim,)
     elif hasattr(policy, "action_space"):
@@ -449,14 +328,6 @@ def _check_action_space(policy, env_id: str) -> None:
         return
     if theirs != tuple(space.shape):
         raise UserError(f"the policy's actions have shape {theirs}; {env_id} takes {tuple(space.shape)} ({space})")
-
-
-def _action_space(env_id: str) -> gym.spaces.Space:
-    env = gym.make(env_id)
-    try:
-        return env.action_space
-    finally:
-        env.close()
 
 
 def _warn_demo_overlap(demo_seeds, seeds: list[int]) -> None:

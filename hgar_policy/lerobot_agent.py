@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from hgar_env.errors import MissingInputError, UserError
-from hgar_policy.evaluate import Agent
+from hgar_policy.agents import Agent
 
 PREFIX = "lerobot:"
 STATE, ENV_STATE, IMAGE = "observation.state", "observation.environment_state", "observation.image"

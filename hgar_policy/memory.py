@@ -108,3 +108,12 @@ class MemoryBank:
 
     def load_state(self, state: dict[str, torch.Tensor]) -> None:
         self.entries, self.count = state["entries"].clone(), state["count"].clone()
+
+    @classmethod
+    def from_state(cls, entries: torch.Tensor, count: torch.Tensor, strategy: str = "similarity") -> "MemoryBank":
+        """The banks that a saved state holds: ``entries`` (B, C, D), stored as float32, and ``count`` (B,)
+        or (B, 1) valid entries each (a chunk env's ``bank_entries`` and ``bank_count``, or rows of a live
+        bank). The one way back from a bank's state."""
+        bank = cls(entries.shape[0], entries.shape[1], entries.shape[2], strategy, device=entries.device)
+        bank.load_state({"entries": entries.float(), "count": count.reshape(-1).long()})
+        return bank

@@ -404,7 +404,7 @@ class HGARModel(nn.Module):
                 with_frames: bool = False, init_noise: torch.Tensor | None = None):
         """Sample an action chunk (B, H, Da) in [-1, 1]; with ``with_frames`` also the goal and the
         intermediate frames' tokens (B, F, N, Dt); ``init_noise`` (B, H, Da) is the chain's x_T instead of
-        a draw (DSRL's steering). Returns a dict."""
+        a draw (``HGARPolicy.initial_noise``). Returns a dict."""
         cfg = self.cfg
         n_steps = cfg.sample_steps
         z, a_coarse = self.encode(obs_tokens, text, agent_pos)

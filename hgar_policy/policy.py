@@ -8,7 +8,8 @@ Timeline of one env (To = 2, Ta = 8, H = 16)::
     executed      a[t] ... a[t+7]       then the model is called again at t+8
     memory bank   one entry per executed chunk, emptied when the episode ends
 
-Per-env state (observation history, action queue, memory bank) lives here. ``select_action(obs,
+Per-env state (observation history, action queue, memory bank) lives in ``self.loop``, a
+``ClosedLoop`` (``hgar_policy.executor``), the same class fine-tuning's chunk env keeps. ``select_action(obs,
 episode_start=...)`` resets the envs whose episode starts; ``reset()`` clears all; SB3's ``predict``
 receives ``episode_start`` from SB3 itself.
 """
@@ -28,7 +29,7 @@ import torch.nn as nn
 
 from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.config import HGARConfig
-from hgar_policy.memory import MemoryBank
+from hgar_policy.executor import ClosedLoop, history_frames
 from hgar_policy.model import HGARModel
 from hgar_policy.normalize import Normalizer
 from hgar_policy.runs import replace_dir
@@ -57,8 +58,7 @@ class HGARPolicy(nn.Module):
         self.net = HGARModel(cfg, text_dim=self.text.dim)
         # the image tokeniser, trained as the first stage of pretraining and saved with the policy
         self.vae = make_vae(cfg)
-        self._envs = 0
-        self._generators: list[torch.Generator | None] = []
+        self.loop: ClosedLoop | None = None  # the envs' closed-loop state, made by reset()
         # Closed-loop options. ``batch_invariant``: predict each env's chunk on its own, so its actions are
         # bit-identical however many envs run beside it (batched matmuls round differently per batch size).
         # ``keep_frames``: also sample the goal and intermediate frames, decoded, into ``predicted_frames``.
@@ -66,9 +66,10 @@ class HGARPolicy(nn.Module):
         self.keep_frames = False
         self.predicted_frames: dict[int, np.ndarray] = {}  # env -> (F, H, W, 3) uint8 or (F, obs_dim) floats
         self.chunk_seconds: deque[float] = deque(maxlen=100_000)  # wall time of recent chunk predictions, per env
-        # ``steering``: None, or a callable (obs tokens (B, To, N, Dt)) -> the chain's initial noise (B, H, Da),
-        # a noise-space policy (DSRL, ``finetune.dsrl``) in place of the drawn noise; not part of the checkpoint
-        self.steering = None
+        # ``initial_noise``: None (the chain's x_T is drawn), or a callable (obs tokens (B, To, N, Dt)) -> x_T
+        # (B, H, Da): the seam through which a method acts on the chain's noise instead of its weights; not
+        # part of the checkpoint
+        self.initial_noise = None
 
     # -- training contract ----------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
@@ -77,17 +78,15 @@ class HGARPolicy(nn.Module):
         return self.net(batch)
 
     # -- closed loop ----------------------------------------------------------------------------------
+    @property
+    def num_envs(self) -> int:
+        """The envs the closed loop holds (0 before the first ``reset`` or action)."""
+        return self.loop.num_envs if self.loop is not None else 0
+
     def reset(self, num_envs: int | None = None) -> None:
         """Forget every env's history, queued actions and memory bank."""
-        self._envs = num_envs or max(self._envs, 1)
-        To, s = self.cfg.n_obs_steps, self.cfg.obs_stride
-        self._history = [deque(maxlen=(To - 1) * s + 1) for _ in range(self._envs)]
-        self._queue = [deque() for _ in range(self._envs)]
-        self._executed = [[] for _ in range(self._envs)]
-        device = next(self.parameters()).device
-        self._generators = [None] * self._envs
+        self.loop = ClosedLoop(self.cfg, num_envs or max(self.num_envs, 1), next(self.parameters()).device)
         self.predicted_frames = {}
-        self._bank = MemoryBank(self._envs, self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
 
     def keep_bank(self, strategy: str | None = None, size: int | None = None) -> None:
         """Keep another memory bank at inference than the one the policy was trained with: ``strategy``
@@ -95,39 +94,27 @@ class HGARPolicy(nn.Module):
         bank holds only the last ``size`` chunks, so what an earlier stage of a task left there is gone
         by the next stage. Forgets every env's episode (as ``reset``); ``cfg`` then says what is kept."""
         self.cfg = self.cfg.with_bank(strategy, size)
-        self.reset(self._envs)
+        self.reset(self.num_envs)
 
     def seed(self, seeds) -> None:
         """Give each env its own random stream (sampling noise, the ``random`` bank's draws), seeded from
         ``seeds`` (one int per env; None to use torch's global RNG). An env's actions then depend only on
         its seed and its observations, not on how many envs run beside it. Call it when episodes start."""
         seeds = [seeds] if isinstance(seeds, int) or seeds is None else list(seeds)
-        if self._envs != len(seeds):
+        if self.num_envs != len(seeds):
             self.reset(len(seeds))
-        device = next(self.parameters()).device
         for i, s in enumerate(seeds):
-            self.seed_env(i, s, device)
+            self.seed_env(i, s)
 
-    def seed_env(self, i: int, seed: int | None, device=None) -> None:
+    def seed_env(self, i: int, seed: int | None) -> None:
         """Reseed env ``i``'s random stream (see ``seed``)."""
-        device = device or next(self.parameters()).device
-        self._generators[i] = None if seed is None else torch.Generator(device).manual_seed(int(seed))
-        self._bank.generator = self._generators if all(g is not None for g in self._generators) else None
-
-    def _generator(self, envs: list[int]):
-        gens = [self._generators[i] for i in envs]
-        if all(g is None for g in gens):
-            return None
-        if any(g is None for g in gens):
-            raise RuntimeError("some envs are seeded and some are not: seed all of them (HGARPolicy.seed)")
-        return gens
+        if self.loop is None:
+            self.reset(i + 1)
+        self.loop.seed_env(i, seed)
 
     def _reset_env(self, i: int) -> None:
-        self._history[i].clear()
-        self._queue[i].clear()
-        self._executed[i] = []
+        self.loop.reset_env(i)
         self.predicted_frames.pop(i, None)
-        self._bank.reset(torch.arange(self._envs, device=self._bank.count.device) == i)
 
     def _check_obs(self, obs):
         return check_observation(self.cfg, obs)
@@ -181,51 +168,33 @@ class HGARPolicy(nn.Module):
         else:
             batched = np.asarray(obs).ndim == 2
             rows = list(np.asarray(obs, dtype=np.float32)) if batched else [obs]
-        if self._envs != len(rows):
+        if self.num_envs != len(rows):
             self.reset(len(rows))
+        loop = self.loop
         starts = np.broadcast_to(np.asarray(False if episode_start is None else episode_start), (len(rows),))
         for i, (row, start) in enumerate(zip(rows, starts)):
             if start:
                 self._reset_env(i)
-            self._history[i].append(self._check_obs(row))
-        need = [i for i in range(len(rows)) if not self._queue[i]]
+            loop.observe(i, self._check_obs(row))
+        need = [i for i in range(len(rows)) if loop.needs_chunk(i)]
         if need:
-            chunks = self._predict_chunks(need)
-            for i, chunk in zip(need, chunks):
-                self._queue[i].extend(chunk[: self.cfg.n_action_steps])
-        actions = np.stack([self._queue[i].popleft() for i in range(len(rows))])
-        for i, a in enumerate(actions):
-            self._executed[i].append(a)
+            for i, chunk in zip(need, self._predict_chunks(need)):
+                loop.plan(i, chunk)
+        actions = np.stack([loop.act(i) for i in range(len(rows))])
         return actions if batched else actions[0]
-
-    def _frames(self, i: int) -> list:
-        return history_frames(self._history[i], self.cfg.n_obs_steps, self.cfg.obs_stride)
 
     def _predict_chunks(self, envs: list[int]) -> np.ndarray:
         if self.batch_invariant and len(envs) > 1:
             return np.concatenate([self._predict_chunks([i]) for i in envs])
         start = time.perf_counter()
-        device = next(self.parameters()).device
+        loop = self.loop
         # the chunks executed since the last call enter the bank first, in one insert for all envs
-        Ta = self.cfg.n_action_steps
-        done = [i for i in envs if len(self._executed[i]) >= Ta] if self.net.chunk_encoder is not None else []
-        if done:
-            chunks = torch.as_tensor(np.stack([np.stack(self._executed[i][-Ta:]) for i in done]), device=device)
-            x = torch.zeros(self._envs, self.cfg.width, device=device)
-            x[done] = self.bank_entries(chunks)
-            valid = torch.zeros(self._envs, dtype=torch.bool, device=device)
-            valid[done] = True
-            self._bank.insert(x, valid)
-        for i in envs:
-            self._executed[i] = []
-        tokens, agent_pos = self.model_inputs([self._frames(i) for i in envs])
+        loop.bank_executed(envs, self.bank_entries if self.net.chunk_encoder is not None else None)
+        tokens, agent_pos = self.model_inputs([loop.frames(i) for i in envs])
         text = self.instruction_inputs(len(envs))
-        sel = torch.as_tensor(envs, device=device)
-        bank = MemoryBank(len(envs), self.cfg.bank_size, self.cfg.width, self.cfg.bank_strategy, device=device)
-        bank.load_state({"entries": self._bank.entries[sel], "count": self._bank.count[sel]})
-        init = self.steering(tokens) if self.steering is not None else None
-        out = self.net.predict(tokens, text, agent_pos, bank=bank if self.cfg.use_bank else None,
-                               generator=self._generator(envs), with_frames=self.keep_frames, init_noise=init)
+        init = self.initial_noise(tokens) if self.initial_noise is not None else None
+        out = self.net.predict(tokens, text, agent_pos, bank=loop.bank_of(envs) if self.cfg.use_bank else None,
+                               generator=loop.generator(envs), with_frames=self.keep_frames, init_noise=init)
         actions = self.normalizer.unnormalize("action", out["action"]).cpu().numpy()  # (B, H, Da)
         if self.keep_frames:
             for i, frames in zip(envs, self.decode_frames(out["frames"])):
@@ -256,9 +225,9 @@ class HGARPolicy(nn.Module):
     @torch.no_grad()
     def predict_action_chunk(self, obs) -> np.ndarray:
         """The whole predicted chunk (H, Da) for one env's current observation (history included)."""
-        if self._envs != 1:
+        if self.num_envs != 1:
             self.reset(1)
-        self._history[0].append(self._check_obs(obs))
+        self.loop.observe(0, self._check_obs(obs))
         return self._predict_chunks([0])[0]
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
@@ -380,12 +349,3 @@ def encode_executed(normalizer: Normalizer, chunk_encoder: nn.Module, chunks: to
     (``HGARPolicy.bank_entries``) and the fine-tuning chunk env."""
     norm = normalizer.normalize("action", chunks.float())
     return chunk_encoder(norm.flatten(-2))
-
-
-def history_frames(history, n_obs_steps: int, stride: int) -> list:
-    """The ``n_obs_steps`` frames of an observation history (oldest first) at ``stride``, the newest last;
-    an episode's first frame stands in for the steps before it."""
-    hist = list(history)
-    need = (n_obs_steps - 1) * stride + 1
-    hist = [hist[0]] * (need - len(hist)) + hist[-need:]
-    return hist[::stride]

@@ -24,10 +24,10 @@ from typing import ClassVar, Literal
 import numpy as np
 import torch
 
-from hgar_env.errors import MissingInputError, UserError
 import hgar_env
 from hgar_env import dataset
-from hgar_policy.config import ABLATIONS, AblationName, PresetName, preset
+from hgar_env.errors import MissingInputError, UserError
+from hgar_policy.config import ABLATIONS, OPTIMIZERS, AblationName, PresetName, preset
 from hgar_policy.data import TrainingData, camera_images, fit_normalizer, observation_spec, required_arrays
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, HGARPolicy
 from hgar_policy.precision import autocast, autocast_dtype
@@ -43,8 +43,6 @@ RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "steps", "val_ever
 REMOVED_OPTIONS = {"shift": 0}
 # the optimiser's settings per preset: ours for the CPU presets; for "paper", those of UVA, whose code
 # H-GAR's extends (AdamW, lr 1e-4, weight decay 0.02, 1000 warm-up steps; docs/reference.md, section 4)
-OPTIMIZERS = {"tiny": dict(lr=3e-4, weight_decay=1e-6, warmup=500), "small": dict(lr=3e-4, weight_decay=1e-6, warmup=500),
-              "paper": dict(lr=1e-4, weight_decay=0.02, warmup=1000)}
 # past-motion dropout by default on the tasks where it was measured to help (docs/policy.md and
 # "ALOHA policies"; each against the same command without it, the held-out errors unchanged): the ALOHA drawer
 # closed in 100 % of the episodes instead of 46 %, placement's cube reached the plate in 98 % instead of 80 %,
@@ -180,6 +178,13 @@ class TrainArgs:
             raise UserError(f"--text-encoder must be learned, minilm, minilm:<dir> or clip:<dir>, got {self.text_encoder!r}")
 
 
+def stream_seed(*keys: int) -> int:
+    """A torch seed drawn from one ``SeedSequence`` of ``keys`` (a run's seed, a DDP rank or collector
+    worker, the step it starts or resumes at): distinct tuples give distinct streams, where an offset such
+    as ``seed + 1000 * rank + step`` gives rank 1 at step 1000 the stream of rank 2 at step 0."""
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1, np.uint64)[0] >> 1)
+
+
 def _lr_lambda(args: TrainArgs):
     def f(step):
         if step < args.warmup:
@@ -280,7 +285,7 @@ def train(args: TrainArgs) -> dict:
     torch.manual_seed(args.seed)  # every rank builds the same model (DDP also broadcasts rank 0's)
     t = _setup(args, device)
     if rank != 0:  # the other ranks only train, each with its own noise, masks and timesteps
-        torch.manual_seed(args.seed + 1000 * rank + t.step)
+        torch.manual_seed(stream_seed(args.seed, rank, t.step))
         t.ema = None
         while t.step < args.steps:
             t.train_step()

@@ -22,7 +22,7 @@ def test_the_chain_from_a_given_noise_is_the_policy_s_own_chain_from_that_noise(
     noise = torch.randn(1, policy.cfg.horizon, policy.cfg.action_dim, generator=torch.Generator().manual_seed(5))
     chunk = steered_chunks(policy, raw_obs(obs), noise)
     # the closed loop, steered to the same noise, executes the same actions
-    policy.steering = lambda tokens: noise
+    policy.initial_noise = lambda tokens: noise
     policy.reset(1)
     own = np.stack([policy.select_action(obs["observation"][-1], episode_start=i == 0) for i in range(8)])
     np.testing.assert_allclose(own, chunk[0], rtol=1e-5, atol=1e-4)
@@ -105,5 +105,5 @@ def test_sac_over_the_noise_moves_the_chunks_toward_higher_reward_on_a_bandit():
     sac.learn(400)
     steer(policy, sac)
     tokens, _ = policy.observation_inputs(torch.as_tensor(env.obs["observation"]))
-    steered = env.mean_x(policy.steering(tokens))
+    steered = env.mean_x(policy.initial_noise(tokens))
     assert steered > unsteered + 20.0  # px, on a 512-wide table

@@ -244,7 +244,7 @@ def test_a_bank_kept_at_inference_changes_the_bank_only_and_is_recorded_apart(tm
     assert [r["bank"] for r in rows] == [None, "fifo, 2"]
     # the FIFO bank holds the last 2 chunks: the 5 chunks of a 40-step episode leave the first 3 out
     policy.keep_bank("fifo", 2)
-    assert policy.cfg.bank_size == 2 and policy._bank.capacity == 2 and policy._bank.strategy == "fifo"
+    assert policy.cfg.bank_size == 2 and policy.loop.bank.capacity == 2 and policy.loop.bank.strategy == "fifo"
     env = gym.make("HGAR-PushT-v0", obs_type=policy.obs_type)
     obs, _ = env.reset(seed=0)
     policy.seed(0)
@@ -262,7 +262,7 @@ def test_a_bank_kept_at_inference_changes_the_bank_only_and_is_recorded_apart(tm
     finally:
         MemoryBank.insert = real_insert
     assert len(inserted) == 5  # chunks predicted at steps 0, 8, ..., 40: the five before the last enter the bank
-    torch.testing.assert_close(policy._bank.entries[0], torch.stack(inserted[-2:]))
+    torch.testing.assert_close(policy.loop.bank.entries[0], torch.stack(inserted[-2:]))
     with pytest.raises(ValueError, match="has no memory bank to change"):
         untrained_policy(use_bank=False).keep_bank("fifo", 2)
     with pytest.raises(ValueError, match="bank_strategy 'lifo' is not one of"):

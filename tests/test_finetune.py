@@ -623,3 +623,51 @@ def test_the_selection_key_is_success_then_score_or_the_stages_done():
     assert selection_key({"success_rate": 0.6, "stage_rates": {"a": 1.0, "b": 0.5}}) == (0.6, 0.75)
     assert selection_key({"success_rate": 0.6}) == (0.6, 0.0)
     assert selection_key({"success_rate": 0.7, "score": 0.1}) > selection_key({"success_rate": 0.6, "score": 0.9})
+
+
+def test_chunk_envs_made_without_seeds_do_not_all_play_seed_0():
+    policy = tiny_policy()
+    first = [ChunkEnv(policy).reset()[0]["observation"] for _ in range(3)]
+    assert not np.array_equal(first[0], first[1]) and not np.array_equal(first[1], first[2])
+    seeded = [ChunkEnv(policy, seeds=(7, 1)).reset()[0]["observation"] for _ in range(2)]
+    np.testing.assert_array_equal(seeded[0], seeded[1])  # its own seeds: reproducible
+    np.testing.assert_array_equal(seeded[0], ChunkEnv(policy).reset(seed=7)[0]["observation"])
+
+
+def _initial_noises(tmp_path, name):
+    """The initial noise of every chunk two collector workers draw in one batch."""
+    from finetune.train import _collector, _setup
+
+    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / name), frames_per_batch=8, num_envs=1,
+                        num_collectors=2, max_episode_steps=24, progress=False)
+    args, _ = args.with_recipe("HGAR-PushT-v0")
+    run = _setup(args, tmp_path / name, tmp_path / "pre", "cpu")
+    collector = _collector(args, run)
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+    chains = batch["chain"]
+    return chains.reshape(-1, *chains.shape[-3:])[:, 0].flatten(1)  # (chunks, H Da): x_T of each chunk
+
+
+def test_collector_workers_draw_distinct_noise_and_a_rerun_draws_it_again(tmp_path):
+    from finetune.train import _atomic_weight_sync
+
+    if not _atomic_weight_sync():
+        pytest.skip("several collectors need torchrl 0.15 (refused by name otherwise: tested above)")
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    noise = _initial_noises(tmp_path, "a")
+    assert len(noise) == 8 and len({tuple(row.tolist()) for row in noise}) == 8  # no chunk shares another's noise
+    again = _initial_noises(tmp_path, "b")
+    key = lambda rows: sorted(tuple(r.tolist()) for r in rows)  # noqa: E731
+    assert key(noise) == key(again)
+
+
+def test_ddp_ranks_draw_distinct_streams_however_a_run_was_resumed():
+    from hgar_policy.train import stream_seed
+
+    seeds = [stream_seed(0, rank, step) for rank in range(1, 9) for step in range(0, 3000, 7)]
+    assert len(set(seeds)) == len(seeds)
+    assert stream_seed(0, 1, 1000) != stream_seed(0, 2, 0)  # where seed + 1000 * rank + step collided
+    assert stream_seed(0, 1, 1000) == stream_seed(0, 1, 1000) and 0 <= stream_seed(3, 1, 5) < 2**63

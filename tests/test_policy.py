@@ -296,9 +296,9 @@ def test_policy_chunks_replans_and_resets_per_env():
         action = policy.select_action(obs, episode_start=np.array([k == 0] * 3))
         assert action.shape == (3, 2)
     assert calls == [[0, 1, 2], [0, 1, 2]]  # one call per Ta steps, for all envs together
-    assert policy._bank.count.tolist() == [1, 1, 1]  # the first executed chunk entered each bank
+    assert policy.loop.bank.count.tolist() == [1, 1, 1]  # the first executed chunk entered each bank
     policy.select_action(obs, episode_start=np.array([False, True, False]))
-    assert policy._bank.count.tolist() == [2, 0, 2] and calls[-1] == [0, 1, 2]
+    assert policy.loop.bank.count.tolist() == [2, 0, 2] and calls[-1] == [0, 1, 2]
 
 
 def test_lowdim_obs_matches_the_envs_keypoints_observation():

@@ -27,7 +27,7 @@ def test_sb3_evaluate_policy_runs_the_policy():
     rewards, lengths = evaluate_policy(policy, env, n_eval_episodes=2, return_episode_rewards=True)
     assert lengths == [12, 12] and all(np.isfinite(rewards))
     # SB3 passed episode_start at each reset: each episode began with an empty bank
-    assert policy._bank.count.tolist() == [1]
+    assert policy.loop.bank.count.tolist() == [1]
 
 
 def test_torchrl_rollout_with_init_tracker():
@@ -40,4 +40,4 @@ def test_torchrl_rollout_with_init_tracker():
     rollout = env.rollout(20, as_tensordict_module(policy))
     assert rollout["action"].shape == (20, 2)
     assert bool(rollout["is_init"][0]) and not bool(rollout["is_init"][1:].any())
-    assert policy._bank.count.tolist() == [2]  # chunks at steps 0, 8, 16: two executed chunks banked
+    assert policy.loop.bank.count.tolist() == [2]  # chunks at steps 0, 8, 16: two executed chunks banked

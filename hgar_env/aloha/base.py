@@ -33,8 +33,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from hgar_env.errors import UserError
 from hgar_env.aloha import scene
+from hgar_env.errors import UserError
 
 ACTION_LOW = np.append(scene.JOINT_RANGES[:, 0], scene.GRIPPER_RANGE[0]).astype(np.float32)
 ACTION_HIGH = np.append(scene.JOINT_RANGES[:, 1], scene.GRIPPER_RANGE[1]).astype(np.float32)
