@@ -1,4 +1,4 @@
-"""Training windows per second from a collected dataset (hgar_env.dataset.Windows).
+"""Training windows per second from a collected dataset (hgar_env.data.dataset.Windows).
 
     hgar collect --task pusht --episodes 200      # writes runs/demos/pusht.zarr
     python benchmarks/loader_speed.py [runs/demos/pusht.zarr]
@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from hgar_env import dataset
+from hgar_env.data import dataset
 
 if __name__ == "__main__":
     path = sys.argv[1] if len(sys.argv) > 1 else "runs/demos/pusht.zarr"

@@ -61,9 +61,9 @@ def main():
     args = parser.parse_args()
     if args.steps < 12:
         parser.error(f"--steps must be at least 12, got {args.steps}")
-    from hgar_env import dataset
-    from hgar_env.export import ExportArgs
-    from hgar_env.lerobot_format import export_lerobot
+    from hgar_env.data import dataset
+    from hgar_env.data.export import ExportArgs
+    from hgar_env.data.lerobot_format import export_lerobot
 
     try:
         task = dataset.open_arrays(args.data)[0]["task"]  # the attributes only: nothing is read yet

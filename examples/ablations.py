@@ -14,10 +14,10 @@ A run interrupted (Ctrl-C) resumes from its checkpoint; one already trained to -
 import argparse
 from pathlib import Path
 
-from hgar_env.collect import collect
+from hgar_env.data.collect import collect
 from hgar_policy.config import ABLATIONS
-from hgar_policy.evaluate import evaluate
-from hgar_policy.report import compare, summary_line
+from hgar_policy.evaluation.evaluate import evaluate
+from hgar_policy.evaluation.report import compare, summary_line
 from hgar_policy.train import TrainArgs, train
 
 

@@ -8,8 +8,8 @@ The same as ``hgar finetune`` plus ``hgar eval`` of both checkpoints on the same
 import argparse
 
 from finetune.train import FinetuneArgs, train
-from hgar_policy.evaluate import evaluate
-from hgar_policy.report import summary_line
+from hgar_policy.evaluation.evaluate import evaluate
+from hgar_policy.evaluation.report import summary_line
 
 
 def main(argv=None) -> None:

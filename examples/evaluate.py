@@ -10,8 +10,8 @@ clip(coverage / 0.95)) apart, and writes the report to runs/eval/example/.
 
 import argparse
 
-from hgar_policy.evaluate import evaluate
-from hgar_policy.report import summary_line
+from hgar_policy.evaluation.evaluate import evaluate
+from hgar_policy.evaluation.report import summary_line
 
 
 def main(argv=None) -> None:

@@ -9,7 +9,7 @@ again, it continues the run in ``<out>`` (to a larger ``--steps``, say).
 import argparse
 from pathlib import Path
 
-from hgar_env.collect import collect
+from hgar_env.data.collect import collect
 from hgar_policy.train import TrainArgs, train
 
 

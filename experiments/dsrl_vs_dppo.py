@@ -37,7 +37,7 @@ def curve(log: Path, key: str, window: int = 10) -> tuple[list[float], list[floa
 
 
 def plot(runs: dict[str, Path], out_png: Path) -> None:
-    from hgar_policy.report import figure
+    from hgar_policy.evaluation.report import figure
 
     with figure(out_png, size=(11, 4), grid=(1, 2)) as (_, ax):
         by_steps, by_time = ax[0, 0], ax[0, 1]
@@ -63,7 +63,7 @@ def evaluate_both(args, dppo: Path, dsrl: Path) -> dict:
     from stable_baselines3 import SAC
 
     from finetune.dsrl import deterministic, steer
-    from hgar_policy.evaluate import evaluate
+    from hgar_policy.evaluation.evaluate import evaluate
     from hgar_policy.policy import HGARPolicy
 
     results = {}

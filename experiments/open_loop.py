@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 import hgar_env  # noqa: F401  (registers the envs)
-from hgar_env.dataset import DatasetError, load
+from hgar_env.data.dataset import DatasetError, load
 from hgar_policy.data import image_key
 from hgar_policy.policy import HGARPolicy
 

@@ -16,7 +16,7 @@ import argparse
 import numpy as np
 import torch
 
-from hgar_policy.evaluate import evaluate
+from hgar_policy.evaluation.evaluate import evaluate
 from hgar_policy.policy import HGARPolicy
 
 PUSHT_OBS = 20  # PushT's keypoints observation: 9 T keypoints and the agent

@@ -13,7 +13,7 @@ seeds and time-limit bootstrapping as DPPO's):
 
 ``SteerVecEnv`` is an SB3 ``VecEnv`` that denoises all its envs' chunks in one batch. The result is the
 checkpoint plus the SAC actor: ``steer(policy, model)`` sets ``HGARPolicy.initial_noise``, after which
-``hgar_policy.evaluate`` runs the steered policy like any other. ``train`` is the loop that
+``hgar_policy.evaluation.evaluate`` runs the steered policy like any other. ``train`` is the loop that
 ``experiments/dsrl_vs_dppo.py`` measures beside DPPO at equal env steps and wall time; it is not an
 ``hgar finetune --algo`` (the issue's rule: only if it wins on the same budget).
 """
@@ -245,7 +245,7 @@ class _Progress(BaseCallback):
         self.next_row, self.next_eval = 1024, args.eval_every
 
     def evaluate(self) -> dict:
-        from hgar_policy.evaluate import evaluate
+        from hgar_policy.evaluation.evaluate import evaluate
 
         t = time.perf_counter()
         steer(self.target, self.model)

@@ -39,11 +39,11 @@ from finetune.recipes import recipe_for
 from hgar_env.errors import MissingInputError, UserError
 from hgar_env.seeds import FINETUNE
 from hgar_policy.config import HGARConfig
-from hgar_policy.evaluate import evaluate
+from hgar_policy.evaluation.evaluate import evaluate
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.precision import autocast_dtype
 from hgar_policy.provenance import git_revision
-from hgar_policy.report import figure
+from hgar_policy.evaluation.report import figure
 from hgar_policy.runs import logged_seconds, open_log, replace_dir, run_name, start_run
 from hgar_policy.train import stream_seed
 

@@ -1,7 +1,7 @@
 """The ``hgar`` command: one entry point over each package's own subcommands.
 
 A subcommand is a typed arguments dataclass and the function that runs it, both in the package that owns
-the work (``hgar_env.collect``, ``hgar_policy.train``, ``finetune.train``, ...). This module turns every
+the work (``hgar_env.data.collect``, ``hgar_policy.train``, ``finetune.train``, ...). This module turns every
 such dataclass into an ``argparse`` parser once (``build_parser``): a field's type gives the option's
 kind, its ``Literal`` values the choices, its default the default (a field without one is required) and
 the string literal under it (its attribute docstring) the help; the fields the dataclass names in
@@ -36,15 +36,15 @@ from hgar_env.errors import UserError
 COMMANDS = {
     "quickstart": ("hgar_app.quickstart", "QuickstartArgs", "cli",
                    "the whole pipeline on a small default: collect, pretrain, eval, finetune, eval, report"),
-    "collect": ("hgar_env.collect", "CollectArgs", "cli", "record scripted-expert demonstrations into a dataset"),
+    "collect": ("hgar_env.data.collect", "CollectArgs", "cli", "record scripted-expert demonstrations into a dataset"),
     "pretrain": ("hgar_policy.train", "TrainArgs", "cli", "imitation pretraining of H-GAR on a dataset"),
-    "eval": ("hgar_policy.evaluate", "EvalArgs", "cli",
+    "eval": ("hgar_policy.evaluation.evaluate", "EvalArgs", "cli",
              "closed-loop evaluation of a policy over fixed seeds, with a report"),
-    "compare": ("hgar_policy.report", "CompareArgs", "cli", "one table and bar plot of several evaluation runs"),
+    "compare": ("hgar_policy.evaluation.report", "CompareArgs", "cli", "one table and bar plot of several evaluation runs"),
     "finetune": ("finetune.train", "FinetuneArgs", "cli", "RL fine-tuning (DPPO) of a checkpoint's refiner from rewards"),
-    "merge": ("hgar_env.merge", "MergeArgs", "cli", "several demonstration datasets pooled into one (PushT's into PushT-M's)"),
-    "export": ("hgar_env.export", "ExportArgs", "cli", "a dataset in a community format (Minari, LeRobot)"),
-    "import": ("hgar_env.lerobot_format", "ImportArgs", "import_cli", "a LeRobotDataset as one of our datasets"),
+    "merge": ("hgar_env.data.merge", "MergeArgs", "cli", "several demonstration datasets pooled into one (PushT's into PushT-M's)"),
+    "export": ("hgar_env.data.export", "ExportArgs", "cli", "a dataset in a community format (Minari, LeRobot)"),
+    "import": ("hgar_env.data.lerobot_format", "ImportArgs", "import_cli", "a LeRobotDataset as one of our datasets"),
     "study": ("hgar_app.study", "StudyArgs", "cli",
               "train and evaluate a named set of variants (the paper's tables) at one budget: one table, one plot"),
 }

@@ -189,7 +189,7 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path | None = N
 
 
 def _plot_pretrain(log_csv: Path, out_png: Path) -> Path:
-    from hgar_policy.report import figure
+    from hgar_policy.evaluation.report import figure
 
     with open(log_csv, newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["train/loss"]]
@@ -229,7 +229,7 @@ def write_report(out: Path, task: str, budget: str) -> Path:
     """``report.md``: what was run, the metrics before and after fine-tuning, what they can and cannot
     show, the curves, a video of each policy, the prediction picture, and what to run next."""
     from finetune.train import plot_curve
-    from hgar_policy.report import summary_line
+    from hgar_policy.evaluation.report import summary_line
 
     import hgar_env
 

@@ -117,8 +117,8 @@ def run_stages(state: RunState, work: list[Stage], always: tuple[str, ...] = ())
 
 def collect_stage(task: str, episodes: int, data: Path) -> None:
     """The expert's demonstrations into ``data``; a complete dataset there is reused if it is the one asked for."""
-    from hgar_env import dataset
-    from hgar_env.collect import collect
+    from hgar_env.data import dataset
+    from hgar_env.data.collect import collect
 
     if data.exists():  # complete, but the run stopped before marking it: reuse it if it is the one asked for
         demos = dataset.load(data)
@@ -144,7 +144,7 @@ def train_stage(args) -> None:
 
 def evaluate_stage(policy, task: str, out: Path, ev_kw: dict) -> None:
     """``hgar eval`` of ``policy`` (a checkpoint, "expert", "random" or "lerobot:DIR") into the run directory ``out``."""
-    from hgar_policy.evaluate import evaluate
+    from hgar_policy.evaluation.evaluate import evaluate
 
     named = policy in ("expert", "random") or str(policy).startswith("lerobot:")
     flags = {"episodes": "--episodes", "seed_start": "--seed-start", "num_envs": "--num-envs", "videos": "--videos",

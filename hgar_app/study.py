@@ -224,7 +224,7 @@ def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], l
 
     import torch
 
-    from hgar_env.lerobot_format import lerobot_dataset_class
+    from hgar_env.data.lerobot_format import lerobot_dataset_class
 
     lerobot_dataset_class()  # a missing LeRobot is said before anything runs
     train = shutil.which("lerobot-train", path=str(Path(sys.executable).parent)) or shutil.which("lerobot-train")
@@ -258,8 +258,8 @@ def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
 
 
 def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:
-    from hgar_env.export import ExportArgs
-    from hgar_env.lerobot_format import export_lerobot
+    from hgar_env.data.export import ExportArgs
+    from hgar_env.data.lerobot_format import export_lerobot
 
     data, train_dir = out / "demos-lerobot", out / slug / "lerobot-train"
     export = ExportArgs(data=str(out / "demos.zarr"), format="lerobot", out=str(data), overwrite=True,
@@ -403,7 +403,7 @@ def command(args: StudyArgs) -> str:
 
 def write_table(args: StudyArgs, out: Path) -> Path:
     """``table.md`` and ``table.png``: every variant's success and score with their intervals."""
-    from hgar_policy.report import figure
+    from hgar_policy.evaluation.report import figure
 
     table = rows(args, out)
     done = [r for r in table if r["success"] is not None]

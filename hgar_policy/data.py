@@ -1,4 +1,4 @@
-"""Training batches for H-GAR from a demonstration dataset (``hgar_env.dataset``).
+"""Training batches for H-GAR from a demonstration dataset (``hgar_env.data.dataset``).
 
 Per-step inputs are normalised once, up front; a batch is then a few vectorised gathers of windows:
 past observation frames at ``cfg.obs_offsets``, future frames at ``cfg.future_offsets`` (the last is the
@@ -12,14 +12,14 @@ import numpy as np
 import torch
 
 from hgar_env import pusht_geometry as geom
-from hgar_env.dataset import Demos, Windows
+from hgar_env.data.dataset import Demos, Windows
 from hgar_env.errors import UserError
 from hgar_env.pusht_m import keypoints_in_goal_frame, to_goal_frame
 from hgar_policy.config import HGARConfig
 from hgar_policy.normalize import Normalizer
 
 
-# where each camera's frames are in a dataset (hgar_env.collect): PushT's one image and ALOHA's top camera
+# where each camera's frames are in a dataset (hgar_env.data.collect): PushT's one image and ALOHA's top camera
 # are "img", another camera c is "img_<c>"
 def image_key(camera: str) -> str:
     return "img" if camera in ("pixels", "pixels_top") else "img_" + camera.removeprefix("pixels_")

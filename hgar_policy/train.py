@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 import hgar_env
-from hgar_env import dataset
+from hgar_env.data import dataset
 from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.config import ABLATIONS, OPTIMIZERS, AblationName, PresetName, preset
 from hgar_policy.data import TrainingData, camera_images, fit_normalizer, observation_spec, required_arrays

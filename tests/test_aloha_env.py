@@ -221,8 +221,8 @@ def test_expert_succeeds_and_its_demonstration_replays_exactly(env_id, seed):
 
 
 def test_collect_writes_a_dataset_whose_actions_replay(tmp_path):
-    from hgar_env import dataset
-    from hgar_env.collect import collect
+    from hgar_env.data import dataset
+    from hgar_env.data.collect import collect
 
     out = tmp_path / "mouse.zarr"
     stats = collect("aloha-mouse", 2, out, obs_size=32, progress=False)

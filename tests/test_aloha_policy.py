@@ -7,8 +7,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from hgar_env import dataset
-from hgar_env.collect import collect
+from hgar_env.data import dataset
+from hgar_env.data.collect import collect
 from hgar_policy.data import lowdim_obs
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.train import TrainArgs, train
@@ -75,7 +75,7 @@ def test_a_pushT_dataset_is_refused_for_an_aloha_task(mouse, tmp_path):
 
 
 def test_eval_reports_stage_wise_completion_with_intervals(lowdim, tmp_path):
-    from hgar_policy.evaluate import evaluate, wilson
+    from hgar_policy.evaluation.evaluate import evaluate, wilson
 
     expert = evaluate("expert", task="aloha-mouse", episodes=2, seed_start=100_000, videos=0, progress=False)
     m = expert["metrics"]

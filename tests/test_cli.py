@@ -93,7 +93,7 @@ def test_the_installed_command_reports_a_bad_dataset_without_a_traceback(tmp_pat
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])  # Ctrl-C, and a job scheduler's notice
 def test_ctrl_c_saves_a_resumable_run_and_says_so_in_one_line(tmp_path, sig):
-    from hgar_env.collect import collect
+    from hgar_env.data.collect import collect
 
     data = collect("pusht", 2, tmp_path / "d.zarr", progress=False)
     assert data["episodes_played"] == 2
@@ -164,7 +164,7 @@ def test_options_measured_to_give_nothing_are_gone(argv, capsys):
 
 
 def test_a_bug_inside_a_command_keeps_its_traceback_instead_of_posing_as_a_bad_input(monkeypatch):
-    import hgar_policy.evaluate as evaluate_module
+    import hgar_policy.evaluation.evaluate as evaluate_module
 
     def broken(*args, **kwargs):
         import numpy as np

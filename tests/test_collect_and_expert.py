@@ -8,7 +8,7 @@ import pytest
 
 import hgar_env
 from hgar_app import cli
-from hgar_env import collect, dataset
+from hgar_env.data import collect, dataset
 
 
 @pytest.mark.parametrize("env_id, seeds", [("HGAR-PushT-v0", [0, 1, 2]), ("HGAR-PushT-M-v0", [0, 1])])

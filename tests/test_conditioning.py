@@ -7,11 +7,11 @@ import pytest
 import torch
 
 import hgar_env
-from hgar_env import dataset
-from hgar_env.collect import collect
+from hgar_env.data import dataset
+from hgar_env.data.collect import collect
 from hgar_policy.config import preset
 from hgar_policy.data import TrainingData, fit_normalizer
-from hgar_policy.evaluate import evaluate
+from hgar_policy.evaluation.evaluate import evaluate
 from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.train import TrainArgs, train

@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from hgar_env import dataset
+from hgar_env.data import dataset
 
 
 def make_episodes(lengths=(5, 3, 7)):

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 import hgar_env
-from hgar_env.collect import record_episode
+from hgar_env.data.collect import record_episode
 from hgar_policy.config import preset
 from hgar_app.cli import main as hgar
-from hgar_policy.evaluate import evaluate, wilson
+from hgar_policy.evaluation.evaluate import evaluate, wilson
 from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import HGARPolicy
-from hgar_policy.report import compare
+from hgar_policy.evaluation.report import compare
 
 
 def untrained_policy(obs_mode="lowdim", **kw):
@@ -186,7 +186,7 @@ def test_any_object_with_predict_is_evaluated():
 
 
 def test_frechet_distance_and_fvd_with_a_local_torchscript_extractor(tmp_path):
-    from hgar_policy.report import frechet_distance, fvd
+    from hgar_policy.evaluation.report import frechet_distance, fvd
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(200, 3))
@@ -214,8 +214,8 @@ def test_frechet_distance_and_fvd_with_a_local_torchscript_extractor(tmp_path):
 
 
 def test_default_eval_directories_are_named_after_the_run_and_counts_read_right():
-    from hgar_policy.evaluate import EvalArgs
-    from hgar_policy.report import summary_line
+    from hgar_policy.evaluation.evaluate import EvalArgs
+    from hgar_policy.evaluation.report import summary_line
 
     a = EvalArgs(policy="runs/quickstart/pusht/pretrain/checkpoint").out
     b = EvalArgs(policy="runs/quickstart/pusht-m/pretrain/checkpoint").out
@@ -227,7 +227,7 @@ def test_default_eval_directories_are_named_after_the_run_and_counts_read_right(
 
 
 def test_a_bank_kept_at_inference_changes_the_bank_only_and_is_recorded_apart(tmp_path):
-    from hgar_policy.evaluate import EvalArgs
+    from hgar_policy.evaluation.evaluate import EvalArgs
     from hgar_policy.memory import MemoryBank
 
     policy = untrained_policy()

@@ -186,7 +186,7 @@ def test_bank_reset_at_stage_empties_the_bank_when_the_stage_is_done(tmp_path):
 
 
 def test_open_loop_replays_a_dataset_s_observations_through_the_policy(tmp_path):
-    from hgar_env.collect import collect
+    from hgar_env.data.collect import collect
 
     collect("aloha-mouse", 1, tmp_path / "d.zarr", obs_size=32, progress=False)
     ckpt = tiny_aloha_checkpoint(tmp_path / "ckpt", "HGAR-AlohaMouse-v0", lowdim_dim=14)  # 7 joints, the mouse's pose
@@ -211,8 +211,8 @@ def test_open_loop_replays_a_dataset_s_observations_through_the_policy(tmp_path)
 
 
 def test_closed_loop_drift_is_zero_for_the_demonstrator_s_own_actions(tmp_path):
-    from hgar_env.collect import collect
-    from hgar_env.dataset import load
+    from hgar_env.data.collect import collect
+    from hgar_env.data.dataset import load
     from hgar_policy.policy import HGARPolicy
 
     spec = importlib.util.spec_from_file_location("open_loop", ROOT / "experiments" / "open_loop.py")

@@ -5,9 +5,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from hgar_env import dataset
-from hgar_env.collect import collect
-from hgar_env.export import ExportArgs, export_minari
+from hgar_env.data import dataset
+from hgar_env.data.collect import collect
+from hgar_env.data.export import ExportArgs, export_minari
 
 minari = pytest.importorskip("minari")
 pytest.importorskip("h5py")
@@ -47,7 +47,7 @@ def test_an_existing_export_is_refused_and_a_replay_that_diverges_is_named(demos
     with pytest.raises(ValueError, match="already holds the Minari dataset hgar/pusht-m/expert-v0; pass --overwrite"):
         export_minari(ExportArgs(data=str(demos), out=str(root), progress=False))
     export_minari(ExportArgs(data=str(demos), out=str(root), progress=False, overwrite=True))
-    from hgar_env.export import replay
+    from hgar_env.data.export import replay
 
     ep = dataset.load(demos).episode(0)
     env = gym.make("HGAR-PushT-M-v0", obs_type="state")

@@ -285,7 +285,7 @@ def test_a_checkpoint_without_a_refiner_is_refused():
 @pytest.mark.parametrize("collectors", [1, 2])
 def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
     from finetune.train import _atomic_weight_sync
-    from hgar_policy.evaluate import evaluate
+    from hgar_policy.evaluation.evaluate import evaluate
 
     tiny_policy().save_pretrained(tmp_path / "pre")
     args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,

@@ -5,12 +5,13 @@ import numpy as np
 import pytest
 
 import hgar_env
-from hgar_env import dataset, pusht_geometry as geom
-from hgar_env.collect import collect
+from hgar_env import pusht_geometry as geom
+from hgar_env.data import dataset
+from hgar_env.data.collect import collect
 from hgar_env.pusht import GOAL_POSE
 from hgar_env.pusht_m import from_goal_frame, keypoints_in_goal_frame, to_goal_frame
 from hgar_policy.data import actions, lowdim_obs
-from hgar_policy.evaluate import evaluate
+from hgar_policy.evaluation.evaluate import evaluate
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.train import TrainArgs, train
 

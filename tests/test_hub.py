@@ -6,7 +6,7 @@ import shutil
 import pytest
 import torch
 
-from hgar_policy.evaluate import evaluate
+from hgar_policy.evaluation.evaluate import evaluate
 from hgar_policy.policy import HGARPolicy
 from test_finetune import tiny_policy
 

@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hgar_env import dataset
-from hgar_env.collect import collect
+from hgar_env.data import dataset
+from hgar_env.data.collect import collect
 
 
 lerobot = pytest.importorskip("lerobot", reason="LeRobot lives in a venv of its own (docs/datasets.md, LeRobot)")
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
-from hgar_env.export import ExportArgs  # noqa: E402
-from hgar_env.lerobot_format import ImportArgs, export_lerobot, import_lerobot  # noqa: E402
+from hgar_env.data.export import ExportArgs  # noqa: E402
+from hgar_env.data.lerobot_format import ImportArgs, export_lerobot, import_lerobot  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,7 @@ def test_pusht_m_s_environment_state_holds_the_goal_pose_after_the_block_s_and_i
 
 
 def test_a_foreign_pusht_dataset_without_the_block_pose_trains_pixels_and_says_what_low_dim_lacks(collected, tmp_path):
-    from hgar_env.dataset import DatasetError
+    from hgar_env.data.dataset import DatasetError
     from hgar_policy.data import observation_spec, required_arrays
 
     theirs = tmp_path / "theirs"  # as LeRobot's own lerobot/pusht: frames, the agent, actions, rewards
@@ -164,7 +164,7 @@ def test_a_lerobot_diffusion_policy_trained_by_lerobot_train_is_evaluated_by_hga
            f"--output_dir={tmp_path / 'dp'}"]
     subprocess.run(cmd, check=True, capture_output=True, env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"})
     model = tmp_path / "dp" / "checkpoints" / "last" / "pretrained_model"
-    from hgar_policy.evaluate import evaluate
+    from hgar_policy.evaluation.evaluate import evaluate
 
     runs = []
     for num_envs in (1, 2):

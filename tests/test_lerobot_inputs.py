@@ -1,11 +1,11 @@
-"""How a LeRobot policy's input keys map to an env's observation (``hgar_policy.lerobot_agent.plan``), and
+"""How a LeRobot policy's input keys map to an env's observation (``hgar_policy.evaluation.lerobot_agent.plan``), and
 the keys it cannot be given, refused by name. Needs no LeRobot (the rest is in ``tests/test_lerobot.py``)."""
 
 from types import SimpleNamespace
 
 import pytest
 
-from hgar_policy.lerobot_agent import plan
+from hgar_policy.evaluation.lerobot_agent import plan
 
 
 def _feature(*shape):
@@ -41,7 +41,7 @@ def test_a_pusht_m_policy_with_a_six_value_environment_state_is_given_the_block_
     import numpy as np
     import torch
 
-    from hgar_policy.lerobot_agent import LeRobotAgent
+    from hgar_policy.evaluation.lerobot_agent import LeRobotAgent
 
     agent = LeRobotAgent.__new__(LeRobotAgent)  # its input mapping alone, without a LeRobot policy
     agent.inputs, agent.sources, agent._torch = dict.fromkeys(six), six, torch

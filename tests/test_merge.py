@@ -6,9 +6,9 @@ import pytest
 
 import hgar_env
 from hgar_app.cli import main
-from hgar_env import dataset
-from hgar_env.collect import collect
-from hgar_env.merge import merge
+from hgar_env.data import dataset
+from hgar_env.data.collect import collect
+from hgar_env.data.merge import merge
 from hgar_env.pusht import GOAL_POSE
 from hgar_policy.data import actions, lowdim_obs
 

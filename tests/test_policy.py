@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hgar_env.dataset import Demos
+from hgar_env.data.dataset import Demos
 from hgar_policy.config import HGARConfig, preset
 from hgar_policy.data import TrainingData, fit_normalizer
 from hgar_policy.diffusion import NoiseSchedule, log_prob
@@ -304,7 +304,8 @@ def test_policy_chunks_replans_and_resets_per_env():
 def test_lowdim_obs_matches_the_envs_keypoints_observation():
     """Training's low-dim vector is exactly what the env's ``keypoints`` obs_type gives, PushT-M included."""
     import gymnasium as gym
-    from hgar_env import collect, make_expert
+    from hgar_env import make_expert
+    from hgar_env.data import collect
     from hgar_policy.data import lowdim_obs
 
     for env_id, size in (("HGAR-PushT-v0", 20), ("HGAR-PushT-M-v0", 38)):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from hgar_env import dataset
+from hgar_env.data import dataset
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.train import TrainArgs, train
 

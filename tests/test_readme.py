@@ -16,7 +16,7 @@ def python_blocks() -> list[str]:
 def test_the_readme_has_the_api_sb3_torchrl_and_evaluation_blocks():
     text = "\n".join(python_blocks())
     for needed in ("HGARPolicy.from_pretrained", "evaluate_policy", "InitTracker", "as_tensordict_module",
-                   "from hgar_policy.evaluate import evaluate"):
+                   "from hgar_policy.evaluation.evaluate import evaluate"):
         assert needed in text, needed
 
 

@@ -9,7 +9,7 @@ import json
 import pytest
 
 from hgar_app.cli import main as hgar
-from hgar_policy.evaluate import evaluate
+from hgar_policy.evaluation.evaluate import evaluate
 
 
 def _overlaps(ci, lo, hi) -> bool:

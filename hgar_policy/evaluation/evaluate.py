@@ -10,9 +10,9 @@ seed, so an episode depends on its seed alone: the metrics are identical with 1 
 async. An env whose seeds are used up is reset with its last seed and idles; its steps are not counted.
 
 Policies: an H-GAR checkpoint directory, ``expert`` (the task's scripted expert), ``random`` (uniform
-actions), ``lerobot:<dir>`` (a LeRobot policy, run by LeRobot's code: ``hgar_policy.lerobot_agent``), or
+actions), ``lerobot:<dir>`` (a LeRobot policy, run by LeRobot's code: ``hgar_policy.evaluation.lerobot_agent``), or
 any object with ``select_action(obs, episode_start)`` or SB3's ``predict(obs, state, episode_start,
-deterministic)`` (through the Python function); the adapters are in ``hgar_policy.agents``.
+deterministic)`` (through the Python function); the adapters are in ``hgar_policy.evaluation.agents``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 import hgar_env
 from hgar_env.errors import MissingInputError, UserError
 from hgar_env.seeds import EVAL
-from hgar_policy.agents import Agent, action_space, make_agent
+from hgar_policy.evaluation.agents import Agent, action_space, make_agent
 from hgar_policy.policy import HGARPolicy
 
 VECTORIZATIONS = ("sync", "async", "process")
@@ -222,7 +222,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
     on the batch size in the last bits, so results are no longer identical across ``num_envs``.
     ``bank_strategy`` / ``bank_size``: an H-GAR policy keeps this memory bank instead of its trained one
     (``HGARPolicy.keep_bank``)."""
-    from hgar_policy import report
+    from hgar_policy.evaluation import report
     from hgar_policy.provenance import git_revision, package_versions
 
     if episodes < 1:
@@ -281,7 +281,7 @@ def _load_policy(policy, task: str | None, device: str):
     policy and the checkpoint's path (None for anything but an H-GAR checkpoint)."""
     path = None
     if isinstance(policy, (str, Path)) and str(policy).startswith("lerobot:"):
-        from hgar_policy.lerobot_agent import PREFIX, LeRobotAgent
+        from hgar_policy.evaluation.lerobot_agent import PREFIX, LeRobotAgent
 
         if task is None:
             raise UserError("give the task (--task) for a LeRobot policy")
@@ -417,7 +417,7 @@ class EvalArgs:
 
 def cli(args: EvalArgs) -> int:
     """``hgar eval``: evaluate, print the summary, name what was written."""
-    from hgar_policy.report import summary_line
+    from hgar_policy.evaluation.report import summary_line
 
     device = ("cuda" if _cuda() else "cpu") if args.device == "auto" else args.device
     results = evaluate(args.policy, args.task, args.episodes, args.seed_start, args.num_envs, args.vectorization,

@@ -3,7 +3,7 @@
 An ``Agent`` is told when env i starts an episode and with which seed (``start``), then acts on batched
 observations (``act``); ``make_agent`` picks the adapter for an H-GAR policy, the scripted expert, random
 actions or any object with ``select_action`` or SB3's ``predict``. A LeRobot policy has its own adapter
-(``hgar_policy.lerobot_agent``).
+(``hgar_policy.evaluation.lerobot_agent``).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ length, or success where it had none) is refused with the episode named. The dat
 its place and renamed into it when complete.
 
 LeRobot (``--format lerobot``): a LeRobotDataset v3.0 written by LeRobot's own code; ``hgar import``
-reads it back (``hgar_env.lerobot_format``).
+reads it back (``hgar_env.data.lerobot_format``).
 """
 
 from __future__ import annotations
@@ -101,7 +101,7 @@ def export_minari(args: ExportArgs) -> str:
         raise UserError(f"--format minari needs Minari: pip install -e \".[minari]\" ({err})") from None
     from tqdm import tqdm
 
-    from hgar_env import dataset
+    from hgar_env.data import dataset
 
     demos = dataset.load(args.data)
     env_id, task = demos.attrs["env_id"], demos.attrs.get("task", "")
@@ -164,7 +164,7 @@ def _create(dataset_id: str, episodes: list[dict], env: gym.Env, demos, args: Ex
 
 def cli(args: ExportArgs) -> int:
     if args.format == "lerobot":
-        from hgar_env.lerobot_format import export_lerobot
+        from hgar_env.data.lerobot_format import export_lerobot
 
         repo_id = export_lerobot(args)
         print(f"hgar export: wrote the LeRobotDataset {repo_id} into {args.out}")

@@ -1,4 +1,4 @@
-"""``hgar collect``: record scripted-expert demonstrations into a dataset (see ``hgar_env.dataset``).
+"""``hgar collect``: record scripted-expert demonstrations into a dataset (see ``hgar_env.data.dataset``).
 
 Episodes are first saved one file each in ``<out>.partial/`` (each written to a temporary name and
 renamed), so Ctrl-C loses at most the episode being played and rerunning the same command resumes.
@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import hgar_env
-from hgar_env import dataset
+from hgar_env.data import dataset
 from hgar_env import pusht_geometry as geom
 from hgar_env.errors import UserError
 

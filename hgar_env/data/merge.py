@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import hgar_env
-from hgar_env import dataset
+from hgar_env.data import dataset
 from hgar_env.errors import UserError
 
 

@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from hgar_env.errors import MissingInputError, UserError
-from hgar_policy.agents import Agent
+from hgar_policy.evaluation.agents import Agent
 
 PREFIX = "lerobot:"
 STATE, ENV_STATE, IMAGE = "observation.state", "observation.environment_state", "observation.image"
@@ -57,7 +57,7 @@ def load(path: str, device: str = "cpu"):
 def plan(env_id: str, inputs: dict) -> tuple[str, dict, dict]:
     """(obs_type, env kwargs, {input key: where it comes from}) for a policy's input features on ``env_id``;
     a one-line error names the keys that cannot be provided."""
-    from hgar_env.collect import is_aloha
+    from hgar_env.data.collect import is_aloha
 
     aloha = is_aloha(env_id)
     cameras = {key: key.removeprefix("observation.images.") for key in inputs if key.startswith("observation.images.")}
@@ -91,7 +91,7 @@ def plan(env_id: str, inputs: dict) -> tuple[str, dict, dict]:
 
 
 class LeRobotAgent(Agent):
-    """A LeRobot policy directory driven by ``hgar_policy.evaluate`` (see the module docstring)."""
+    """A LeRobot policy directory driven by ``hgar_policy.evaluation.evaluate`` (see the module docstring)."""
 
     def __init__(self, path: str, env_id: str, device: str = "cpu"):
         import torch

@@ -39,7 +39,7 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 
-from hgar_env import dataset
+from hgar_env.data import dataset
 from hgar_env.errors import MissingInputError, UserError
 
 SIDECAR, EPISODES_FILE = "meta/hgar.json", "meta/hgar_episodes.npz"
@@ -135,7 +135,7 @@ def export_lerobot(args) -> str:
     """``args.data`` as a LeRobotDataset in ``args.out`` (written beside it, then renamed); returns its repo id."""
     from tqdm import tqdm
 
-    from hgar_env.collect import is_aloha
+    from hgar_env.data.collect import is_aloha
 
     LeRobotDataset = lerobot_dataset_class()
     _quiet()
@@ -235,7 +235,7 @@ def _columns(ds, keys: list[str]) -> dict[str, np.ndarray]:
 def _theirs(ds, env_id: str) -> dict[str, tuple[str, tuple, str]]:
     """A foreign dataset's columns for ``env_id``: ours -> (its key, per-step shape, dtype); a one-line
     error names what the task needs and what the dataset holds."""
-    from hgar_env.collect import is_aloha
+    from hgar_env.data.collect import is_aloha
 
     aloha, feats = is_aloha(env_id), ds.meta.features
     env = gym.make(env_id)
@@ -314,7 +314,7 @@ def _our_state(data: dict, env_id: str) -> None:
     state where it has one (the agent position alone where not), PushT's keypoints follow from the block
     pose, a PushT-M environment state of 6 is the block pose then the goal's, and a missing reward is 0."""
     from hgar_env import pusht_geometry as geom
-    from hgar_env.collect import is_aloha
+    from hgar_env.data.collect import is_aloha
 
     aloha = is_aloha(env_id)
     agent = data["agent_pos"] if aloha else data.pop("state")
