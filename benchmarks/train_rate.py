@@ -35,11 +35,12 @@ def hgar_rate(data: str, task: str, steps: int, out: Path) -> float:
 def lerobot_rate(data: Path, steps: int, out: Path) -> tuple[float, float]:
     """Steps/s of ``lerobot-train`` over the log intervals after the first, and the share of each step
     spent loading data."""
-    from hgar_app.study import BUDGETS, lerobot_train
+    from hgar_app.budgets import STUDY_BUDGETS
+    from hgar_app.study import lerobot_train
 
     log = out.with_name("lerobot-train.log")
     try:
-        lerobot_train(data, out, steps, BUDGETS["default"].lerobot, log, log_freq=max(1, steps // 3))
+        lerobot_train(data, out, steps, STUDY_BUDGETS["default"].lerobot, log, log_freq=max(1, steps // 3))
     except ValueError as err:  # the log lies in a temporary directory that is about to go: show its end
         raise SystemExit(f"{err.args[0].split(';')[0]}; the end of its output:\n{log.read_text()[-3000:]}") from None
     rows = [(float(re.search(r"updt_s:([\d.]+)", line)[1]), float(re.search(r"data_s:([\d.]+)", line)[1]))

@@ -2,7 +2,7 @@
 
     hgar quickstart                      # PushT, about 24 minutes on a 2-core CPU: runs/quickstart/pusht
     hgar quickstart --budget smoke       # every stage in under a minute: runs/quickstart/pusht-smoke
-    hgar quickstart --task aloha-mouse   # any registered task; ALOHA's budget is its own (``BUDGETS``)
+    hgar quickstart --task aloha-mouse   # any registered task; ALOHA's budget is its own (``hgar_app.budgets``)
 
 Stages: collect expert demonstrations -> pretrain H-GAR (tiny preset, low-dim) -> evaluate closed loop ->
 fine-tune the refiner with RL (DPPO) -> evaluate again -> write ``report.md`` (metrics table, learning
@@ -21,64 +21,12 @@ import csv
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Literal
 
+from hgar_app.budgets import DEMO_SECONDS, RATES, budget_of, family
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
-
-class Budget(NamedTuple):
-    """What each stage does. It counts steps, never minutes, so that a quickstart's figures do not depend
-    on the machine it ran on."""
-    demos: int
-    pretrain_steps: int
-    ft_iterations: int
-    ft_chunks: int  # chunks per fine-tuning iteration
-    ft_envs: int  # envs that collect them
-    eval_episodes: int
-    eval_max_steps: int | None  # None: the env's own limit
-
-
-SMOKE = Budget(3, 4, 1, 8, 2, 2, 24)  # a check that every stage runs, in about a minute; its figures mean nothing
-# family ("pusht": PushT and PushT-M; "aloha": the four ALOHA tasks) -> budget name -> budget. ALOHA's
-# default is the low-dim mouse row of the README (200 demonstrations, 6,000 steps), with fewer
-# fine-tuning iterations: its episodes are longer and its recipe's std floor smaller.
-BUDGETS = {
-    "pusht": {"default": Budget(200, 3000, 20, 256, 4, 50, None), "smoke": SMOKE},
-    "aloha": {"default": Budget(200, 6000, 10, 256, 4, 50, None), "smoke": SMOKE},
-}
-
-
-class Rates(NamedTuple):
-    """Seconds per unit of each stage, measured on the 2-core CPU (``expected_minutes``)."""
-    demo: float  # one expert demonstration
-    step: float  # one pretraining step (tiny, low-dim)
-    eval_episode: float  # one evaluation episode at the env's time limit, 2 envs
-    finetune_setup: float  # the fine-tuning stage's set-up (its envs load the checkpoint)
-    ft_chunk: float  # one collected and learned chunk
-
-
-# PushT: the default quickstart (24.6 min in all): expert episodes 0.27 s each, 3,000 steps in 14.7 min,
-# 50 evaluation episodes in 90 s (a weak policy's episodes run to the time limit), 20 DPPO iterations of
-# 256 chunks in 346 s. ALOHA: the mouse's default quickstart (35.2 min in all, docs/results.md): 200
-# demonstrations in 4.05 min, 6,000 steps in 27.8, 50 evaluation episodes in 1.1 min, the fine-tuning stage
-# (10 iterations of 256 chunks) in 1.1.
-RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, 16 / 256),
-         "aloha": Rates(1.2, 0.278, 1.32, 20, 0.018)}
-# seconds per expert demonstration, where a task's differs from its family's: 200 collected in 14 min
-# (placement), 18 min (drawer), 10.4 min (towel)
-DEMO_SECONDS = {"HGAR-AlohaPlacement-v0": 4.2, "HGAR-AlohaDrawer-v0": 5.4, "HGAR-AlohaTowel-v0": 3.1}
 STATE_FILE = "quickstart.json"
-
-
-def family(task: str) -> str:
-    """The budget family of a task: "aloha" for the ALOHA tasks, else "pusht"."""
-    import hgar_env
-
-    return "aloha" if hgar_env.env_id(task) in hgar_env.ALOHA_IDS else "pusht"
-
-
-def budget_of(task: str, budget: str) -> Budget:
-    return BUDGETS[family(task)][budget]
 
 
 @dataclass

@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal, NamedTuple
 
+from hgar_app.budgets import STUDY_BUDGETS
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 from hgar_env.errors import UserError
 from hgar_env.seeds import EVAL
@@ -88,30 +89,6 @@ COMBINED = {"ablations": ("table4", "table5", "table6"), "paper": ("table1", "ta
 StudyName = Literal[tuple(STUDIES) + tuple(COMBINED)]
 
 
-class Budget(NamedTuple):
-    demos: int
-    steps: int  # pretraining steps per variant
-    episodes: int  # evaluation seeds per variant
-    max_steps: int | None  # evaluation episode limit (None: the env's)
-    lerobot: tuple[str, ...] = ()  # lerobot-train's options for the size of its Diffusion Policy
-
-
-# LeRobot's Diffusion Policy leaves an ENV feature (observation.environment_state: the block pose in px and
-# rad) unnormalised by default; so trained, its 4,200-step PushT policy ignored its inputs (0 %, score 0.162,
-# about random's). Every feature is scaled to [-1, 1] here, as its state and actions are by default.
-LEROBOT_NORMALIZATION = ('--policy.normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ENV": "MIN_MAX", '
-                         '"ACTION": "MIN_MAX"}')
-BUDGETS = {
-    # 1,000 demonstrations and 6,600 steps: PushT's 30-minute low-dim row (70 %); 100 seeds, as the issue asks.
-    # LeRobot's Diffusion Policy at a CPU's size: a 3-level U-Net of (64, 128, 256), 10 inference steps
-    "default": Budget(1000, 6600, 100, None, ("--policy.down_dims=[64,128,256]", "--policy.num_inference_steps=10",
-                                               "--batch_size=64", LEROBOT_NORMALIZATION)),
-    "smoke": Budget(3, 4, 2, 24, ("--policy.down_dims=[32,64]", "--policy.diffusion_step_embed_dim=32",
-                                  "--policy.num_inference_steps=4", "--batch_size=4",
-                                  LEROBOT_NORMALIZATION)),  # its numbers mean nothing
-}
-
-
 @dataclass
 class StudyArgs:
     """``hgar study``'s options."""
@@ -150,7 +127,7 @@ class StudyArgs:
         import hgar_env
 
         hgar_env.env_id(self.task)  # ValueError naming the valid tasks
-        b = BUDGETS[self.budget]
+        b = STUDY_BUDGETS[self.budget]
         self.steps, self.demos = self.steps or b.steps, self.demos or b.demos
         self.episodes = self.episodes or b.episodes
         for name in ("steps", "demos", "episodes", "num_envs"):
@@ -253,7 +230,7 @@ def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], l
 def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
     """The study's Diffusion Policy row: ``lerobot_train`` for ``--lerobot-steps`` at the budget's size,
     saved every tenth of its steps, so that an interrupted run resumes from its last save."""
-    lerobot_train(data, out, args.lerobot_steps, BUDGETS[args.budget].lerobot, out.with_name(out.name + ".log"),
+    lerobot_train(data, out, args.lerobot_steps, STUDY_BUDGETS[args.budget].lerobot, out.with_name(out.name + ".log"),
                   save_every=max(1, args.lerobot_steps // 10))
 
 
@@ -286,7 +263,7 @@ def run(args: StudyArgs) -> Path:
     name, out = args.name, Path(args.out)
     title = title_of(name)
     variants = variants_of(args)
-    b = BUDGETS[args.budget]
+    b = STUDY_BUDGETS[args.budget]
     ev_kw = dict(episodes=args.episodes, seed_start=args.seed_start, num_envs=args.num_envs, videos=0,
                  progress=False, max_episode_steps=b.max_steps)
     # the goal frame is a setting on PushT-M's low-dim observations only (elsewhere there is nothing to map)
@@ -415,7 +392,7 @@ def write_table(args: StudyArgs, out: Path) -> Path:
         lines += ["**A smoke run**: it checks that every stage runs; its numbers mean nothing.", ""]
     if args.lerobot_steps:
         lines += [f"LeRobot's Diffusion Policy: {args.lerobot_steps} steps of `lerobot-train` with "
-                  f"{' '.join(BUDGETS[args.budget].lerobot)} (its output in `{_slug(DIFFUSION_POLICY.name)}/`).", ""]
+                  f"{' '.join(STUDY_BUDGETS[args.budget].lerobot)} (its output in `{_slug(DIFFUSION_POLICY.name)}/`).", ""]
     if args.name in COMBINED:
         for name in COMBINED[args.name]:
             lines += [f"## {STUDIES[name][0]}", "", *_markdown(rows(args, out, name)), ""]

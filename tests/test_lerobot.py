@@ -186,10 +186,11 @@ def test_a_lerobot_diffusion_policy_trained_by_lerobot_train_is_evaluated_by_hga
 def test_an_interrupted_lerobot_train_resumes_from_its_last_save_and_keeps_only_the_last(collected, tmp_path):
     """The study's Diffusion Policy stage saves as it goes: a 4-step run stopped after its save at step 2
     (made here as a 2-step run whose saved config asks for 4) goes on from step 2, not from the start."""
-    from hgar_app.study import BUDGETS, lerobot_train
+    from hgar_app.budgets import STUDY_BUDGETS
+    from hgar_app.study import lerobot_train
 
     _export(collected / "pusht.zarr", tmp_path / "lr", images=False, env_state=True)
-    out, log, smoke = tmp_path / "dp", tmp_path / "dp.log", BUDGETS["smoke"].lerobot
+    out, log, smoke = tmp_path / "dp", tmp_path / "dp.log", STUDY_BUDGETS["smoke"].lerobot
     lerobot_train(tmp_path / "lr", out, 2, smoke, log, log_freq=1, save_every=2)
     config = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     config.write_text(json.dumps({**json.loads(config.read_text()), "steps": 4}))
