@@ -19,9 +19,9 @@ import argparse
 from hgar_app.study import bootstrap_ci
 from hgar_policy import executor
 from hgar_policy.evaluation.evaluate import evaluate
+from hgar_policy.evaluation.report import summary_line
 from hgar_policy.memory import MemoryBank
 from hgar_policy.policy import HGARPolicy
-from hgar_policy.evaluation.report import summary_line
 
 
 class EmptyBank(MemoryBank):

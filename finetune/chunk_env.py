@@ -218,7 +218,7 @@ class ChunkEnv(gym.Env):
             if terminated or truncated:
                 break
         # the executed chunk enters the bank, as in HGARPolicy (a chunk cut short by the episode's end does not)
-        self.loop.executed[0] = list(chunk[:executed])
+        self.loop.record(0, chunk[:executed])
         with torch.no_grad():
             self.loop.bank_executed([0], self.policy.bank_entries if self.cfg.use_iaar and self.cfg.use_bank else None)
         if self.reward_mode == "success":

@@ -35,15 +35,15 @@ from tqdm import tqdm
 
 import hgar_env
 from finetune.chunk_env import BankEncoder, ChunkEnv
-from finetune.recipes import recipe_for
+from finetune.recipes import EVIDENCE, recipe_for
 from hgar_env.errors import MissingInputError, UserError
 from hgar_env.seeds import FINETUNE
 from hgar_policy.config import HGARConfig
 from hgar_policy.evaluation.evaluate import evaluate
+from hgar_policy.evaluation.report import figure
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.precision import autocast_dtype
 from hgar_policy.provenance import git_revision
-from hgar_policy.evaluation.report import figure
 from hgar_policy.runs import logged_seconds, open_log, replace_dir, run_name, start_run
 from hgar_policy.train import stream_seed
 
@@ -147,7 +147,7 @@ class FinetuneArgs:
 
     def __post_init__(self):
         if self.task is not None:
-            hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+            hgar_env.env_id(self.task)  # UserError naming the valid tasks
         if self.out is None:
             self.out = f"runs/finetune/{run_name(self.checkpoint)}"
         self.check()
@@ -486,7 +486,7 @@ def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
     if recipe.settings.get("ft_steps", 0) > cfg.sample_steps and args.ft_steps is None:
         filled = replace(filled, ft_steps=cfg.sample_steps)
     taken = {k: getattr(filled, k) for k in recipe.settings if getattr(args, k) is None}
-    print(f"hgar finetune: recipe {recipe.name} for {env_id} (finetune/recipes.py says why); from it: "
+    print(f"hgar finetune: recipe {recipe.name} for {env_id} (why: {EVIDENCE}); from it: "
           + ", ".join(f"{k}={v}" for k, v in taken.items()) if taken else
           f"hgar finetune: every recipe setting given by flags (recipe {recipe.name} for {env_id})", flush=True)
     return filled

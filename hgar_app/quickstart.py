@@ -110,7 +110,7 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path | None = N
     pre, ft, ev_kw = stage_args(task, budget, out)
     state = RunState(out, settings(task, budget, pre, ft, ev_kw), overwrite, STATE_FILE, "quickstart")
     minutes = expected_minutes(task, budget)
-    expect = f"about {minutes:.0f} min" if minutes >= 1 else "about a minute"
+    expect = f"about {minutes:.0f} min" if minutes >= 1 else "under a minute"
     print(f"hgar quickstart: {env_id}, budget {budget!r}: {expect} on a 2-core CPU "
           f"(more where a policy's episodes run to the time limit); results in {out}", flush=True)
     iterations = f"{b.ft_iterations} iteration{'s' if b.ft_iterations != 1 else ''}"

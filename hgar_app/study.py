@@ -126,7 +126,7 @@ class StudyArgs:
     def __post_init__(self):
         import hgar_env
 
-        hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+        hgar_env.env_id(self.task)  # UserError naming the valid tasks
         b = STUDY_BUDGETS[self.budget]
         self.steps, self.demos = self.steps or b.steps, self.demos or b.demos
         self.episodes = self.episodes or b.episodes

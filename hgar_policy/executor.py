@@ -75,6 +75,10 @@ class ClosedLoop:
         """Queue the first ``Ta`` actions of env ``i``'s predicted chunk (H, Da)."""
         self.queue[i].extend(chunk[: self.cfg.n_action_steps])
 
+    def record(self, i: int, actions) -> None:
+        """Env ``i`` executed ``actions`` (a chunk a caller stepped itself, as the chunk env does)."""
+        self.executed[i].extend(actions)
+
     def act(self, i: int) -> np.ndarray:
         """Env ``i``'s next queued action, recorded as executed."""
         action = self.queue[i].popleft()

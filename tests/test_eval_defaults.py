@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from hgar_app.cli import main as hgar
-from hgar_policy.evaluation import report
 from hgar_policy.config import preset
+from hgar_policy.evaluation import report
 from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import HGARPolicy
 

@@ -8,13 +8,13 @@ import pytest
 import torch
 
 import hgar_env
+from hgar_app.cli import main as hgar
 from hgar_env.data.collect import record_episode
 from hgar_policy.config import preset
-from hgar_app.cli import main as hgar
 from hgar_policy.evaluation.evaluate import evaluate, wilson
+from hgar_policy.evaluation.report import compare
 from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import HGARPolicy
-from hgar_policy.evaluation.report import compare
 
 
 def untrained_policy(obs_mode="lowdim", **kw):

@@ -492,7 +492,7 @@ def test_a_run_prints_its_recipe_and_saves_the_settings_it_used(tmp_path, capsys
     train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
                        num_envs=2, minibatch=4, epochs=1, eval_every=0, max_episode_steps=16, progress=False))
     line = capsys.readouterr().out.splitlines()[0]
-    assert line.startswith("hgar finetune: recipe pusht-k3-floor0.02 for HGAR-PushT-v0 (finetune/recipes.py says why)")
+    assert line.startswith("hgar finetune: recipe pusht-k3-floor0.02 for HGAR-PushT-v0 (why: docs/results.md#fine-tuning-recipes)")
     assert "reward=progress" in line and "min_std=0.02" in line and "frames_per_batch" not in line  # given by flag
     saved = json.loads((tmp_path / "ft" / "run.json").read_text())["args"]
     assert (saved["reward"], saved["ft_steps"], saved["frames_per_batch"]) == ("progress", 3, 8)

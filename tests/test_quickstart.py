@@ -13,7 +13,7 @@ def test_smoke_budget_runs_says_so_and_reuses_its_own_stages(tmp_path, capsys):
     out = tmp_path / "qs"
     assert hgar(["quickstart", "--budget", "smoke", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "about a minute on a 2-core CPU" in printed and "[6/6] write the report" in printed
+    assert "under a minute on a 2-core CPU" in printed and "[6/6] write the report" in printed
     assert "[2/6] pretrain: done in" in printed  # each stage says when it ends
     assert f"next: open {out / 'report.md'}" in printed
     report = (out / "report.md").read_text()

@@ -22,8 +22,8 @@ import gymnasium as gym
 import numpy as np
 
 import hgar_env
-from hgar_env.data import dataset
 from hgar_env import pusht_geometry as geom
+from hgar_env.data import dataset
 from hgar_env.errors import UserError
 
 
@@ -347,7 +347,7 @@ class CollectArgs:
     """show a progress bar"""
 
     def __post_init__(self):
-        hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+        hgar_env.env_id(self.task)  # UserError naming the valid tasks
         if self.episodes < 1:
             raise UserError(f"--episodes must be at least 1, got {self.episodes}")
         if self.obs_size < 8:

@@ -48,7 +48,7 @@ class MergeArgs:
         if str(Path(self.out).resolve()) in paths:
             raise UserError(f"--out {self.out} is one of the datasets being pooled")
         if self.task is not None:
-            hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+            hgar_env.env_id(self.task)  # UserError naming the valid tasks
 
 
 class _Source:

@@ -392,7 +392,7 @@ class EvalArgs:
 
     def __post_init__(self):
         if self.task is not None:
-            hgar_env.env_id(self.task)  # ValueError naming the valid tasks
+            hgar_env.env_id(self.task)  # UserError naming the valid tasks
         for name, ok, valid in (("episodes", self.episodes >= 1, "at least 1"), ("num_envs", self.num_envs >= 1, "at least 1"),
                                 ("videos", self.videos >= 0, "0 or more"),
                                 ("max_steps", self.max_steps is None or self.max_steps >= 1, "at least 1"),
