@@ -1,9 +1,10 @@
 """Fine-tuning recipes: the settings ``hgar finetune`` uses for a task unless a flag says otherwise.
 
-A recipe is named, picked from the checkpoint's task (or ``--task``) and printed when a run starts. Every
-setting it holds is an ``hgar finetune`` option whose default is ``None`` ("the recipe's"); a flag given
-on the command line wins. A task without a measured recipe gets ``GENERIC`` and the run says so. What
-chose each recipe, run by run: docs/results.md, "Fine-tuning recipes".
+A recipe is named, picked from the checkpoint's task (or ``--task``) and the method (``--algo``; without
+it, the task's measured winner) and printed when a run starts. Every setting it holds is an ``hgar
+finetune`` option whose default is ``None`` ("the recipe's"), the method among them; a flag given on the
+command line wins. A task without a measured recipe for the method gets the method's generic one and
+the run says so. What chose each recipe, run by run: docs/results.md, "Fine-tuning recipes".
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ class Recipe:
 # per iteration over 16 envs: the one of six PushT recipes whose training rollouts improved
 PUSHT = Recipe(
     name="pusht-k3-floor0.02",
-    settings=dict(reward="progress", gamma=0.99, lmbda=0.9, frames_per_batch=1024, num_envs=16, minibatch=256,
+    settings=dict(algo="dppo", reward="progress", gamma=0.99, lmbda=0.9, critic_lr=1e-3, frames_per_batch=1024, num_envs=16, minibatch=256,
                   epochs=4, actor_lr=2e-5, clip_epsilon=0.01, eta=0.0, min_std=0.02, ft_steps=3, explore_frozen=False,
                   critic_warmup=5, eval_every=20),
     evidence="PushT: 70 % -> 86 % (74-93) after 3.06M env steps (86 min); 30 minutes end inside the base's interval",
@@ -56,9 +57,24 @@ ALOHA = Recipe(
 GENERIC = Recipe(name="generic (PushT's, not measured on this task)", settings=dict(PUSHT.settings),
                  evidence="none on this task: PushT's recipe, " + PUSHT.evidence)
 
-RECIPES = {task: recipe for recipe in (PUSHT, PUSHT_M, ALOHA) for task in recipe.tasks}
+# best-of-N over the refiner's chunks with an off-policy chunk critic (finetune.qc): Q-chunking's actor,
+# RLPD's critic and replay; sized so that its updates cost less than the collection they learn from
+QC = Recipe(
+    name="qc-residual0.1-n1-utd0.5",
+    settings=dict(algo="qc", reward="progress", gamma=0.99, frames_per_batch=256, num_envs=16, critic_warmup=4,
+                  eval_every=10, samples=1, residual_scale=0.1, explore=0.3, utd=0.5, demo_share=0.5,
+                  critic_members=10, critic_width=128, batch_size=256, tau=0.005, critic_lr=3e-4, actor_lr=3e-4),
+    evidence="not measured yet on any task: Q-chunking's and RLPD's published settings, sized for this CPU",
+)
+
+RECIPES = {(recipe.settings["algo"], task): recipe for recipe in (PUSHT, PUSHT_M, ALOHA) for task in recipe.tasks}
+GENERIC_OF = {"dppo": GENERIC, "qc": QC}
+# each task's method when --algo is not given: the one measured to gain most there
+WINNER = {task: "dppo" for (_, task) in RECIPES}
+ALGOS = tuple(GENERIC_OF)
 
 
-def recipe_for(env_id: str) -> Recipe:
-    """The recipe of ``env_id``, or ``GENERIC``."""
-    return RECIPES.get(env_id, GENERIC)
+def recipe_for(env_id: str, algo: str | None = None) -> Recipe:
+    """The recipe of ``env_id`` for ``algo`` (None: the task's winning method), or that method's generic one."""
+    algo = algo or WINNER.get(env_id, "dppo")
+    return RECIPES.get((algo, env_id), GENERIC_OF[algo])

@@ -68,7 +68,8 @@ class FinetuneArgs:
     """The settings of one fine-tuning run: ``hgar finetune``'s options, saved in the run's ``run.json``."""
 
     # the options --help shows first; the others are under "advanced options"
-    COMMON: ClassVar[tuple[str, ...]] = ("checkpoint", "task", "out", "iterations", "minutes", "resume", "overwrite")
+    COMMON: ClassVar[tuple[str, ...]] = ("checkpoint", "task", "algo", "out", "iterations", "minutes", "resume",
+                                         "overwrite")
 
     checkpoint: str
     """the H-GAR checkpoint to fine-tune (a directory written by hgar pretrain)"""
@@ -76,10 +77,12 @@ class FinetuneArgs:
     """task name or env id (default: the checkpoint's)"""
     out: str | None = None
     """run directory (default: runs/finetune/<the checkpoint's run>)"""
+    algo: Literal["dppo", "qc"] | None = None
+    """dppo: PPO on the refiner's denoising chain; qc: an off-policy chunk critic picks the best of N refiner chunks (default: the task's recipe)"""
     reward: Literal["success", "dense", "progress"] | None = None
     """success: 1 when the chunk succeeds; dense: the env's reward summed; progress: the change of the task's progress, plus 1 on success (default: the recipe's)"""
     iterations: int = 100
-    """PPO iterations (collect, then update)"""
+    """iterations (collect, then update)"""
     minutes: float | None = None
     """stop early, with a checkpoint, before an iteration that would end past this many minutes of wall time"""
     frames_per_batch: int | None = None
@@ -108,8 +111,8 @@ class FinetuneArgs:
     """comma-separated parts trained: iaar, fine_head"""
     actor_lr: float | None = None
     """actor learning rate (AdamW) (default: the recipe's)"""
-    critic_lr: float = 1e-3
-    """critic learning rate (AdamW)"""
+    critic_lr: float | None = None
+    """critic learning rate (AdamW) (default: the recipe's)"""
     gamma: float | None = None
     """discount per chunk (default: the recipe's)"""
     lmbda: float | None = None
@@ -134,6 +137,30 @@ class FinetuneArgs:
     """the memory bank kept in rollouts, evaluations and the fine-tuned checkpoint (default: the checkpoint's)"""
     bank_size: int | None = None
     """that bank's entries (default: the checkpoint's)"""
+    samples: int | None = None
+    """qc: chunks the refiner samples per call; with more than 1 the critic picks one (default: the recipe's)"""
+    utd: float | None = None
+    """qc: critic updates per collected chunk (the update-to-data ratio) (default: the recipe's)"""
+    demos: str | None = None
+    """qc: demonstrations replayed into the critic's batches (default: the dataset the checkpoint was pretrained on)"""
+    demo_episodes: int | None = None
+    """qc: the first this many of those episodes (default: all)"""
+    demo_share: float | None = None
+    """qc: share of each critic batch drawn from the demonstrations (default: the recipe's)"""
+    critic_members: int | None = None
+    """qc: the critic ensemble's members (default: the recipe's)"""
+    critic_width: int | None = None
+    """qc: the width of each member's two hidden layers (default: the recipe's)"""
+    batch_size: int | None = None
+    """qc: transitions per critic update (default: the recipe's)"""
+    tau: float | None = None
+    """qc: Polyak rate of the target critic per update (default: the recipe's)"""
+    residual_scale: float | None = None
+    """qc: the largest correction of each sampled chunk's executed actions, normalised units (0: none, best-of-N only) (default: the recipe's)"""
+    explore: float | None = None
+    """qc: std of the residual's exploration noise in collection, in units of --residual-scale (default: the recipe's)"""
+    replay_size: int = 300_000
+    """qc: online chunks the replay keeps (the oldest are dropped)"""
     seed: int = 0
     """seed of the networks, the chain's noise and the envs"""
     amp: bool = False
@@ -163,7 +190,11 @@ class FinetuneArgs:
                  "clip_epsilon": positive, "target_kl": positive,
                  "critic_warmup": zero_or_more, "eval_every": zero_or_more,
                  "eval_episodes": at_least_1, "eval_envs": at_least_1, "max_episode_steps": at_least_1,
-                 "minutes": positive, "bank_size": (lambda v: v >= 2, "at least 2")}
+                 "minutes": positive, "bank_size": (lambda v: v >= 2, "at least 2"),
+                 "samples": at_least_1, "utd": positive, "demo_share": unit,
+                 "demo_episodes": at_least_1, "critic_members": (lambda v: v >= 2, "at least 2"),
+                 "critic_width": at_least_1, "batch_size": at_least_1, "tau": (lambda v: 0 < v <= 1, "in (0, 1]"),
+                 "replay_size": at_least_1, "residual_scale": unit, "explore": zero_or_more}
         for name, (ok, valid) in rules.items():
             value = getattr(self, name)
             if value is not None and not ok(value):
@@ -171,7 +202,7 @@ class FinetuneArgs:
 
     def with_recipe(self, env_id: str):
         """These settings with those left to the recipe (None) taken from ``env_id``'s; and the recipe."""
-        recipe = recipe_for(env_id)
+        recipe = recipe_for(env_id, self.algo)
         filled = replace(self, **{k: v for k, v in recipe.settings.items() if getattr(self, k) is None})
         filled.check()
         return filled, recipe
@@ -202,15 +233,14 @@ def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[i
     return TransformedEnv(SerialEnv(len(first_seeds), [lambda f=f: one(f) for f in first_seeds]), RewardSum())
 
 
-class _Run:
-    """The fine-tuning run's parts (set up by ``_setup``), its counters, and its checkpoint."""
+class Run:
+    """What every fine-tuning method's run keeps: its settings, directories, policy, counters and env
+    slots' episode seeds, its in-run evaluations and ``best/``. A method's run adds its learner and
+    ``finetuned_policy``, ``checkpoint`` and ``load``."""
 
-    def __init__(self, args, out, source, policy, actor, critic, env_id, device, stage_names=()):
+    def __init__(self, args, out, source, policy, env_id, device, stage_names=()):
         self.args, self.out, self.source, self.policy, self.env_id, self.device = args, out, source, policy, env_id, device
         self.stage_names = tuple(stage_names)  # an ALOHA task's stages: each gets its columns in the log
-        self.actor, self.critic = actor, critic
-        self.actor_optim = torch.optim.AdamW(actor.trainable_parameters(), lr=args.actor_lr, weight_decay=0.0)
-        self.critic_optim = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=0.0)
         self.iteration, self.frames = 0, 0
         slots = args.num_collectors * args.num_envs
         # each env slot's next episode seed (the one it is playing, if unfinished): a resumed run starts there
@@ -222,24 +252,8 @@ class _Run:
         ended = batch["next", "done"].reshape(len(self.seeds), -1)[:, -1].cpu().numpy().astype(np.int64)
         self.seeds = seed + ended * len(self.seeds)
 
-    def finetuned_policy(self):
-        args, actor = self.args, self.actor
-        sampler = {"ddim": {}, "train": actor.sampler_config(),
-                   "mean": {"sample_eta": actor.eta, "sample_min_std": 0.0, "sample_noise_clip": 0.0}}[args.eval_sampler]
-        info = {"iterations": self.iteration, "env_steps": self.frames, "reward": args.reward,
-                "chain": actor.sampler_config(), "ft_steps": actor.ft_steps, "trainable": args.trainable}
-        return actor.export(sampler, {"finetune": info})
-
-    def checkpoint(self) -> None:
-        tmp = self.out / "checkpoint.tmp-finetune"
-        self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
-                                                      "command": "hgar finetune (run.json holds its settings)"})
-        torch.save({"critic": self.critic.state_dict(), "base_iaar": self.actor.base_iaar.state_dict(),
-                    "base_head": self.actor.base_head.state_dict(), "actor_optim": self.actor_optim.state_dict(),
-                    "critic_optim": self.critic_optim.state_dict(), "torch_rng": torch.get_rng_state(),
-                    "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames),
-                    "episode_seeds": torch.as_tensor(self.seeds)}, tmp / STATE)
-        replace_dir(tmp, self.out / "checkpoint")
+    def finetuned_policy(self) -> HGARPolicy:
+        raise NotImplementedError
 
     def keep_if_best(self, metrics: dict) -> None:
         """After an in-run evaluation: save the policy as ``best/`` when it beats every earlier one of this
@@ -261,15 +275,6 @@ class _Run:
         path = self.out / "best" / BEST
         return json.loads(path.read_text()) if path.exists() else None
 
-    def load(self, state: dict) -> None:
-        self.critic.load_state_dict(state["critic"])
-        self.actor.base_iaar.load_state_dict(state["base_iaar"])
-        self.actor.base_head.load_state_dict(state["base_head"])
-        self.actor_optim.load_state_dict(state["actor_optim"])
-        self.critic_optim.load_state_dict(state["critic_optim"])
-        torch.set_rng_state(state["torch_rng"])
-        self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
-
     def resume_seeds(self, state: dict) -> None:
         """The episode seeds each env slot of the resumed run stopped at (before its collector is made)."""
         seeds = state["episode_seeds"].numpy().astype(np.int64)
@@ -284,6 +289,55 @@ class _Run:
                        progress=False, device=self.device, out=self.out / "evals" / f"iter_{self.iteration:04d}",
                        max_episode_steps=args.max_episode_steps)
         return res["metrics"]
+
+
+class _Run(Run):
+    """DPPO's run: the chain actor and the value critic, their optimisers, and its checkpoint."""
+
+    def __init__(self, args, out, source, policy, actor, critic, env_id, device, stage_names=()):
+        super().__init__(args, out, source, policy, env_id, device, stage_names)
+        self.actor, self.critic = actor, critic
+        self.actor_optim = torch.optim.AdamW(actor.trainable_parameters(), lr=args.actor_lr, weight_decay=0.0)
+        self.critic_optim = torch.optim.AdamW(critic.parameters(), lr=args.critic_lr, weight_decay=0.0)
+
+    def finetuned_policy(self):
+        args, actor = self.args, self.actor
+        sampler = {"ddim": {}, "train": actor.sampler_config(),
+                   "mean": {"sample_eta": actor.eta, "sample_min_std": 0.0, "sample_noise_clip": 0.0}}[args.eval_sampler]
+        info = {"iterations": self.iteration, "env_steps": self.frames, "reward": args.reward,
+                "chain": actor.sampler_config(), "ft_steps": actor.ft_steps, "trainable": args.trainable}
+        return actor.export(sampler, {"finetune": info})
+
+    def checkpoint(self) -> None:
+        tmp = self.out / "checkpoint.tmp-finetune"
+        self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
+                                                      "command": "hgar finetune (run.json holds its settings)"})
+        torch.save({"critic": self.critic.state_dict(), "base_iaar": self.actor.base_iaar.state_dict(),
+                    "base_head": self.actor.base_head.state_dict(), "actor_optim": self.actor_optim.state_dict(),
+                    "critic_optim": self.critic_optim.state_dict(), "torch_rng": torch.get_rng_state(),
+                    "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames),
+                    "episode_seeds": torch.as_tensor(self.seeds)}, tmp / STATE)
+        replace_dir(tmp, self.out / "checkpoint")
+
+    columns = LOG_COLUMNS
+
+    def prepare(self) -> None:
+        """After the collector and a resumed run's state: GAE, the iteration's buffer and the loss."""
+        self._learner = _learner(self.args, self, self.device)
+
+    def update(self, batch) -> tuple:
+        """Advantages and PPO epochs on the collected ``batch``: (the flat batch, its log columns)."""
+        batch, stats = _update(self.args, self, batch, *self._learner)
+        return batch, _ppo_columns(stats)
+
+    def load(self, state: dict) -> None:
+        self.critic.load_state_dict(state["critic"])
+        self.actor.base_iaar.load_state_dict(state["base_iaar"])
+        self.actor.base_head.load_state_dict(state["base_head"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        torch.set_rng_state(state["torch_rng"])
+        self.iteration, self.frames = int(state["iteration"]), int(state["frames"])
 
 
 def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
@@ -385,16 +439,26 @@ def _update(args: FinetuneArgs, run: _Run, batch, gae, buffer, loss_fn):
     return batch, (torch.stack(stats).mean() if stats else None)
 
 
+def _ppo_columns(stats) -> dict:
+    """DPPO's log columns from the mean of an iteration's loss terms (none when no minibatch ran)."""
+    if stats is None:
+        return {}
+    return {"train/kl": float(stats["kl_approx"]), "train/clip_fraction": float(stats["clip_fraction"]),
+            "train/value_mse": float(stats["value_mse"]), "train/value_ev": float(stats["value_explained_variance"])}
+
+
 class _Log:
     """The run's log.csv, TensorBoard events and progress bar, continued where a resumed run stopped."""
 
-    def __init__(self, args: FinetuneArgs, run: _Run, start: float):
+    def __init__(self, args: FinetuneArgs, run: Run, start: float, columns: list[str] | None = None):
+        """``columns``: the method's log columns (DPPO's ``LOG_COLUMNS`` by default); each stage's follow."""
         from torch.utils.tensorboard import SummaryWriter
+        self.columns = list(columns or LOG_COLUMNS)
         # the log's clock goes on from where a resumed run's kept rows stopped
         self.run, self.start = run, start - (logged_seconds(run.out / "log.csv", run.iteration) if args.resume else 0.0)
         # an ALOHA task's stages, each done in the training rollouts' finished episodes and in the evaluations
         self.stage_columns = [f"{part}/{name}" for part in ("train", "eval") for name in run.stage_names]
-        self.file, self.csv = open_log(run.out / "log.csv", LOG_COLUMNS + self.stage_columns,
+        self.file, self.csv = open_log(run.out / "log.csv", self.columns + self.stage_columns,
                                        run.iteration if args.resume else None)
         self.writer = SummaryWriter(run.out / "tb", purge_step=run.frames if args.resume else None)
         self.bar = tqdm(total=args.iterations, initial=run.iteration, desc="finetune", disable=not args.progress,
@@ -411,9 +475,9 @@ class _Log:
         return {"eval/success_rate": m.get("success_rate", ""), "eval/score": m.get("score", ""),
                 **{f"eval/{name}": rates.get(name, "") for name in self.run.stage_names}}
 
-    def iteration(self, batch, stats, ev: dict, seconds: tuple[float, float, float]) -> None:
-        """One iteration's row: the training rollouts' episodes, the losses, the evaluation if one ran, and
-        the seconds spent collecting, updating and evaluating."""
+    def iteration(self, batch, learner: dict, ev: dict, seconds: tuple[float, float, float]) -> None:
+        """One iteration's row: the training rollouts' episodes, the learner's columns (``learner``), the
+        evaluation if one ran, and the seconds spent collecting, updating and evaluating."""
         run = self.run
         after = batch["next"]  # the state after each chunk: its reward, flags and running episode sums
         done = after["done"].reshape(-1)
@@ -428,11 +492,7 @@ class _Log:
                # stage k+1 done: more than k stages done, as they are done in order
                **{f"train/{name}": float((stages > k).float().mean()) if episodes else float("nan")
                   for k, name in enumerate(run.stage_names)}}
-        if stats is not None:
-            row.update({"train/kl": float(stats["kl_approx"]), "train/clip_fraction": float(stats["clip_fraction"]),
-                        "train/value_mse": float(stats["value_mse"]),
-                        "train/value_ev": float(stats["value_explained_variance"])})
-        self._write({**row, **(self._evaluation(ev) if ev else {})})
+        self._write({**row, **learner, **(self._evaluation(ev) if ev else {})})
         if ev:
             plot_curve(run.out / "log.csv", run.out / "curve.png")
         self.bar.update(1)
@@ -441,16 +501,15 @@ class _Log:
 
     def _write(self, row: dict) -> None:
         """One row of log.csv by column name (a column left out is empty), and its curves to TensorBoard."""
-        columns = LOG_COLUMNS + self.stage_columns
+        columns = self.columns + self.stage_columns
         unknown = set(row) - set(columns)
         if unknown:
             raise KeyError(f"log.csv has no column {sorted(unknown)}")
         self.csv.writerow([row.get(c, "") for c in columns])
         self.file.flush()
-        for key in ("train/success_rate", "train/return", "train/kl", "train/clip_fraction", "train/value_mse",
-                    "train/value_ev", "eval/success_rate", *self.stage_columns):
+        for key in columns:  # the curves: every train/ and eval/ figure of the row
             value = row.get(key, "")
-            if value != "" and not math.isnan(value):
+            if key.startswith(("train/", "eval/")) and value != "" and not math.isnan(value):
                 self.writer.add_scalar(key, value, self.run.frames)
 
     def close(self) -> None:
@@ -512,19 +571,24 @@ def train(args: FinetuneArgs) -> dict:
     device = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
-    run = _setup(args, out, source, device)
+    if args.algo == "qc":
+        from finetune.qc_run import setup as setup_qc
+
+        run = setup_qc(args, out, source, device)
+    else:
+        run = _setup(args, out, source, device)
     state = torch.load(out / "checkpoint" / STATE, weights_only=True) if args.resume else None
     if state is not None:
         run.resume_seeds(state)  # the collector's envs start where the run stopped
     collector = _collector(args, run)  # its envs draw from torch's RNG: restore a resumed run's after them
     if state is not None:
         run.load(state)
-    gae, buffer, loss_fn = _learner(args, run, device)
+    run.prepare()
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps({"args": asdict(args), "source": str(source), "env_id": run.env_id,
                                               "git_revision": git_revision(), "device": device,
-                                              "autocast": str(run.actor.autocast)}, indent=1))
-    log = _Log(args, run, start)
+                                              "autocast": str(getattr(run.actor, "autocast", None))}, indent=1))
+    log = _Log(args, run, start, run.columns)
     result, eval_s = {"stopped": "done"}, 0.0  # eval_s: the last evaluation's seconds
     try:
         if run.iteration == 0:
@@ -541,7 +605,7 @@ def train(args: FinetuneArgs) -> dict:
             if run.iteration >= args.iterations:
                 break
             run.note_seeds(batch)
-            batch, stats = _update(args, run, batch, gae, buffer, loss_fn)
+            batch, learner = run.update(batch)
             collector.update_policy_weights_()
             run.iteration += 1
             run.frames += int(batch["next", "executed_steps"].sum())
@@ -550,7 +614,7 @@ def train(args: FinetuneArgs) -> dict:
             if ev:
                 run.keep_if_best(ev)
             eval_s = time.perf_counter() - updated if ev else eval_s
-            log.iteration(batch, stats, ev, (collected - ready, updated - collected, time.perf_counter() - updated))
+            log.iteration(batch, learner, ev, (collected - ready, updated - collected, time.perf_counter() - updated))
             run.checkpoint()
             next_s = (updated - ready) + (eval_s if _evaluates(args, run.iteration + 1) else 0.0)
             ready = time.perf_counter()

@@ -76,6 +76,14 @@ class HGARConfig:
     # RL fine-tuning of the last K of the sample_steps: the first sample_steps - K steps keep a frozen
     # copy of the pretrained refiner (IAAR and fine head), saved with the fine-tuned one
     frozen_refiner_steps: int = 0
+    # what RL fine-tuning's qc adds (hgar_policy.critic): each sampled chunk corrected by a residual of at
+    # most residual_scale (0: none); best-of-N: each call samples select_samples chunks and executes the
+    # one the chunk critic (critic_members MLPs of critic_width, saved with the weights) rates highest
+    residual_scale: float = 0.0
+    residual_width: int = 256
+    select_samples: int = 1
+    critic_members: int = 0
+    critic_width: int = 256
     # instruction
     text_encoder: str = "learned"  # "learned" (an embedding per known instruction), "minilm", "clip:<path>"
     instructions: tuple[str, ...] = ()
@@ -122,6 +130,11 @@ class HGARConfig:
         need(0.0 <= self.sample_eta <= 1.0 and self.sample_min_std >= 0.0, "sample_eta must lie in [0, 1], sample_min_std >= 0")
         need(self.sample_floor_steps is None or 1 <= self.sample_floor_steps <= self.sample_steps,
              "sample_floor_steps must be None or lie in [1, sample_steps]")
+        need(self.select_samples >= 1 and self.critic_members >= 0 and self.critic_width >= 1,
+             "select_samples must be at least 1, critic_members 0 or more, critic_width positive")
+        need(0.0 <= self.residual_scale <= 1.0 and self.residual_width >= 1,
+             "residual_scale must lie in [0, 1], residual_width positive")
+        need(self.select_samples == 1 or self.critic_members >= 1, "select_samples > 1 needs a critic (critic_members >= 1)")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),
              f"cameras must name one or more distinct image keys, got {self.cameras!r}")
         if self.obs_mode == "pixels":

@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hgar_env.errors import UserError
 from hgar_policy.config import HGARConfig
 from hgar_policy.diffusion import NoiseSchedule, randint
 from hgar_policy.memory import MemoryBank
@@ -401,10 +402,13 @@ class HGARModel(nn.Module):
     # -- inference ----------------------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, obs_tokens, text, agent_pos=None, bank: MemoryBank | None = None, generator=None,
-                with_frames: bool = False, init_noise: torch.Tensor | None = None):
+                with_frames: bool = False, init_noise: torch.Tensor | None = None, samples: int = 1):
         """Sample an action chunk (B, H, Da) in [-1, 1]; with ``with_frames`` also the goal and the
         intermediate frames' tokens (B, F, N, Dt); ``init_noise`` (B, H, Da) is the chain's x_T instead of
-        a draw (``HGARPolicy.initial_noise``). Returns a dict."""
+        a draw (``HGARPolicy.initial_noise``). With ``samples`` = n > 1, ``action`` is (B, n, H, Da): n
+        chains from one pass of the backbone and refiner, each row's from its own generator in turn.
+        ``summary`` (B, D) is the backbone's latent pooled over frames and tokens (the chunk critic's
+        view of pixels). Returns a dict."""
         cfg = self.cfg
         n_steps = cfg.sample_steps
         z, a_coarse = self.encode(obs_tokens, text, agent_pos)
@@ -413,14 +417,23 @@ class HGARModel(nn.Module):
         base = None
         if self.base_iaar is not None:  # the first steps from the frozen pretrained refiner
             base = self.base_iaar(a_coarse, z_inter if z_inter is not None else z, bank if cfg.use_bank else None)
+        if samples > 1:  # each row's conditioning n times, its n chains drawn one after another from its stream
+            cond, base = (None if c is None else c.repeat_interleave(samples, 0) for c in (cond, base))
+            if isinstance(generator, (list, tuple)):
+                generator = [g for g in generator for _ in range(samples)]
+            if init_noise is not None:
+                raise UserError("init_noise gives one chain per row; it does not combine with samples > 1")
         early = self.action_schedule.timesteps(n_steps)[: cfg.frozen_refiner_steps]
         eps_fn = refiner_eps_fn(head, cond, self.base_fine_head, base, early)
         B = obs_tokens.shape[0]
-        shape = (B, cfg.horizon, cfg.action_dim)
+        shape = (B * samples, cfg.horizon, cfg.action_dim)
         floors = step_floors(n_steps, cfg.sample_min_std, cfg.sample_floor_steps)
         action = self.action_schedule.sample(eps_fn, shape, n_steps, cfg.sample_eta, generator, obs_tokens.device,
                                              min_std=floors, noise_clip=cfg.sample_noise_clip, x_T=init_noise).clamp(-1, 1)
-        out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse)}
+        if samples > 1:
+            action = action.view(B, samples, cfg.horizon, cfg.action_dim)
+        out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse),
+               "summary": z.flatten(1, 2).mean(1)}
         if with_frames:
             # from copies of the random streams: looking at the predicted frames (videos, the prediction
             # picture) must not shift the noise of the next chunks, or recording would change the episode

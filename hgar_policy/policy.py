@@ -29,6 +29,8 @@ import torch.nn as nn
 
 from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.config import HGARConfig
+from hgar_policy.critic import ChunkCritic, ChunkResidual, feature_dim
+from hgar_policy.critic import features as critic_features
 from hgar_policy.executor import ClosedLoop, history_frames
 from hgar_policy.model import HGARModel
 from hgar_policy.normalize import Normalizer
@@ -56,6 +58,11 @@ class HGARPolicy(nn.Module):
         self.cfg, self.normalizer = cfg, normalizer
         self.text = make_text_encoder(cfg.text_encoder, cfg.instructions)
         self.net = HGARModel(cfg, text_dim=self.text.dim)
+        # hgar finetune --algo qc's residual and best-of-N critic (hgar_policy.critic); None without them
+        chunk_dim = cfg.n_action_steps * cfg.action_dim
+        self.residual = (ChunkResidual(feature_dim(cfg), chunk_dim, cfg.residual_scale, cfg.residual_width)
+                         if cfg.residual_scale else None)
+        self.critic = ChunkCritic(feature_dim(cfg), chunk_dim, cfg.critic_members, cfg.critic_width) if cfg.critic_members else None
         # the image tokeniser, trained as the first stage of pretraining and saved with the policy
         self.vae = make_vae(cfg)
         self.loop: ClosedLoop | None = None  # the envs' closed-loop state, made by reset()
@@ -194,14 +201,32 @@ class HGARPolicy(nn.Module):
         text = self.instruction_inputs(len(envs))
         init = self.initial_noise(tokens) if self.initial_noise is not None else None
         out = self.net.predict(tokens, text, agent_pos, bank=loop.bank_of(envs) if self.cfg.use_bank else None,
-                               generator=loop.generator(envs), with_frames=self.keep_frames, init_noise=init)
-        actions = self.normalizer.unnormalize("action", out["action"]).cpu().numpy()  # (B, H, Da)
+                               generator=loop.generator(envs), with_frames=self.keep_frames, init_noise=init,
+                               samples=self.cfg.select_samples)
+        chunks = out["action"]
+        if self.residual is not None or self.cfg.select_samples > 1:
+            chunks = self._corrected(chunks, critic_features(self.cfg, tokens, agent_pos, out["summary"]))
+        actions = self.normalizer.unnormalize("action", chunks).cpu().numpy()  # (B, H, Da)
         if self.keep_frames:
             for i, frames in zip(envs, self.decode_frames(out["frames"])):
                 self.predicted_frames[i] = frames
         elapsed = time.perf_counter() - start
         self.chunk_seconds.extend([elapsed / len(envs)] * len(envs))
         return actions
+
+    def _corrected(self, chunks: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        """The chunks (B, H, Da), or (B, N, H, Da) candidates, with the residual applied to their executed
+        actions and, of N, the one the critic rates highest: (B, H, Da)."""
+        cfg = self.cfg
+        if chunks.dim() == 3:
+            chunks = chunks[:, None]
+        B, N, H, Da = chunks.shape
+        executed = chunks[:, :, : cfg.n_action_steps].flatten(2)
+        if self.residual is not None:
+            executed = self.residual(feats[:, None], executed)
+        chunks = torch.cat([executed.view(B, N, -1, Da), chunks[:, :, cfg.n_action_steps :]], dim=2)
+        best = self.critic.select(feats, executed) if N > 1 else torch.zeros(B, dtype=torch.long, device=chunks.device)
+        return chunks[torch.arange(B, device=chunks.device), best]
 
     def decode_frames(self, tokens: torch.Tensor) -> np.ndarray:
         """Predicted frame tokens (B, F, N, Dt) -> images (B, F, H, cameras x W, 3) uint8 through the VAE

@@ -1,0 +1,201 @@
+"""``hgar finetune --algo qc``'s run inside ``finetune.train``'s loop: set-up, update, checkpoint, resume.
+
+Per iteration the loop collects ``frames_per_batch`` chunks with ``finetune.qc.CandidateActor`` (the
+base policy's first sample during the ``critic_warmup`` iterations, the critic's pick after), then
+``update`` turns them into replay rows and runs ``utd`` x chunks critic updates on batches mixed from the
+demonstrations and the online replay. The run directory adds to DPPO's:
+
+    replay/demos.pt          the demonstrations' rows, made once when the run starts
+    replay/iter_NNNN.pt      the online rows collected in iteration NNNN (each written before the
+                             checkpoint that counts it; a resumed run reloads those up to its iteration)
+
+so a resumed run restores the replay it stopped with, its critic, target critic and optimiser.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import hgar_env
+from finetune.qc import (CandidateActor, MixedReplay, critic_loss, demo_transitions, exported, make_critic, make_residual,
+                         polyak, residual_loss)
+from finetune.train import LOG_COLUMNS, STATE, Run, FinetuneArgs
+from hgar_env.errors import MissingInputError, UserError
+from hgar_policy.policy import HGARPolicy
+from hgar_policy.runs import replace_dir
+
+REPLAY = "replay"
+ACTOR_EVERY = 2  # critic updates per residual update (TD3's delay)
+COLUMNS = [c for c in LOG_COLUMNS if not c.startswith(("train/kl", "train/clip", "train/value"))] + [
+    "train/updates", "train/q", "train/td_target", "train/td_mse", "train/greedy", "train/demo_rows"]
+
+
+class QCRun(Run):
+    """The candidate actor, the critic, the residual, their targets and optimisers, and the mixed replay."""
+
+    columns = COLUMNS
+
+    def __init__(self, args, out, source, policy, env_id, device, stage_names=()):
+        super().__init__(args, out, source, policy, env_id, device, stage_names)
+        cfg = policy.cfg
+        self.critic = make_critic(cfg, args.critic_members, args.critic_width).to(device)
+        self.target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.optim = torch.optim.AdamW(self.critic.parameters(), lr=args.critic_lr, weight_decay=0.0)
+        self.residual = make_residual(cfg, args.residual_scale, cfg.residual_width)
+        self.target_residual = self.residual_optim = None
+        if self.residual is not None:
+            self.residual.to(device)
+            self.target_residual = copy.deepcopy(self.residual).requires_grad_(False)
+            self.residual_optim = torch.optim.AdamW(self.residual.parameters(), lr=args.actor_lr, weight_decay=0.0)
+        self.actor = CandidateActor(policy, self.critic, self.residual, args.samples, args.explore).to(device)
+        self.replay: MixedReplay | None = None
+        self.updates = 0
+
+    # -- the replay ---------------------------------------------------------------------------------------
+    def prepare(self) -> None:
+        """The demonstrations' rows (made once, then read back), and a resumed run's online rows."""
+        folder = self.out / REPLAY
+        demos_file = folder / "demos.pt"
+        if demos_file.exists():
+            demos = torch.load(demos_file, weights_only=False)
+        else:
+            began = time.perf_counter()
+            # replayed under the env's own time limit, the one they were recorded under (not --max-episode-steps)
+            demos, info = demo_transitions(self.demos_path(), self.policy, self.actor, self.args.task, self.args.reward,
+                                           episodes=self.args.demo_episodes)
+            print(f"hgar finetune: {info['chunks']} demonstration chunks from {info['episodes']} episodes of "
+                  f"{self.demos_path()} in the replay ({time.perf_counter() - began:.0f} s)", flush=True)
+            _save(demos, demos_file)
+        self.replay = MixedReplay(demos, self.args.replay_size, self.args.batch_size, self.args.demo_share, self.device)
+        for part in sorted(folder.glob("iter_*.pt")):
+            if int(part.stem.split("_")[1]) <= self.iteration:  # a later one was never counted: collected again
+                self.replay.extend(torch.load(part, weights_only=False))
+        self.actor.greedy = self.iteration >= self.args.critic_warmup
+
+    def demos_path(self) -> Path:
+        """--demos, else the dataset the checkpoint was pretrained on (its model card's first word)."""
+        if self.args.demos:
+            path = Path(self.args.demos)
+        else:
+            card = self.source / "card.json"
+            data = json.loads(card.read_text()).get("data", "") if card.exists() else ""
+            if not data:
+                raise UserError(f"{self.source} does not record the dataset it was pretrained on: give --demos")
+            path = Path(data.split(" (")[0])
+        if not path.exists():
+            raise MissingInputError(f"no demonstrations at {path} (--demos)")
+        return path
+
+    # -- the update ---------------------------------------------------------------------------------------
+    def update(self, batch) -> tuple:
+        """Replay rows from the collected ``batch``, then ``utd`` x chunks critic updates: (the flat batch,
+        its log columns)."""
+        from finetune.qc import transitions
+
+        args = self.args
+        if not torch.isfinite(batch["next", "reward"]).all():
+            raise FloatingPointError("the env returned a non-finite reward")
+        rows = transitions(batch, self.actor)
+        _save(rows, self.out / REPLAY / f"iter_{self.iteration + 1:04d}.pt")
+        self.replay.extend(rows)
+        n = max(1, int(round(args.utd * len(rows))))
+        stats = [self._step() for _ in range(n)]
+        self.actor.greedy = self.iteration + 1 >= args.critic_warmup
+        mean = {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+        return batch.reshape(-1), {"train/updates": self.updates, "train/q": mean["q"], "train/td_target": mean["target"],
+                                   "train/td_mse": mean["td_mse"], "train/greedy": int(self.actor.greedy),
+                                   "train/demo_rows": self.replay.split()[0]}
+
+    def _step(self) -> dict:
+        """One critic update and, every ``ACTOR_EVERY`` after the warm-up, one residual update."""
+        args, batch = self.args, self.replay.sample()
+        loss, stats = critic_loss(self.critic, self.target, self.target_residual, batch, args.gamma)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"the critic's loss diverged ({loss.item()})")
+        _descend(self.optim, loss, self.critic, args.grad_clip)
+        polyak(self.target, self.critic, args.tau)
+        self.updates += 1
+        if self.residual is not None and self.actor.greedy and self.updates % ACTOR_EVERY == 0:
+            self.critic.requires_grad_(False)  # the residual's gradient flows through the critic, not into it
+            loss = residual_loss(self.critic, self.residual, batch)
+            self.critic.requires_grad_(True)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"the residual's loss diverged ({loss.item()})")
+            _descend(self.residual_optim, loss, self.residual, args.grad_clip)
+            polyak(self.target_residual, self.residual, args.tau)
+        return stats
+
+    # -- the checkpoint -----------------------------------------------------------------------------------
+    def finetuned_policy(self) -> HGARPolicy:
+        """The pretrained policy selecting with the critic; before the first update, the pretrained one."""
+        if self.updates == 0:
+            return self.policy
+        info = {"algo": "qc", "iterations": self.iteration, "env_steps": self.frames, "reward": self.args.reward,
+                "samples": self.args.samples, "critic_updates": self.updates}
+        return exported(self.policy, self.critic, self.residual, self.args.samples, {"finetune": info})
+
+    def checkpoint(self) -> None:
+        tmp = self.out / "checkpoint.tmp-finetune"
+        self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
+                                                      "command": "hgar finetune --algo qc (run.json holds its settings)"})
+        learned = {} if self.residual is None else {
+            "residual": self.residual.state_dict(), "target_residual": self.target_residual.state_dict(),
+            "residual_optim": self.residual_optim.state_dict()}
+        torch.save({"critic": self.critic.state_dict(), "target": self.target.state_dict(),
+                    "optim": self.optim.state_dict(), **learned, "torch_rng": torch.get_rng_state(),
+                    "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames),
+                    "updates": torch.tensor(self.updates), "episode_seeds": torch.as_tensor(self.seeds)}, tmp / STATE)
+        replace_dir(tmp, self.out / "checkpoint")
+
+    def load(self, state: dict) -> None:
+        self.critic.load_state_dict(state["critic"])
+        self.target.load_state_dict(state["target"])
+        self.optim.load_state_dict(state["optim"])
+        if self.residual is not None:
+            self.residual.load_state_dict(state["residual"])
+            self.target_residual.load_state_dict(state["target_residual"])
+            self.residual_optim.load_state_dict(state["residual_optim"])
+        torch.set_rng_state(state["torch_rng"])
+        self.iteration, self.frames, self.updates = int(state["iteration"]), int(state["frames"]), int(state["updates"])
+
+
+def setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> QCRun:
+    """The run from the pretrained checkpoint; a resumed run's critic comes from its state (``load``), its
+    policy from the pretrained checkpoint it started from (the saved one carries the critic too)."""
+    from finetune.chunk_env import ChunkEnv
+
+    if args.num_collectors != 1:
+        raise UserError("--algo qc collects in one process (its critic picks every chunk): use --num-collectors 1")
+    pretrained = Path(args.checkpoint) if args.resume else source
+    policy = HGARPolicy.from_pretrained(pretrained, device=device)
+    if policy.cfg.select_samples > 1:
+        raise UserError(f"{pretrained} already selects among {policy.cfg.select_samples} chunks with a critic; "
+                        "fine-tune the checkpoint it was made from")
+    if args.bank_strategy or args.bank_size:
+        policy.keep_bank(args.bank_strategy, args.bank_size)
+    probe = ChunkEnv(policy, args.task, args.reward, args.max_episode_steps)
+    stage_names = probe.stage_names
+    probe.close()
+    env_id = policy.cfg.env_id if args.task is None else hgar_env.env_id(args.task)
+    return QCRun(args, out, pretrained, policy, env_id, device, stage_names)
+
+
+def _descend(optim, loss, module, clip: float) -> None:
+    optim.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(module.parameters(), clip)
+    optim.step()
+
+
+def _save(rows, path: Path) -> None:
+    """``rows`` to ``path`` through a temporary file, so a file there is always whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(rows, tmp)
+    tmp.replace(path)

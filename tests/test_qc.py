@@ -1,0 +1,188 @@
+"""hgar finetune --algo qc: the chunk critic's targets, the residual and best-of-N, the mixed replay, the run."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from finetune.qc import MixedReplay, critic_loss, polyak, residual_loss
+from finetune.train import FinetuneArgs, train
+from hgar_policy.critic import ChunkCritic, ChunkResidual
+from hgar_policy.policy import HGARPolicy
+from test_finetune import tiny_policy
+
+F, C = 3, 4  # features and chunk widths of the bandits
+
+
+def rows(features, chunk, reward, terminated, next_features, next_candidates) -> TensorDict:
+    n = len(reward)
+    def t(x, dtype=torch.float32):
+        return torch.as_tensor(np.asarray(x), dtype=dtype)
+
+    return TensorDict({"features": t(features), "base": t(chunk), "chunk": t(chunk), "reward": t(reward),
+                       "terminated": t(terminated, torch.bool), "next_features": t(next_features),
+                       "next_candidates": t(next_candidates)}, [n])
+
+
+def fit(critic, batch, gamma=0.99, updates=600, residual=None):
+    torch.manual_seed(0)
+    target = ChunkCritic(critic.feature_dim, critic.chunk_dim, critic.members, critic.layers[0].weight.shape[-1])
+    target.load_state_dict(critic.state_dict())
+    optim = torch.optim.Adam(critic.parameters(), lr=3e-3)
+    for _ in range(updates):
+        loss, _ = critic_loss(critic, target, residual, batch, gamma)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        polyak(target, critic, 0.05)
+    return critic
+
+
+def test_the_ensemble_learns_a_two_chunk_bandits_rewards_and_bootstraps_the_best_next_chunk():
+    a, b = np.full(C, 0.5), np.full(C, -0.5)
+    s0, s1 = np.zeros(F), np.ones(F)
+    # at s1 two terminal chunks pay 1 and 0; from s0 one chunk leads to s1, paying nothing itself
+    batch = rows([s1, s1, s0], [a, b, a], [1.0, 0.0, 0.0], [True, True, False], [s1, s1, s1],
+                 [[a, b], [a, b], [a, b]])
+    critic = fit(ChunkCritic(F, C, members=4, width=32), batch)
+    with torch.no_grad():
+        q = critic(torch.as_tensor(np.stack([s1, s1, s0]), dtype=torch.float32),
+                   torch.as_tensor(np.stack([a, b, a]), dtype=torch.float32))
+    np.testing.assert_allclose(q.mean(0).numpy(), [1.0, 0.0, 0.99], atol=0.05)  # r, r, gamma max_j Q(s1, c_j)
+    assert float(q.std(0).max()) < 0.05  # every member, not only their mean
+    pick = critic.select(torch.as_tensor(s1[None], dtype=torch.float32),
+                         torch.as_tensor(np.stack([b, a])[None], dtype=torch.float32))
+    assert pick.tolist() == [1]  # the candidate worth more
+
+
+def test_the_residual_moves_each_chunk_towards_the_critics_higher_value_within_its_scale():
+    critic = ChunkCritic(F, C, members=2, width=16)
+    with torch.no_grad():  # a critic whose value rises with the chunk's first element only
+        for layer in critic.layers:
+            layer.weight.zero_()
+            layer.bias.zero_()
+        critic.layers[0].weight[:, F, 0] = 1.0
+        critic.layers[1].weight[:, 0, 0] = 1.0
+        critic.layers[2].weight[:, 0, 0] = 1.0
+        critic.norms[0].fill_(1.0)
+        critic.shifts[0].fill_(0.0)
+    residual = ChunkResidual(F, C, scale=0.1, width=16)
+    feats, base = torch.zeros(64, F), torch.rand(64, C) - 0.5
+    assert torch.equal(residual(feats, base), base)  # zero at the start: the base policy exactly
+    optim = torch.optim.Adam(residual.parameters(), lr=1e-2)
+    for _ in range(200):
+        loss = residual_loss(critic, residual, TensorDict({"features": feats, "base": base}, [64]))
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    moved = (residual(feats, base) - base).detach()
+    assert float(moved[:, 0].min()) > 0.09 and float(moved.abs().max()) <= 0.1 + 1e-6  # up to the scale, no further
+
+
+def test_each_batch_draws_its_demonstration_share():
+    def marked(n, value):
+        return rows(np.zeros((n, F)), np.zeros((n, C)), np.full(n, value), np.zeros(n, bool), np.zeros((n, F)),
+                    np.zeros((n, 2, C)))
+
+    replay = MixedReplay(marked(100, 1.0), capacity=1000, batch=64, demo_share=0.25)
+    assert float(replay.sample()["reward"].mean()) == 1.0  # no online chunk yet: all from the demonstrations
+    replay.extend(marked(500, 0.0))
+    for _ in range(5):
+        assert int(replay.sample()["reward"].sum()) == 16  # 25 % of 64, every batch
+    with pytest.raises(ValueError, match=r"demo_share must lie in \[0, 1\]"):
+        MixedReplay(marked(4, 1.0), 10, 4, 1.5)
+
+
+def test_best_of_n_runs_the_sampled_chunk_the_critic_values_most():
+    base = tiny_policy()
+    cfg = base.cfg.replace(select_samples=8, critic_members=2, critic_width=16)
+    policy = HGARPolicy(cfg, base.normalizer)
+    policy.load_state_dict({**base.state_dict(), **{k: v for k, v in policy.state_dict().items() if k.startswith("critic.")}})
+    chunk_dim = cfg.n_action_steps * cfg.action_dim
+    # a bandit at every state: the value of a chunk is its mean x action; the critic learns it from samples
+    chunks = torch.rand(512, chunk_dim) * 2 - 1
+    feats = torch.rand(512, policy.critic.feature_dim) * 2 - 1
+    reward = chunks.view(512, -1, 2)[:, :, 0].mean(1)
+    batch = rows(feats, chunks, reward, np.ones(512, bool), feats, chunks[:, None])
+    fit(policy.critic, batch, updates=400)
+    obs = np.full(20, 256.0, np.float32)
+
+    def mean_x(p, seed):
+        p.seed([seed])
+        return float(np.mean(p.predict_action_chunk(obs)[: cfg.n_action_steps, 0]))
+
+    picked = [mean_x(policy.eval(), s) for s in range(20)]
+    plain = [mean_x(base, s) for s in range(20)]
+    # the same first sample of each seed is among the 8 the critic chose from: never a worse pick than it
+    assert np.mean(picked) > np.mean(plain) + 5.0 and sum(p >= q - 1e-3 for p, q in zip(picked, plain)) >= 18
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    from hgar_env.data.collect import collect
+
+    out = tmp_path_factory.mktemp("qc") / "demos.zarr"
+    collect("pusht", 2, out, progress=False)
+    return out
+
+
+def qc_args(tmp_path, dataset, **kw):
+    return FinetuneArgs(**{**dict(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), algo="qc", iterations=2,
+                                  frames_per_batch=8, num_envs=2, critic_warmup=1, eval_every=2, eval_episodes=2,
+                                  max_episode_steps=24, progress=False, demos=str(dataset), utd=1.0, batch_size=16,
+                                  critic_members=2, critic_width=16, samples=2), **kw})
+
+
+def test_a_qc_run_writes_a_policy_that_corrects_and_picks_and_resumes_with_its_replay(tmp_path, demos):
+    from hgar_policy.evaluation.evaluate import evaluate
+
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    args = qc_args(tmp_path, demos)
+    result = train(args)
+    assert result["stopped"] == "done" and result["iterations"] == 2
+    loaded = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")
+    cfg = loaded.cfg
+    assert (cfg.select_samples, cfg.critic_members, cfg.residual_scale) == (2, 2, 0.1)
+    assert cfg.extra["finetune"]["algo"] == "qc" and cfg.extra["finetune"]["critic_updates"] == 16  # utd 1 x 16 chunks
+    pretrained = HGARPolicy.from_pretrained(tmp_path / "pre")
+    same = {k: v for k, v in pretrained.state_dict().items()}
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in same.items())  # the refiner untouched
+    assert evaluate(loaded, "pusht", 1, videos=0, progress=False, max_episode_steps=8)["metrics"]["episodes"] == 1
+    with open(tmp_path / "ft" / "log.csv", newline="") as f:
+        log = list(csv.DictReader(f))
+    assert [r["train/greedy"] for r in log[1:]] == ["1", "1"] and float(log[-1]["train/demo_rows"]) == 8  # half of 16
+    assert all(float(r[k]) >= 0 for r in log[1:] for k in ("time/collect_s", "time/update_s"))
+    replay = tmp_path / "ft" / "replay"
+    demo_rows = torch.load(replay / "demos.pt", weights_only=False)
+    assert len(demo_rows) > 10 and bool(demo_rows["terminated"].any())  # both demonstrations, ending in success
+    online = [torch.load(replay / f"iter_{i:04d}.pt", weights_only=False) for i in (1, 2)]
+    assert [len(o) for o in online] == [8, 8]
+    # resumed: the replay it stopped with (demonstrations and both iterations' chunks) and its critic
+    from finetune.qc_run import setup
+    from finetune.train import _with_recipe
+
+    resumed = FinetuneArgs(**{**vars(args), "iterations": 3, "resume": True})
+    result = train(resumed)
+    assert result["iterations"] == 3
+    run = setup(_with_recipe(resumed, tmp_path / "pre"), tmp_path / "ft", tmp_path / "ft" / "checkpoint", "cpu")
+    run.load(torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True))
+    run.prepare()
+    assert len(run.replay.online) == 24 and len(run.replay.demos) == len(demo_rows) and run.updates == 24
+
+
+def test_qc_refuses_what_it_cannot_run(tmp_path, demos):
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    with pytest.raises(ValueError, match="--num-collectors 1"):
+        train(qc_args(tmp_path, demos, num_collectors=2))
+    with pytest.raises(ValueError, match="give --samples 2 or more"):
+        train(qc_args(tmp_path, demos, residual_scale=0.0, samples=1, out=str(tmp_path / "b")))
+    with pytest.raises(FileNotFoundError, match="no demonstrations at"):
+        train(qc_args(tmp_path, demos, demos=str(tmp_path / "none.zarr"), out=str(tmp_path / "c")))
+    other = tmp_path / "aloha.zarr"
+    from hgar_env.data.collect import collect
+
+    collect("aloha-mouse", 1, other, progress=False)
+    with pytest.raises(ValueError, match="holds HGAR-AlohaMouse-v0 demonstrations"):
+        train(qc_args(tmp_path, demos, demos=str(other), out=str(tmp_path / "d")))
