@@ -25,7 +25,7 @@ import torch
 import hgar_env
 from finetune.qc import (CandidateActor, MixedReplay, critic_loss, demo_transitions, exported, make_critic, make_residual,
                          polyak, residual_loss)
-from finetune.train import LOG_COLUMNS, STATE, Run, FinetuneArgs
+from finetune.run import LOG_COLUMNS, STATE, Run
 from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.runs import replace_dir
@@ -165,7 +165,7 @@ class QCRun(Run):
         self.iteration, self.frames, self.updates = int(state["iteration"]), int(state["frames"]), int(state["updates"])
 
 
-def setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> QCRun:
+def setup(args, out: Path, source: Path, device: str) -> QCRun:
     """The run from the pretrained checkpoint; a resumed run's critic comes from its state (``load``), its
     policy from the pretrained checkpoint it started from (the saved one carries the critic too)."""
     from finetune.chunk_env import ChunkEnv

@@ -26,7 +26,7 @@ class Recipe:
 # per iteration over 16 envs: the one of six PushT recipes whose training rollouts improved
 PUSHT = Recipe(
     name="pusht-k3-floor0.02",
-    settings=dict(algo="dppo", reward="progress", gamma=0.99, lmbda=0.9, critic_lr=1e-3, frames_per_batch=1024, num_envs=16, minibatch=256,
+    settings=dict(algo="dppo", iterations=100, reward="progress", gamma=0.99, lmbda=0.9, critic_lr=1e-3, frames_per_batch=1024, num_envs=16, minibatch=256,
                   epochs=4, actor_lr=2e-5, clip_epsilon=0.01, eta=0.0, min_std=0.02, ft_steps=3, explore_frozen=False,
                   critic_warmup=5, eval_every=20),
     evidence="PushT: 70 % -> 86 % (74-93) after 3.06M env steps (86 min); 30 minutes end inside the base's interval",
@@ -61,8 +61,8 @@ GENERIC = Recipe(name="generic (PushT's, not measured on this task)", settings=d
 # RLPD's critic and replay; sized so that its updates cost less than the collection they learn from
 QC = Recipe(
     name="qc-residual0.1-n1-utd0.5",
-    settings=dict(algo="qc", reward="progress", gamma=0.99, frames_per_batch=256, num_envs=16, critic_warmup=4,
-                  eval_every=10, samples=1, residual_scale=0.1, explore=0.3, utd=0.5, demo_share=0.5,
+    settings=dict(algo="qc", iterations=2000, reward="progress", gamma=0.99, frames_per_batch=256, num_envs=16, critic_warmup=10,
+                  eval_every=40, samples=1, residual_scale=0.1, explore=0.3, utd=0.5, demo_share=0.5,
                   critic_members=10, critic_width=128, batch_size=256, tau=0.005, critic_lr=3e-4, actor_lr=3e-4),
     evidence="not measured yet on any task: Q-chunking's and RLPD's published settings, sized for this CPU",
 )

@@ -36,10 +36,9 @@ from tqdm import tqdm
 import hgar_env
 from finetune.chunk_env import BankEncoder, ChunkEnv
 from finetune.recipes import EVIDENCE, recipe_for
+from finetune.run import LOG_COLUMNS, STATE, Run
 from hgar_env.errors import MissingInputError, UserError
-from hgar_env.seeds import FINETUNE
 from hgar_policy.config import HGARConfig
-from hgar_policy.evaluation.evaluate import evaluate
 from hgar_policy.evaluation.report import figure
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.precision import autocast_dtype
@@ -50,17 +49,10 @@ from hgar_policy.train import stream_seed
 # torchrl (and finetune.dppo, built on it) and TensorBoard load when a run starts, inside the functions
 # that use them, so that `hgar finetune --help` does not wait for them
 
-STATE = "finetune_state.pt"
-BEST = "selection.json"  # in best/: the iteration it holds and what chose it
 # settings a resumed run may change: budgets, evaluation cadence and display
 RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "iterations", "eval_every", "progress"}
 # options removed once measured to give nothing (docs/results.md), with the value that turned each off
 REMOVED_OPTIONS = {"clip_base": None, "step_discount": 1.0, "reward_scale": False}
-LOG_COLUMNS = ["iteration", "time/elapsed_s", "train/env_steps", "train/chunks", "train/episodes",
-               "train/success_rate", "train/return", "train/reward_per_chunk", "train/kl", "train/clip_fraction",
-               "train/value_mse", "train/value_ev", "eval/success_rate", "eval/score",
-               # where each iteration's wall time goes: collecting its chunks, the PPO update, the evaluation
-               "time/collect_s", "time/update_s", "time/eval_s"]
 
 
 @dataclass
@@ -81,8 +73,8 @@ class FinetuneArgs:
     """dppo: PPO on the refiner's denoising chain; qc: an off-policy chunk critic picks the best of N refiner chunks (default: the task's recipe)"""
     reward: Literal["success", "dense", "progress"] | None = None
     """success: 1 when the chunk succeeds; dense: the env's reward summed; progress: the change of the task's progress, plus 1 on success (default: the recipe's)"""
-    iterations: int = 100
-    """iterations (collect, then update)"""
+    iterations: int | None = None
+    """iterations (collect, then update) (default: the recipe's)"""
     minutes: float | None = None
     """stop early, with a checkpoint, before an iteration that would end past this many minutes of wall time"""
     frames_per_batch: int | None = None
@@ -208,10 +200,6 @@ class FinetuneArgs:
         return filled, recipe
 
 
-# the episode seeds of fine-tuning's env slots (hgar_env.seeds): far from evaluation's and the demonstrations'
-SEED_BASE = FINETUNE
-
-
 def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[int], stride: int,
              max_episode_steps=None, bank: tuple[str | None, int | None] = (None, None)):
     """A torchrl env of chunk envs (serial), one per first seed; env j plays first_seeds[j], then + stride
@@ -231,64 +219,6 @@ def make_env(checkpoint: str, task: str | None, reward: str, first_seeds: list[i
         return env
 
     return TransformedEnv(SerialEnv(len(first_seeds), [lambda f=f: one(f) for f in first_seeds]), RewardSum())
-
-
-class Run:
-    """What every fine-tuning method's run keeps: its settings, directories, policy, counters and env
-    slots' episode seeds, its in-run evaluations and ``best/``. A method's run adds its learner and
-    ``finetuned_policy``, ``checkpoint`` and ``load``."""
-
-    def __init__(self, args, out, source, policy, env_id, device, stage_names=()):
-        self.args, self.out, self.source, self.policy, self.env_id, self.device = args, out, source, policy, env_id, device
-        self.stage_names = tuple(stage_names)  # an ALOHA task's stages: each gets its columns in the log
-        self.iteration, self.frames = 0, 0
-        slots = args.num_collectors * args.num_envs
-        # each env slot's next episode seed (the one it is playing, if unfinished): a resumed run starts there
-        self.seeds = SEED_BASE * (args.seed + 1) + np.arange(slots)
-
-    def note_seeds(self, batch) -> None:
-        """After collecting ``batch`` (slots, T): each slot's episode at its end, or the next if it ended."""
-        seed = batch["next", "episode_seed"].reshape(len(self.seeds), -1)[:, -1].cpu().numpy().astype(np.int64)
-        ended = batch["next", "done"].reshape(len(self.seeds), -1)[:, -1].cpu().numpy().astype(np.int64)
-        self.seeds = seed + ended * len(self.seeds)
-
-    def finetuned_policy(self) -> HGARPolicy:
-        raise NotImplementedError
-
-    def keep_if_best(self, metrics: dict) -> None:
-        """After an in-run evaluation: save the policy as ``best/`` when it beats every earlier one of this
-        run (the pretrained policy's, at iteration 0, included) on ``selection_key``. The evaluations' seeds
-        (from 100,000) are the ones the checkpoint is chosen on: report on others."""
-        key, kept = selection_key(metrics), self.best()
-        if kept is not None and key <= tuple(kept["key"]):
-            return
-        tmp = self.out / "best.tmp-finetune"
-        self.finetuned_policy().save_pretrained(tmp, {"pretrained checkpoint": str(self.source),
-                                                      "command": "hgar finetune: its in-run evaluations' best"})
-        (tmp / BEST).write_text(json.dumps({"iteration": self.iteration, "env_steps": self.frames, "key": list(key),
-                                            "success_rate": metrics["success_rate"],
-                                            "episodes": self.args.eval_episodes}, indent=1))
-        replace_dir(tmp, self.out / "best")
-
-    def best(self) -> dict | None:
-        """What ``best/`` holds (its iteration, env steps, selection key), or None before any evaluation."""
-        path = self.out / "best" / BEST
-        return json.loads(path.read_text()) if path.exists() else None
-
-    def resume_seeds(self, state: dict) -> None:
-        """The episode seeds each env slot of the resumed run stopped at (before its collector is made)."""
-        seeds = state["episode_seeds"].numpy().astype(np.int64)
-        if len(seeds) != len(self.seeds):
-            raise UserError(f"the run collected on {len(seeds)} envs; --num-envs x --num-collectors must stay "
-                            f"{len(seeds)} to resume it")
-        self.seeds = seeds
-
-    def evaluate(self) -> dict:
-        args = self.args
-        res = evaluate(self.finetuned_policy(), self.env_id, args.eval_episodes, num_envs=args.eval_envs, videos=0,
-                       progress=False, device=self.device, out=self.out / "evals" / f"iter_{self.iteration:04d}",
-                       max_episode_steps=args.max_episode_steps)
-        return res["metrics"]
 
 
 class _Run(Run):
@@ -551,23 +481,8 @@ def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
     return filled
 
 
-def train(args: FinetuneArgs) -> dict:
-    """Fine-tune as ``args`` says; returns how the run stopped, its iterations, env steps and minutes, and
-    what ``best/`` holds (``_Run.best``).
-
-    Raises ValueError for a checkpoint or run directory that does not fit (before any work), and
-    KeyboardInterrupt, with what was kept as its message, on Ctrl-C.
-    """
-    import torchrl  # noqa: F401  its first import sets its logger to INFO: import it before quietening it
-
-    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines (colour codes) would fill every log
-    start = time.perf_counter()
-    out = Path(args.out)
-    source = out / "checkpoint" if args.resume else Path(args.checkpoint)
-    if not (source / "config.json").exists():
-        raise MissingInputError(f"no H-GAR checkpoint at {source} (--checkpoint)")
-    args = _with_recipe(args, source)
-    start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES, REMOVED_OPTIONS)
+def _start(args: FinetuneArgs, out: Path, source: Path):
+    """The method's run (a resumed one's state restored) and its collector; writes ``run.json``."""
     device = "cuda" if torch.cuda.is_available() else "cpu"
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -588,6 +503,27 @@ def train(args: FinetuneArgs) -> dict:
     (out / "run.json").write_text(json.dumps({"args": asdict(args), "source": str(source), "env_id": run.env_id,
                                               "git_revision": git_revision(), "device": device,
                                               "autocast": str(getattr(run.actor, "autocast", None))}, indent=1))
+    return run, collector
+
+
+def train(args: FinetuneArgs) -> dict:
+    """Fine-tune as ``args`` says; returns how the run stopped, its iterations, env steps and minutes, and
+    what ``best/`` holds (``_Run.best``).
+
+    Raises ValueError for a checkpoint or run directory that does not fit (before any work), and
+    KeyboardInterrupt, with what was kept as its message, on Ctrl-C.
+    """
+    import torchrl  # noqa: F401  its first import sets its logger to INFO: import it before quietening it
+
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines (colour codes) would fill every log
+    start = time.perf_counter()
+    out = Path(args.out)
+    source = out / "checkpoint" if args.resume else Path(args.checkpoint)
+    if not (source / "config.json").exists():
+        raise MissingInputError(f"no H-GAR checkpoint at {source} (--checkpoint)")
+    args = _with_recipe(args, source)
+    start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES, REMOVED_OPTIONS)
+    run, collector = _start(args, out, source)
     log = _Log(args, run, start, run.columns)
     result, eval_s = {"stopped": "done"}, 0.0  # eval_s: the last evaluation's seconds
     try:
@@ -632,16 +568,6 @@ def train(args: FinetuneArgs) -> dict:
         collector.shutdown()
     return {**result, "iterations": run.iteration, "env_steps": run.frames,
             "minutes": round((time.perf_counter() - start) / 60, 1), "best": run.best()}
-
-
-def selection_key(metrics: dict) -> tuple[float, float]:
-    """What ``best/`` is chosen by: the success rate, then PushT's mean score or an ALOHA task's mean
-    stage completion (the partial progress), larger is better."""
-    rates = metrics.get("stage_rates") or {}
-    second = metrics.get("score")
-    if second is None:
-        second = float(np.mean(list(rates.values()))) if rates else 0.0
-    return float(metrics["success_rate"]), float(second)
 
 
 def _evaluates(args: FinetuneArgs, iteration: int) -> bool:

@@ -27,6 +27,8 @@ from hgar_app.budgets import DEMO_SECONDS, RATES, budget_of, family
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 STATE_FILE = "quickstart.json"
+# what the report and the stage lines call each fine-tuning method (hgar finetune --algo)
+METHODS = {"dppo": "DPPO (the refiner's chain)", "qc": "qc (a chunk critic and residual over the frozen refiner)"}
 
 
 @dataclass
@@ -77,14 +79,15 @@ def stage_args(task: str, budget: str, out: Path):
     # float32 (amp off): the README's quickstart figures were measured so, and a step budget reproduces them
     pre = TrainArgs(task=task, data=str(out / "demos.zarr"), out=str(out / "pretrain"), obs_mode="lowdim",
                     steps=b.pretrain_steps, val_every=max(1, b.pretrain_steps // 4), amp=False)
-    # the task's fine-tuning recipe (finetune.recipes), sized to the budget: its iterations, chunks and envs,
-    # and no more critic-only iterations than a quarter of them
+    # the task's fine-tuning recipe (finetune.recipes: its winning method), sized to the budget: its
+    # iterations, chunks and envs, and no more critic-only iterations than a quarter of them
     recipe = recipe_for(hgar_env.env_id(task)).settings
+    sized = dict(minibatch=min(b.ft_chunks, recipe["minibatch"])) if recipe["algo"] == "dppo" else \
+        dict(demos=str(out / "demos.zarr"))
     ft = FinetuneArgs(checkpoint=str(out / "pretrain" / "checkpoint"), task=task, out=str(out / "finetune"),
-                      iterations=b.ft_iterations, frames_per_batch=b.ft_chunks, num_envs=b.ft_envs, eval_every=0,
-                      minibatch=min(b.ft_chunks, recipe["minibatch"]),
-                      critic_warmup=min(recipe["critic_warmup"], b.ft_iterations // 4),
-                      max_episode_steps=b.eval_max_steps, amp=False)
+                      algo=recipe["algo"], iterations=b.ft_iterations, frames_per_batch=b.ft_chunks, num_envs=b.ft_envs,
+                      eval_every=0, critic_warmup=min(recipe["critic_warmup"], b.ft_iterations // 4),
+                      max_episode_steps=b.eval_max_steps, amp=False, **sized)
     ev = dict(episodes=b.eval_episodes, num_envs=2, videos=1, max_episode_steps=b.eval_max_steps)
     return pre, ft, ev
 
@@ -122,7 +125,7 @@ def run(task: str = "pusht", budget: str = "default", out: str | Path | None = N
               pre_ckpt, ("eval_pretrained", "finetune")),
         Stage("eval_pretrained", f"evaluate the pretrained policy ({b.eval_episodes} seeds)",
               lambda: evaluate_stage(pre_ckpt, task, out / "eval_pretrained", ev_kw), out / "eval_pretrained" / "results.json"),
-        Stage("finetune", f"fine-tune the refiner with DPPO ({iterations} of {b.ft_chunks} chunks)", lambda: train_stage(ft),
+        Stage("finetune", f"fine-tune with {METHODS[ft.algo]} ({iterations} of {b.ft_chunks} chunks)", lambda: train_stage(ft),
               ft_ckpt, ("eval_finetuned",)),
         Stage("eval_finetuned", f"evaluate the fine-tuned policy ({b.eval_episodes} seeds)",
               lambda: evaluate_stage(ft_ckpt, task, out / "eval_finetuned", ev_kw), out / "eval_finetuned" / "results.json"),
@@ -149,13 +152,13 @@ def _plot_pretrain(log_csv: Path, out_png: Path) -> Path:
     return out_png
 
 
-def _metrics_table(before: dict, after: dict) -> list[str]:
+def _metrics_table(before: dict, after: dict, algo: str = "dppo") -> list[str]:
     """Success, score and length before and after fine-tuning, then each stage's rate where the task has
     stages (ALOHA's, in order, each counted with every earlier one done)."""
     stages = list(before["metrics"].get("stage_rates", {}))
     head = "| policy | success rate (95% CI) | score | mean length |" + "".join(f" {s} |" for s in stages)
     lines = [head, "|---" * (4 + len(stages)) + "|"]
-    for name, r in (("pretrained (imitation)", before), ("fine-tuned (DPPO)", after)):
+    for name, r in (("pretrained (imitation)", before), (f"fine-tuned ({algo})", after)):
         m = r["metrics"]
         lo, hi = m["success_ci95"]
         score = f"{m['score']:.3f}" if "score" in m else "-"
@@ -190,12 +193,13 @@ def write_report(out: Path, task: str, budget: str) -> Path:
                   f"({b.demos} demonstrations, {b.pretrain_steps} pretraining steps, {b.eval_episodes} evaluation "
                   f"episodes cut at {b.eval_max_steps} steps); `hgar quickstart` runs the real budget.", ""]
     plural = "s" if b.ft_iterations != 1 else ""
+    algo = json.loads((out / "finetune" / "run.json").read_text())["args"]["algo"]
     limit = b.eval_max_steps or before["max_episode_steps"]
     cap = f"the smoke budget's {limit}" if b.eval_max_steps else f"the env's {limit}"
     lines += [f"Budget: {b.demos} expert demonstrations, {b.pretrain_steps} pretraining steps (tiny preset, low-dim), "
-              f"{b.ft_iterations} DPPO iteration{plural} of {b.ft_chunks} chunks, {b.eval_episodes} evaluation seeds from "
+              f"{b.ft_iterations} {algo} iteration{plural} of {b.ft_chunks} chunks, {b.eval_episodes} evaluation seeds from "
               f"{before['seeds']['start']} before and after, episodes of at most {limit} steps ({cap}).", "",
-              *_metrics_table(before, after), "", "Run by stage, in minutes of this machine:", "",
+              *_metrics_table(before, after, algo), "", "Run by stage, in minutes of this machine:", "",
               *_time_table(out), "", f"- before: {summary_line(before)}", f"- after: {summary_line(after)}", "",
               "What these numbers can show: how this budget's policy does on these seeds, with the 95 % "
               "(Wilson) interval of its success rate. What they cannot: a difference whose intervals overlap "

@@ -617,7 +617,7 @@ def test_best_holds_the_policy_of_the_best_in_run_evaluation_and_survives_a_resu
 
 
 def test_the_selection_key_is_success_then_score_or_the_stages_done():
-    from finetune.train import selection_key
+    from finetune.run import selection_key
 
     assert selection_key({"success_rate": 0.6, "score": 0.9}) == (0.6, 0.9)
     assert selection_key({"success_rate": 0.6, "stage_rates": {"a": 1.0, "b": 0.5}}) == (0.6, 0.75)

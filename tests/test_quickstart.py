@@ -18,7 +18,7 @@ def test_smoke_budget_runs_says_so_and_reuses_its_own_stages(tmp_path, capsys):
     assert f"next: open {out / 'report.md'}" in printed
     report = (out / "report.md").read_text()
     assert "**A smoke run**" in report and "Its numbers mean nothing" in report
-    assert "| pretrained (imitation) |" in report and "| fine-tuned (DPPO) |" in report
+    assert "| pretrained (imitation) |" in report and "| fine-tuned (dppo) |" in report
     assert "![pretrain_loss](pretrain_loss.png)" in report and "eval_pretrained/prediction.png" in report
     assert "(no fine-tuning curve: the run has 1 iteration)" in report and not (out / "finetune_curve.png").exists()
     assert "episodes of at most 24 steps (the smoke budget's 24)" in report
