@@ -25,7 +25,7 @@ def main(argv=None) -> None:
     kw = dict(videos=0, max_episode_steps=args.max_steps, num_envs=2)
     before = evaluate(args.checkpoint, episodes=args.episodes, out=f"{args.out}/eval_before", **kw)
     try:
-        train(FinetuneArgs(checkpoint=args.checkpoint, out=args.out, iterations=args.iterations, overwrite=args.overwrite,
+        train(FinetuneArgs(algo="dppo", checkpoint=args.checkpoint, out=args.out, iterations=args.iterations, overwrite=args.overwrite,
                            frames_per_batch=args.frames_per_batch, eval_every=0, max_episode_steps=args.max_steps))
     except ValueError as err:  # e.g. --out already holds a run
         raise SystemExit(f"dppo_finetune.py: {err}") from None

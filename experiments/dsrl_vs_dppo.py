@@ -54,7 +54,7 @@ def plot(runs: dict[str, Path], out_png: Path) -> None:
 
 
 def run_dppo(checkpoint: str, minutes: float, eval_episodes: int, out: Path) -> None:
-    cmd = [sys.executable, "-m", "hgar_app.cli", "finetune", "--checkpoint", checkpoint, "--minutes", str(minutes),
+    cmd = [sys.executable, "-m", "hgar_app.cli", "finetune", "--checkpoint", checkpoint, "--algo", "dppo", "--minutes", str(minutes),
            "--iterations", "100000", "--eval-episodes", str(eval_episodes), "--out", str(out), "--no-progress"]
     subprocess.run(cmd, check=True)
 

@@ -57,20 +57,36 @@ ALOHA = Recipe(
 GENERIC = Recipe(name="generic (PushT's, not measured on this task)", settings=dict(PUSHT.settings),
                  evidence="none on this task: PushT's recipe, " + PUSHT.evidence)
 
-# best-of-N over the refiner's chunks with an off-policy chunk critic (finetune.qc): Q-chunking's actor,
-# RLPD's critic and replay; sized so that its updates cost less than the collection they learn from
+# an off-policy chunk critic and a residual over the frozen refiner (finetune.qc): ResFiT's residual,
+# Q-chunking's chunk critic, RLPD's critic and replay; sized so that its updates cost no more than the
+# collection they learn from
 QC = Recipe(
     name="qc-residual0.1-n1-utd0.5",
-    settings=dict(algo="qc", iterations=2000, reward="progress", gamma=0.99, frames_per_batch=256, num_envs=16, critic_warmup=10,
-                  eval_every=40, samples=1, residual_scale=0.1, explore=0.3, utd=0.5, demo_share=0.5,
+    settings=dict(algo="qc", iterations=2000, reward="progress", gamma=0.99, frames_per_batch=256, num_envs=16,
+                  critic_warmup=10, eval_every=40, samples=1, residual_scale=0.1, explore=0.3, utd=0.5, demo_share=0.5,
                   critic_members=10, critic_width=128, batch_size=256, tau=0.005, critic_lr=3e-4, actor_lr=3e-4),
-    evidence="not measured yet on any task: Q-chunking's and RLPD's published settings, sized for this CPU",
+    evidence="PushT: 48 % -> 91 % (84-95) in 30 min, 647k env steps, from a 30-minute checkpoint",
+    tasks=("HGAR-PushT-v0",),
 )
 
-RECIPES = {(recipe.settings["algo"], task): recipe for recipe in (PUSHT, PUSHT_M, ALOHA) for task in recipe.tasks}
-GENERIC_OF = {"dppo": GENERIC, "qc": QC}
-# each task's method when --algo is not given: the one measured to gain most there
-WINNER = {task: "dppo" for (_, task) in RECIPES}
+# PushT's with the residual 4 x smaller, as DPPO's std floor is on ALOHA: joint targets tolerate far less
+# than PushT's agent target
+QC_ALOHA = Recipe(
+    name="aloha-qc-residual0.025",
+    settings={**QC.settings, "residual_scale": 0.025},
+    evidence="not measured yet: PushT's qc recipe with the residual's bound scaled as DPPO's floor is",
+    tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
+)
+
+RECIPES = {(recipe.settings["algo"], task): recipe for recipe in (PUSHT, PUSHT_M, ALOHA, QC, QC_ALOHA)
+           for task in recipe.tasks}
+# a task without a measured recipe for a method gets that method's generic one: PushT's
+GENERIC_QC = Recipe(name="generic qc (PushT's, not measured on this task)", settings=dict(QC.settings),
+                    evidence="none on this task: PushT's qc recipe, " + QC.evidence)
+GENERIC_OF = {"dppo": GENERIC, "qc": GENERIC_QC}
+# each task's method when --algo is not given: the one measured to gain most there (docs/finetuning.md);
+# PushT-M and ALOHA keep DPPO until qc is measured there
+WINNER = {**{task: "dppo" for (_, task) in RECIPES}, "HGAR-PushT-v0": "qc"}
 ALGOS = tuple(GENERIC_OF)
 
 

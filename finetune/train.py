@@ -1,6 +1,11 @@
-"""``hgar finetune``: DPPO fine-tuning of an H-GAR checkpoint's refiner from environment rewards.
+"""``hgar finetune``: fine-tuning an H-GAR checkpoint from environment rewards, the loop of both methods.
 
     hgar finetune --checkpoint runs/pretrain/pusht-lowdim/checkpoint --minutes 60
+
+``--algo`` picks the method (default: the task's recipe's): ``qc`` (``finetune.qc``: an off-policy chunk
+critic and a residual over the frozen refiner; its run is ``finetune.qc_run.QCRun``) or ``dppo``, below.
+Both run in this loop: collect with torchrl's collector, ``run.update``, log, evaluate, checkpoint.
+What follows is DPPO's.
 
 Top to bottom: set-up (seed, policy, actor and critic, chunk envs, torchrl collector, GAE, replay buffer,
 loss, optimisers), then per iteration: collect ``frames_per_batch`` chunks, compute advantages (GAE
@@ -70,7 +75,7 @@ class FinetuneArgs:
     out: str | None = None
     """run directory (default: runs/finetune/<the checkpoint's run>)"""
     algo: Literal["dppo", "qc"] | None = None
-    """dppo: PPO on the refiner's denoising chain; qc: an off-policy chunk critic picks the best of N refiner chunks (default: the task's recipe)"""
+    """dppo: PPO on the refiner's denoising chain; qc: an off-policy chunk critic and a residual over the frozen refiner (default: the task's recipe)"""
     reward: Literal["success", "dense", "progress"] | None = None
     """success: 1 when the chunk succeeds; dense: the env's reward summed; progress: the change of the task's progress, plus 1 on success (default: the recipe's)"""
     iterations: int | None = None

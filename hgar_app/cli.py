@@ -41,7 +41,7 @@ COMMANDS = {
     "eval": ("hgar_policy.evaluation.evaluate", "EvalArgs", "cli",
              "closed-loop evaluation of a policy over fixed seeds, with a report"),
     "compare": ("hgar_policy.evaluation.report", "CompareArgs", "cli", "one table and bar plot of several evaluation runs"),
-    "finetune": ("finetune.train", "FinetuneArgs", "cli", "RL fine-tuning (DPPO) of a checkpoint's refiner from rewards"),
+    "finetune": ("finetune.train", "FinetuneArgs", "cli", "RL fine-tuning of a checkpoint from rewards (qc or DPPO, per-task recipe)"),
     "merge": ("hgar_env.data.merge", "MergeArgs", "cli", "several demonstration datasets pooled into one (PushT's into PushT-M's)"),
     "export": ("hgar_env.data.export", "ExportArgs", "cli", "a dataset in a community format (Minari, LeRobot)"),
     "import": ("hgar_env.data.lerobot_format", "ImportArgs", "import_cli", "a LeRobotDataset as one of our datasets"),

@@ -27,6 +27,7 @@ from hgar_app.budgets import DEMO_SECONDS, RATES, budget_of, family
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 STATE_FILE = "quickstart.json"
+QUICKSTART_ALGO = "dppo"  # the fine-tuning method its budgets were measured with
 # what the report and the stage lines call each fine-tuning method (hgar finetune --algo)
 METHODS = {"dppo": "DPPO (the refiner's chain)", "qc": "qc (a chunk critic and residual over the frozen refiner)"}
 
@@ -79,9 +80,10 @@ def stage_args(task: str, budget: str, out: Path):
     # float32 (amp off): the README's quickstart figures were measured so, and a step budget reproduces them
     pre = TrainArgs(task=task, data=str(out / "demos.zarr"), out=str(out / "pretrain"), obs_mode="lowdim",
                     steps=b.pretrain_steps, val_every=max(1, b.pretrain_steps // 4), amp=False)
-    # the task's fine-tuning recipe (finetune.recipes: its winning method), sized to the budget: its
-    # iterations, chunks and envs, and no more critic-only iterations than a quarter of them
-    recipe = recipe_for(hgar_env.env_id(task)).settings
+    # the task's DPPO recipe (finetune.recipes), sized to the budget: its iterations, chunks and envs, and
+    # no more critic-only iterations than a quarter of them. DPPO, not each task's winning method: the
+    # budgets were measured with it, and qc's are not measured yet (docs/finetuning.md)
+    recipe = recipe_for(hgar_env.env_id(task), QUICKSTART_ALGO).settings
     sized = dict(minibatch=min(b.ft_chunks, recipe["minibatch"])) if recipe["algo"] == "dppo" else \
         dict(demos=str(out / "demos.zarr"))
     ft = FinetuneArgs(checkpoint=str(out / "pretrain" / "checkpoint"), task=task, out=str(out / "finetune"),

@@ -288,7 +288,7 @@ def test_short_finetune_run_writes_a_loadable_checkpoint(tmp_path, collectors):
     from hgar_policy.evaluation.evaluate import evaluate
 
     tiny_policy().save_pretrained(tmp_path / "pre")
-    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
+    args = FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
                         num_envs=2, num_collectors=collectors, epochs=1, minibatch=4, critic_warmup=1, eval_every=2,
                         eval_episodes=2, max_episode_steps=24, progress=False, reward="dense")
     if collectors > 1 and not _atomic_weight_sync():  # torchrl 0.14 (LeRobot's venv): refused, by name
@@ -322,7 +322,7 @@ def test_same_seed_gives_the_same_fine_tuned_weights(tmp_path):
     tiny_policy().save_pretrained(tmp_path / "pre")
 
     def run(name, seed):
-        train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / name), iterations=2,
+        train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / name), iterations=2,
                            frames_per_batch=8, num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0,
                            max_episode_steps=24, progress=False, reward="dense", seed=seed))
         weights = load_file(tmp_path / name / "checkpoint" / "model.safetensors")
@@ -343,7 +343,7 @@ def test_non_finite_reward_stops_with_the_last_good_checkpoint(tmp_path, monkeyp
 
     tiny_policy().save_pretrained(tmp_path / "pre")
     monkeypatch.setattr(PushTEnv, "_reward", lambda self, cov: math.nan)
-    result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2,
+    result = train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2,
                                 frames_per_batch=4, num_envs=1, eval_every=0, max_episode_steps=16, progress=False))
     assert result["stopped"].startswith("error: the env returned a non-finite reward")
     HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")  # the one written before the first iteration
@@ -372,14 +372,14 @@ def test_sb3_residual_env_passes_check_env_and_zero_residual_is_the_policy():
 
 def test_finetune_logs_carry_no_torchrl_info_lines_and_refuse_a_used_directory(tmp_path):
     tiny_policy().save_pretrained(tmp_path / "pre")
-    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=4,
+    args = FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=4,
                         num_envs=1, eval_every=0, max_episode_steps=16, progress=False)
     # in a fresh interpreter, as `hgar finetune` runs: there torchrl is first imported inside train()
     import subprocess
     import sys
 
     code = ("import sys; from finetune.train import FinetuneArgs, train; "
-            f"train(FinetuneArgs(checkpoint={str(tmp_path / 'pre')!r}, out={str(tmp_path / 'ft')!r}, iterations=1, "
+            f"train(FinetuneArgs(algo="dppo", checkpoint={str(tmp_path / 'pre')!r}, out={str(tmp_path / 'ft')!r}, iterations=1, "
             "frames_per_batch=4, num_envs=1, eval_every=0, max_episode_steps=16, progress=False)); "
             "assert 'torchrl' in sys.modules")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -447,7 +447,7 @@ def test_resume_continues_the_episode_seeds_where_the_run_stopped(tmp_path, monk
 
     monkeypatch.setattr(ChunkEnv, "reset", recording)
     tiny_policy().save_pretrained(tmp_path / "pre")
-    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=16,
+    args = FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=16,
                         num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0, max_episode_steps=16,
                         progress=False, reward="dense")
     train(args)
@@ -466,30 +466,34 @@ def test_resume_continues_the_episode_seeds_where_the_run_stopped(tmp_path, monk
 
 def test_each_task_gets_its_recipe_and_a_task_without_one_the_generic_recipe_which_says_so():
     import hgar_env
-    from finetune.recipes import ALOHA, GENERIC, PUSHT, PUSHT_M, recipe_for
+    from finetune.recipes import ALOHA, GENERIC, GENERIC_QC, PUSHT, PUSHT_M, QC, QC_ALOHA, recipe_for
 
-    assert recipe_for("HGAR-PushT-v0") is PUSHT and recipe_for("HGAR-AlohaMouse-v0") is ALOHA
+    # without --algo each task runs its winning method: qc on PushT, DPPO elsewhere
+    assert recipe_for("HGAR-PushT-v0") is QC and recipe_for("HGAR-AlohaMouse-v0") is ALOHA
+    assert recipe_for("HGAR-PushT-v0", "dppo") is PUSHT and recipe_for("HGAR-AlohaMouse-v0", "qc") is QC_ALOHA
     assert recipe_for("HGAR-PushT-M-v0") is PUSHT_M and PUSHT_M.settings == PUSHT.settings
+    assert recipe_for("HGAR-PushT-M-v0", "qc") is GENERIC_QC and "not measured" in GENERIC_QC.name
+    assert QC_ALOHA.settings == {**QC.settings, "residual_scale": 0.025}
     assert all(recipe_for(hgar_env.env_id(task)) is not GENERIC for task in hgar_env.TASKS)  # every task measured
     assert (ALOHA.settings["min_std"], ALOHA.settings["actor_lr"]) == (0.005, 2.5e-6)
     assert {k: v for k, v in ALOHA.settings.items() if k not in ("min_std", "actor_lr")} == \
         {k: v for k, v in PUSHT.settings.items() if k not in ("min_std", "actor_lr")}
     generic = recipe_for("HGAR-NewTask-v0")  # a task added without a measured recipe
     assert generic is GENERIC and "not measured" in generic.name and generic.evidence.startswith("none on this task")
-    filled, recipe = FinetuneArgs(checkpoint="c", out="o").with_recipe("HGAR-PushT-v0")
+    filled, recipe = FinetuneArgs(algo="dppo", checkpoint="c", out="o").with_recipe("HGAR-PushT-v0")
     assert recipe is PUSHT and all(getattr(filled, k) == v for k, v in PUSHT.settings.items())
     # a flag wins over the recipe; the rest still comes from it
-    filled, _ = FinetuneArgs(checkpoint="c", out="o", eta=0.5, reward="success").with_recipe("HGAR-PushT-v0")
+    filled, _ = FinetuneArgs(algo="dppo", checkpoint="c", out="o", eta=0.5, reward="success").with_recipe("HGAR-PushT-v0")
     assert (filled.eta, filled.reward, filled.min_std) == (0.5, "success", PUSHT.settings["min_std"])
     with pytest.raises(ValueError, match="--gamma must be in"):
-        FinetuneArgs(checkpoint="c", out="o", gamma=2.0)
+        FinetuneArgs(algo="dppo", checkpoint="c", out="o", gamma=2.0)
 
 
 def test_a_run_prints_its_recipe_and_saves_the_settings_it_used(tmp_path, capsys):
     import json
 
     tiny_policy().save_pretrained(tmp_path / "pre")
-    train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
+    train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
                        num_envs=2, minibatch=4, epochs=1, eval_every=0, max_episode_steps=16, progress=False))
     line = capsys.readouterr().out.splitlines()[0]
     assert line.startswith("hgar finetune: recipe pusht-k3-floor0.02 for HGAR-PushT-v0 (why: docs/results.md#fine-tuning-recipes)")
@@ -533,7 +537,7 @@ def test_target_kl_stops_an_iterations_epochs_before_the_chain_moves_too_far(tmp
 
     monkeypatch.setattr(DPPOLoss, "forward", far)
     tiny_policy().save_pretrained(tmp_path / "pre")
-    train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
+    train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
                        num_envs=2, epochs=3, minibatch=4, critic_warmup=0, eval_every=0, max_episode_steps=16,
                        progress=False, target_kl=0.5))
     assert len(calls) == 2  # one minibatch per iteration, of the 6 (3 epochs x 2) it would run
@@ -562,7 +566,7 @@ def test_a_bank_kept_in_fine_tuning_reaches_the_rollouts_and_the_fine_tuned_chec
     env = make_env(str(tmp_path / "pre"), None, "dense", [0], 1, 24, bank=("fifo", 2))
     assert env.observation_spec["bank_entries"].shape[-2:] == (2, 32)
     assert env.reset()["bank_entries"].shape[-2:] == (2, 32)
-    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
+    args = FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1, frames_per_batch=8,
                         num_envs=2, epochs=1, minibatch=4, critic_warmup=0, eval_every=0, max_episode_steps=24,
                         progress=False, reward="dense", bank_strategy="fifo", bank_size=2)
     assert train(args)["iterations"] == 1
@@ -570,7 +574,7 @@ def test_a_bank_kept_in_fine_tuning_reaches_the_rollouts_and_the_fine_tuned_chec
     assert (cfg.bank_strategy, cfg.bank_size) == ("fifo", 2)
     assert HGARPolicy.from_pretrained(tmp_path / "pre").cfg.bank_size == 4  # the pretrained checkpoint is untouched
     with pytest.raises(ValueError, match="--bank-size must be at least 2, got 1"):
-        FinetuneArgs(checkpoint=str(tmp_path / "pre"), bank_size=1)
+        FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), bank_size=1)
 
 
 def test_minutes_stop_before_an_iteration_that_would_end_past_the_budget(tmp_path):
@@ -578,7 +582,7 @@ def test_minutes_stop_before_an_iteration_that_would_end_past_the_budget(tmp_pat
 
     assert out_of_time(50.0, 15.0, 1.0) and not out_of_time(40.0, 15.0, 1.0)  # 50 + 15 s > 60 s, 40 + 15 s is not
     tiny_policy().save_pretrained(tmp_path / "pre")
-    result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=5, minutes=1e-6,
+    result = train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=5, minutes=1e-6,
                                 frames_per_batch=8, num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=0,
                                 max_episode_steps=24, progress=False, reward="dense"))
     assert (result["stopped"], result["iterations"]) == ("minutes", 1)  # the first iteration always runs
@@ -604,7 +608,7 @@ def test_best_holds_the_policy_of_the_best_in_run_evaluation_and_survives_a_resu
     assert (best["iteration"], best["success_rate"], best["key"]) == (1, 0.7, [0.7, 0.5])  # a tie keeps the earlier
     assert f"{tmp_path / 'ft' / 'best'}: the in-run evaluations' best (iteration 1, success 70%" in capsys.readouterr().out
     # best/ is a complete policy: the weights the same run had after iteration 1
-    train_module.train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "one"), iterations=1,
+    train_module.train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "one"), iterations=1,
                                     frames_per_batch=8, num_envs=2, minibatch=4, epochs=1, eval_every=0,
                                     critic_warmup=0, max_episode_steps=16, reward="dense", progress=False))
     kept, after_one = (load_file(tmp_path / d / "model.safetensors") for d in ("ft/best", "one/checkpoint"))
@@ -638,7 +642,7 @@ def _initial_noises(tmp_path, name):
     """The initial noise of every chunk two collector workers draw in one batch."""
     from finetune.train import _collector, _setup
 
-    args = FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / name), frames_per_batch=8, num_envs=1,
+    args = FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / name), frames_per_batch=8, num_envs=1,
                         num_collectors=2, max_episode_steps=24, progress=False)
     args, _ = args.with_recipe("HGAR-PushT-v0")
     run = _setup(args, tmp_path / name, tmp_path / "pre", "cpu")
