@@ -7,7 +7,8 @@ Each ``--run NAME=DIR`` is an ``hgar finetune`` run directory (any ``--algo``, f
 for a fair comparison). Its in-run evaluations (``eval/success_rate`` of log.csv, on its
 ``--eval-episodes`` seeds from 100000, the pretrained policy's at 0) are drawn with their Wilson 95 %
 intervals, against the log's wall-clock minutes (left) and env steps (right). With ``--final NAME=DIR``
-(an ``hgar eval`` directory of that run's policy on other seeds), its figure is marked at the run's end.
+(an ``hgar eval`` directory of that run's saved policy on other seeds), its figure is marked where the
+run ended.
 Also prints each run's split of wall time into collection, update and evaluation.
 
 A diagnostic of past runs, not a use of the library; it made docs/finetuning.md's method plot.
@@ -25,6 +26,13 @@ def evaluations(run: Path) -> list[tuple[float, int, float, int]]:
     with open(run / "log.csv", newline="") as f:
         return [(float(r["time/elapsed_s"]) / 60, int(float(r["train/env_steps"])), float(r["eval/success_rate"]),
                  int(args["eval_episodes"])) for r in csv.DictReader(f) if r["eval/success_rate"] != ""]
+
+
+def end(run: Path) -> tuple[float, int]:
+    """(minutes, env steps) at the run's last logged iteration: where its saved checkpoint was made."""
+    with open(run / "log.csv", newline="") as f:
+        last = list(csv.DictReader(f))[-1]
+    return float(last["time/elapsed_s"]) / 60, int(float(last["train/env_steps"]))
 
 
 def split(run: Path) -> dict[str, float]:
@@ -53,7 +61,7 @@ def plot(runs: dict[str, Path], finals: dict[str, Path], out_png: Path) -> Path:
                     n = res["episodes"]
                     k = round(res["success_rate"] * n)
                     lo1, hi1 = wilson(k, n)
-                    ax.errorbar([xs[-1]], [k / n], yerr=[[k / n - lo1], [hi1 - k / n]], fmt="s", color=line.get_color(),
+                    ax.errorbar([end(run)[x]], [k / n], yerr=[[k / n - lo1], [hi1 - k / n]], fmt="s", color=line.get_color(),
                                 capsize=3, label=f"{name}, hgar eval on {n} other seeds")
         axes[0].set_xlabel("wall-clock minutes (2-core CPU)")
         axes[1].set_xlabel("env steps")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -61,9 +62,11 @@ class QCRun(Run):
     def prepare(self) -> None:
         """The demonstrations' rows (made once, then read back), and a resumed run's online rows."""
         folder = self.out / REPLAY
+        if not self.args.resume:  # a new run's replay starts from its own demonstrations, never a stale folder's
+            shutil.rmtree(folder, ignore_errors=True)
         demos_file = folder / "demos.pt"
         if demos_file.exists():
-            demos = torch.load(demos_file, weights_only=False)
+            demos = _load(demos_file)
         else:
             began = time.perf_counter()
             # replayed under the env's own time limit, the one they were recorded under (not --max-episode-steps)
@@ -73,9 +76,11 @@ class QCRun(Run):
                   f"{self.demos_path()} in the replay ({time.perf_counter() - began:.0f} s)", flush=True)
             _save(demos, demos_file)
         self.replay = MixedReplay(demos, self.args.replay_size, self.args.batch_size, self.args.demo_share, self.device)
-        for part in sorted(folder.glob("iter_*.pt")):
+        for part in sorted(folder.glob("iter_*.pt"), key=lambda p: int(p.stem.split("_")[1])):
             if int(part.stem.split("_")[1]) <= self.iteration:  # a later one was never counted: collected again
-                self.replay.extend(torch.load(part, weights_only=False))
+                self.replay.extend(_load(part))
+        if self.iteration and len(self.replay.online) == 0:
+            print(f"hgar finetune: no online replay in {folder}: it restarts empty at iteration {self.iteration}", flush=True)
         self.actor.greedy = self.iteration >= self.args.critic_warmup
 
     def demos_path(self) -> Path:
@@ -191,6 +196,15 @@ def _descend(optim, loss, module, clip: float) -> None:
     loss.backward()
     torch.nn.utils.clip_grad_norm_(module.parameters(), clip)
     optim.step()
+
+
+def _load(path: Path):
+    """Replay rows saved by ``_save``; a damaged file is named, with the way out."""
+    try:
+        return torch.load(path, weights_only=False)  # a TensorDict this run wrote
+    except Exception as err:
+        raise UserError(f"{path}: unreadable replay file ({err}); start the run again elsewhere, or delete "
+                        f"{path.parent} and --resume without its replay") from err
 
 
 def _save(rows, path: Path) -> None:

@@ -74,7 +74,8 @@ QC = Recipe(
 QC_ALOHA = Recipe(
     name="aloha-qc-residual0.025",
     settings={**QC.settings, "residual_scale": 0.025},
-    evidence="not measured yet: PushT's qc recipe with the residual's bound scaled as DPPO's floor is",
+    evidence=("the mouse, from its quickstart checkpoint: 70 % -> 0 % in 80 iterations (stopped); the exploration "
+              "noise alone took the warm-up's rollouts to 17-25 %: not a default"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 

@@ -57,7 +57,7 @@ def start_run(out: Path, args: dict, state_file: str, resume: bool, overwrite: b
     elif holds_run:
         if not overwrite:
             raise UserError(f"{out} already holds a run; pass --resume to continue it or --overwrite to replace it")
-        for name in RUN_FILES + ("tb", "evals", "curve.png"):
+        for name in RUN_FILES + ("tb", "evals", "curve.png", "replay"):
             path = out / name
             if path.is_dir():
                 shutil.rmtree(path)

@@ -379,7 +379,7 @@ def test_finetune_logs_carry_no_torchrl_info_lines_and_refuse_a_used_directory(t
     import sys
 
     code = ("import sys; from finetune.train import FinetuneArgs, train; "
-            f"train(FinetuneArgs(algo="dppo", checkpoint={str(tmp_path / 'pre')!r}, out={str(tmp_path / 'ft')!r}, iterations=1, "
+            f"train(FinetuneArgs(algo='dppo', checkpoint={str(tmp_path / 'pre')!r}, out={str(tmp_path / 'ft')!r}, iterations=1, "
             "frames_per_batch=4, num_envs=1, eval_every=0, max_episode_steps=16, progress=False)); "
             "assert 'torchrl' in sys.modules")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
@@ -396,7 +396,7 @@ def test_ctrl_c_keeps_the_last_iteration_and_the_command_says_what_to_run_next(t
     from hgar_app.cli import main as hgar
 
     tiny_policy().save_pretrained(tmp_path / "pre")
-    argv = ["finetune", "--checkpoint", str(tmp_path / "pre"), "--out", str(tmp_path / "ft"), "--iterations", "3",
+    argv = ["finetune", "--algo", "dppo", "--checkpoint", str(tmp_path / "pre"), "--out", str(tmp_path / "ft"), "--iterations", "3",
             "--frames-per-batch", "4", "--num-envs", "1", "--eval-every", "0", "--max-episode-steps", "16",
             "--no-progress", "--critic-warmup", "0"]
     real, calls = train_module._update, []
@@ -600,7 +600,7 @@ def test_best_holds_the_policy_of_the_best_in_run_evaluation_and_survives_a_resu
     scripted = [0.5, 0.7, 0.7, 0.6, 0.8]  # success at iterations 0 (the pretrained policy), 1, 2, 3, then 4
     monkeypatch.setattr(train_module._Run, "evaluate", lambda self: {"success_rate": scripted.pop(0), "score": 0.5})
     tiny_policy().save_pretrained(tmp_path / "pre")
-    argv = ["finetune", "--checkpoint", str(tmp_path / "pre"), "--out", str(tmp_path / "ft"), "--iterations", "3",
+    argv = ["finetune", "--algo", "dppo", "--checkpoint", str(tmp_path / "pre"), "--out", str(tmp_path / "ft"), "--iterations", "3",
             "--frames-per-batch", "8", "--num-envs", "2", "--minibatch", "4", "--epochs", "1", "--eval-every", "1",
             "--critic-warmup", "0", "--max-episode-steps", "16", "--reward", "dense", "--no-progress"]
     assert hgar(argv) == 0
@@ -616,7 +616,7 @@ def test_best_holds_the_policy_of_the_best_in_run_evaluation_and_survives_a_resu
     assert all(torch.equal(kept[k], after_one[k]) for k in kept) and any(not torch.equal(kept[k], last[k]) for k in kept)
     assert HGARPolicy.from_pretrained(tmp_path / "ft" / "best").cfg.extra["finetune"]["iterations"] == 1
     # a resumed run compares with the best the run had: 0.8 at iteration 4 replaces it
-    assert hgar(argv[:6] + ["4"] + argv[7:] + ["--resume"]) == 0
+    assert hgar(argv[:8] + ["4"] + argv[9:] + ["--resume"]) == 0
     assert json.loads((tmp_path / "ft" / "best" / "selection.json").read_text())["iteration"] == 4 and not scripted
 
 

@@ -170,6 +170,9 @@ def test_a_qc_run_writes_a_policy_that_corrects_and_picks_and_resumes_with_its_r
     run.load(torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True))
     run.prepare()
     assert len(run.replay.online) == 24 and len(run.replay.demos) == len(demo_rows) and run.updates == 24
+    (replay / "iter_0002.pt").write_bytes(b"not a replay")  # a damaged shard is named, not half-read
+    with pytest.raises(ValueError, match="iter_0002.pt: unreadable replay file"):
+        train(FinetuneArgs(**{**vars(args), "iterations": 4, "resume": True}))
 
 
 def test_qc_refuses_what_it_cannot_run(tmp_path, demos):
