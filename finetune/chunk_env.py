@@ -132,6 +132,8 @@ class ChunkEnv(gym.Env):
         self.policy = policy
         env_id = hgar_env.env_id(task) if task else cfg.env_id
         kwargs = {**cfg.env_kwargs, **({} if max_episode_steps is None else {"max_episode_steps": max_episode_steps})}
+        if cfg.obs_mode == "pixels":  # the cameras at the policy's size, as hgar eval makes them
+            kwargs = {**hgar_env.image_kwargs(env_id, cfg.image_size), **kwargs}
         if env_id in hgar_env.ALOHA_IDS and cfg.obs_mode == "pixels":
             kwargs["environment_state"] = True  # for the critic's state; the policy reads its own keys only
         self.env = gym.make(env_id, obs_type=policy.obs_type, **kwargs)

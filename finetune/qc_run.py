@@ -25,7 +25,7 @@ import torch
 
 import hgar_env
 from finetune.qc import (CandidateActor, MixedReplay, critic_loss, demo_transitions, exported, make_critic, make_residual,
-                         polyak, residual_loss)
+                         polyak, residual_loss, transitions)
 from finetune.run import LOG_COLUMNS, STATE, Run
 from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.policy import HGARPolicy
@@ -68,12 +68,12 @@ class QCRun(Run):
         if demos_file.exists():
             demos = _load(demos_file)
         else:
-            began = time.perf_counter()
+            began, path = time.perf_counter(), self.demos_path()
             # replayed under the env's own time limit, the one they were recorded under (not --max-episode-steps)
-            demos, info = demo_transitions(self.demos_path(), self.policy, self.actor, self.args.task, self.args.reward,
+            demos, info = demo_transitions(path, self.policy, self.actor, self.args.task, self.args.reward,
                                            episodes=self.args.demo_episodes)
             print(f"hgar finetune: {info['chunks']} demonstration chunks from {info['episodes']} episodes of "
-                  f"{self.demos_path()} in the replay ({time.perf_counter() - began:.0f} s)", flush=True)
+                  f"{path} in the replay ({time.perf_counter() - began:.0f} s)", flush=True)
             _save(demos, demos_file)
         self.replay = MixedReplay(demos, self.args.replay_size, self.args.batch_size, self.args.demo_share, self.device)
         for part in sorted(folder.glob("iter_*.pt"), key=lambda p: int(p.stem.split("_")[1])):
@@ -101,8 +101,6 @@ class QCRun(Run):
     def update(self, batch) -> tuple:
         """Replay rows from the collected ``batch``, then ``utd`` x chunks critic updates: (the flat batch,
         its log columns)."""
-        from finetune.qc import transitions
-
         args = self.args
         if not torch.isfinite(batch["next", "reward"]).all():
             raise FloatingPointError("the env returned a non-finite reward")

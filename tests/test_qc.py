@@ -189,3 +189,17 @@ def test_qc_refuses_what_it_cannot_run(tmp_path, demos):
     collect("aloha-mouse", 1, other, progress=False)
     with pytest.raises(ValueError, match="holds HGAR-AlohaMouse-v0 demonstrations"):
         train(qc_args(tmp_path, demos, demos=str(other), out=str(tmp_path / "d")))
+
+
+@pytest.mark.parametrize("name", ["pusht-pixels", "aloha-mouse-pixels"])
+def test_qc_runs_a_pixel_policy_at_its_own_image_size(tmp_path, name):
+    from hgar_env.data.collect import collect
+    from test_eval_defaults import CHECKPOINTS, _checkpoint
+
+    task = "aloha-mouse" if name.startswith("aloha") else "pusht"
+    collect(task, 1, tmp_path / "demos.zarr", progress=False)
+    _checkpoint(tmp_path / "pre", **CHECKPOINTS[name])  # 32 px cameras: the chunk envs are made at that size
+    result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), algo="qc", iterations=1,
+                                frames_per_batch=4, num_envs=2, critic_warmup=0, eval_every=1, eval_episodes=1,
+                                max_episode_steps=16, progress=False, demos=str(tmp_path / "demos.zarr")))
+    assert result["iterations"] == 1 and HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg.residual_scale > 0
