@@ -599,7 +599,7 @@ def plot_curve(log_csv: Path, out_png: Path) -> Path:
             x, y = np.array(tr).T
             k = min(10, len(y))
             ax.plot(x[k - 1:], np.convolve(y, np.ones(k) / k, mode="valid"), lw=1, alpha=0.6,
-                    label="training rollouts (stochastic chain, 10-iteration mean)")
+                    label="training rollouts (with exploration, 10-iteration mean)")
         if ev:
             x, y = np.array(ev).T
             ax.plot(x, y, "o-", label="hgar eval, 50 seeds")

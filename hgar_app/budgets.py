@@ -23,13 +23,16 @@ class QuickstartBudget(NamedTuple):
 
 
 SMOKE = QuickstartBudget(3, 4, 1, 8, 2, 2, 24)  # a check that every stage runs, in under a minute; its figures mean nothing
-# family ("pusht": PushT and PushT-M; "aloha": the four ALOHA tasks) -> budget name -> budget. ALOHA's
-# default is the low-dim mouse row of the README (200 demonstrations, 6,000 steps), with fewer
-# fine-tuning iterations: its episodes are longer and its recipe's std floor smaller.
+# family ("pusht": PushT and PushT-M; "aloha": the four ALOHA tasks) -> budget name -> budget, for the tasks
+# that fine-tune with DPPO. ALOHA's default is the low-dim mouse row of the README (200 demonstrations,
+# 6,000 steps), with fewer fine-tuning iterations: its episodes are longer and its recipe's std floor smaller.
 QUICKSTART_BUDGETS = {
     "pusht": {"default": QuickstartBudget(200, 3000, 20, 256, 4, 50, None), "smoke": SMOKE},
     "aloha": {"default": QuickstartBudget(200, 6000, 10, 256, 4, 50, None), "smoke": SMOKE},
 }
+# a task whose winning method is not DPPO has its own fine-tuning budget: PushT's qc takes 120 iterations
+# of 256 chunks from 16 envs, what fits the quickstart's 30 minutes beside its other stages
+TASK_BUDGETS = {"HGAR-PushT-v0": {"default": QuickstartBudget(200, 3000, 120, 256, 16, 50, None), "smoke": SMOKE}}
 
 
 class Rates(NamedTuple):
@@ -39,16 +42,17 @@ class Rates(NamedTuple):
     step: float  # one pretraining step (tiny, low-dim)
     eval_episode: float  # one evaluation episode at the env's time limit, 2 envs
     finetune_setup: float  # the fine-tuning stage's set-up (its envs load the checkpoint)
-    ft_chunk: float  # one collected and learned chunk
+    ft_chunk: dict[str, float]  # one collected and learned chunk, per fine-tuning method
 
 
-# PushT: the default quickstart (24.6 min in all): expert episodes 0.27 s each, 3,000 steps in 14.7 min,
-# 50 evaluation episodes in 90 s (a weak policy's episodes run to the time limit), 20 DPPO iterations of
-# 256 chunks in 346 s. ALOHA: the mouse's default quickstart (35.2 min in all, docs/results.md): 200
-# demonstrations in 4.05 min, 6,000 steps in 27.8, 50 evaluation episodes in 1.1 min, the fine-tuning stage
-# (10 iterations of 256 chunks) in 1.1.
-RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, 16 / 256),
-         "aloha": Rates(1.2, 0.278, 1.32, 20, 0.018)}
+# PushT: the default quickstart with DPPO (24.6 min in all): expert episodes 0.27 s each, 3,000 steps in
+# 14.7 min, 50 evaluation episodes in 90 s (a weak policy's episodes run to the time limit), 20 DPPO
+# iterations of 256 chunks in 346 s; qc: 321 iterations of 256 chunks from 16 envs in 22.6 min of collection,
+# updates and demonstration replay (its PushT recipe's 30-minute run). ALOHA: the mouse's default quickstart
+# (35.2 min in all, docs/results.md): 200 demonstrations in 4.05 min, 6,000 steps in 27.8, 50 evaluation
+# episodes in 1.1 min, the fine-tuning stage (10 iterations of 256 chunks) in 1.1.
+RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, {"dppo": 16 / 256, "qc": 22.6 * 60 / (321 * 256)}),
+         "aloha": Rates(1.2, 0.278, 1.32, 20, {"dppo": 0.018})}
 # seconds per expert demonstration, where a task's differs from its family's: 200 collected in 14 min
 # (placement), 18 min (drawer), 10.4 min (towel)
 DEMO_SECONDS = {"HGAR-AlohaPlacement-v0": 4.2, "HGAR-AlohaDrawer-v0": 5.4, "HGAR-AlohaTowel-v0": 3.1}
@@ -60,8 +64,9 @@ def family(task: str) -> str:
 
 
 def budget_of(task: str, budget: str) -> QuickstartBudget:
-    """The quickstart budget named ``budget`` of ``task``'s family."""
-    return QUICKSTART_BUDGETS[family(task)][budget]
+    """The quickstart budget named ``budget`` of ``task``: its own where it has one, else its family's."""
+    own = TASK_BUDGETS.get(hgar_env.env_id(task), {})
+    return own[budget] if budget in own else QUICKSTART_BUDGETS[family(task)][budget]
 
 
 class StudyBudget(NamedTuple):

@@ -5,7 +5,7 @@
     hgar quickstart --task aloha-mouse   # any registered task; ALOHA's budget is its own (``hgar_app.budgets``)
 
 Stages: collect expert demonstrations -> pretrain H-GAR (tiny preset, low-dim) -> evaluate closed loop ->
-fine-tune the refiner with RL (DPPO) -> evaluate again -> write ``report.md`` (metrics table, learning
+fine-tune with RL (the task's winning method: qc on PushT, DPPO on ALOHA) -> evaluate again -> write ``report.md`` (metrics table, learning
 curves, a video, the goal/intermediate prediction picture).
 
 The run directory's ``quickstart.json`` holds the run's settings (task, budget, every stage's
@@ -27,7 +27,6 @@ from hgar_app.budgets import DEMO_SECONDS, RATES, budget_of, family
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 STATE_FILE = "quickstart.json"
-QUICKSTART_ALGO = "dppo"  # the fine-tuning method its budgets were measured with
 # what the report and the stage lines call each fine-tuning method (hgar finetune --algo)
 METHODS = {"dppo": "DPPO (the refiner's chain)", "qc": "qc (a chunk critic and residual over the frozen refiner)"}
 
@@ -58,14 +57,16 @@ def expected_minutes(task: str, budget: str) -> float:
     """The quickstart's expected wall time on the 2-core CPU, from its family's measured ``RATES``."""
     import gymnasium as gym
     import hgar_env
+    from finetune.recipes import recipe_for
 
     b, r = budget_of(task, budget), RATES[family(task)]
+    algo = recipe_for(hgar_env.env_id(task)).settings["algo"]
     limit = gym.spec(hgar_env.env_id(task)).max_episode_steps
     # the rates were measured on 300-step tasks; an episode's time scales with the steps it may run
     length = (limit if b.eval_max_steps is None else min(limit, b.eval_max_steps)) / 300
     demo = DEMO_SECONDS.get(hgar_env.env_id(task), r.demo)
     seconds = (b.demos * demo + b.pretrain_steps * r.step + 2 * b.eval_episodes * r.eval_episode * length
-               + r.finetune_setup + b.ft_iterations * b.ft_chunks * r.ft_chunk)
+               + r.finetune_setup + b.ft_iterations * b.ft_chunks * r.ft_chunk[algo])
     return seconds / 60
 
 
@@ -80,10 +81,10 @@ def stage_args(task: str, budget: str, out: Path):
     # float32 (amp off): the README's quickstart figures were measured so, and a step budget reproduces them
     pre = TrainArgs(task=task, data=str(out / "demos.zarr"), out=str(out / "pretrain"), obs_mode="lowdim",
                     steps=b.pretrain_steps, val_every=max(1, b.pretrain_steps // 4), amp=False)
-    # the task's DPPO recipe (finetune.recipes), sized to the budget: its iterations, chunks and envs, and
-    # no more critic-only iterations than a quarter of them. DPPO, not each task's winning method: the
-    # budgets were measured with it, and qc's are not measured yet (docs/finetuning.md)
-    recipe = recipe_for(hgar_env.env_id(task), QUICKSTART_ALGO).settings
+    # the task's winning recipe (finetune.recipes: qc on PushT, DPPO elsewhere), sized to the budget: its
+    # iterations, chunks and envs, and no more critic-only iterations than a quarter of them; qc learns
+    # from the quickstart's own demonstrations
+    recipe = recipe_for(hgar_env.env_id(task)).settings
     sized = dict(minibatch=min(b.ft_chunks, recipe["minibatch"])) if recipe["algo"] == "dppo" else \
         dict(demos=str(out / "demos.zarr"))
     ft = FinetuneArgs(checkpoint=str(out / "pretrain" / "checkpoint"), task=task, out=str(out / "finetune"),

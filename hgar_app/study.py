@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import ClassVar, Literal, NamedTuple
 
 from hgar_app.budgets import STUDY_BUDGETS
+from hgar_app.curve import curve_stages, points_of, write_curve
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 from hgar_env.errors import UserError
 from hgar_env.seeds import EVAL
@@ -118,6 +119,10 @@ class StudyArgs:
     """envs per evaluation"""
     lerobot_steps: int = 0
     """table1: also train LeRobot's Diffusion Policy for this many steps with lerobot-train (in LeRobot's venv); 0: none"""
+    curve: tuple[float, ...] | None = None
+    """learning curves: evaluate each trained variant at these points of its own training (in --curve-unit), e.g. 15 30 60 120 240; needs --steps, the schedule's end"""
+    curve_unit: Literal["minutes", "steps"] = "minutes"
+    """what --curve counts: minutes of each variant's training on this machine, or its optimiser steps (another machine's points)"""
     out: str | None = None
     """run directory (default: runs/study/<name>-<task>, or <name>-<task>-<budget> for other budgets)"""
     overwrite: bool = False
@@ -127,6 +132,8 @@ class StudyArgs:
         import hgar_env
 
         hgar_env.env_id(self.task)  # UserError naming the valid tasks
+        if self.curve is not None:
+            self._check_curve()
         b = STUDY_BUDGETS[self.budget]
         self.steps, self.demos = self.steps or b.steps, self.demos or b.demos
         self.episodes = self.episodes or b.episodes
@@ -145,6 +152,21 @@ class StudyArgs:
         if self.out is None:
             suffix = "" if self.budget == "default" else f"-{self.budget}"
             self.out = f"runs/study/{self.name}-{self.task}{suffix}"
+
+
+    def _check_curve(self) -> None:
+        curve = list(self.curve)
+        if self.steps is None:
+            raise UserError("--curve needs --steps: the optimiser steps where each variant's learning-rate schedule "
+                            "ends (H-GAR tiny trains about 2.4 steps/s on 2 cores: 4 hours is about 35,000)")
+        if not curve or curve != sorted(set(curve)) or curve[0] <= 0:
+            raise UserError(f"--curve takes increasing positive points, got {' '.join(f'{c:g}' for c in curve)}")
+        if self.curve_unit == "steps" and (any(c != int(c) for c in curve) or curve[-1] > self.steps):
+            raise UserError(f"--curve in steps takes whole steps up to --steps {self.steps}, got "
+                            f"{' '.join(f'{c:g}' for c in curve)}")
+        if self.lerobot_steps:
+            raise UserError("--curve trains H-GAR's variants only; LeRobot's Diffusion Policy has no curve here yet "
+                            "(run its row as its own study, with --lerobot-steps and no --curve)")
 
 
 def _slug(name: str) -> str:
@@ -253,7 +275,15 @@ def _evaluate_and_tabulate(policy: str, args: StudyArgs, eval_dir: Path, ev_kw: 
     """One variant's evaluation, then the table of every variant evaluated so far: a study of many hours
     shows where it stands after each row."""
     evaluate_stage(policy, args.task, eval_dir, ev_kw)
+    tabulate(args, out)
+
+
+def tabulate(args: StudyArgs, out: Path) -> None:
+    """The table, and with ``--curve`` the curves, of what is measured so far."""
     write_table(args, out)
+    if args.curve:
+        variants = [(v.name, _slug(v.name), v.ablation is not None) for v in variants_of(args)]
+        write_curve(args, out, variants, title_of(args.name), command(args))
 
 
 def run(args: StudyArgs) -> Path:
@@ -269,7 +299,7 @@ def run(args: StudyArgs) -> Path:
     # the goal frame is a setting on PushT-M's low-dim observations only (elsewhere there is nothing to map)
     skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",))
     settings = {"study": name, "env_id": hgar_env.env_id(args.task),
-                **{k: v for k, v in asdict(args).items() if k not in skip},
+                **{k: list(v) if isinstance(v, tuple) else v for k, v in asdict(args).items() if k not in skip},
                 **({"lerobot_options": list(b.lerobot)} if args.lerobot_steps else {}),
                 "eval": ev_kw, "variants": [v._asdict() for v in variants]}
     state = RunState(out, settings, args.overwrite, STATE_FILE, "study")
@@ -280,6 +310,10 @@ def run(args: StudyArgs) -> Path:
     for v in variants:
         slug = _slug(v.name)
         policy = v.policy or str(out / slug / "pretrain" / "checkpoint")
+        if v.ablation is not None and args.curve:
+            work += curve_stages(args, v, slug, out, stage_args(args, v), ev_kw, lambda: tabulate(args, out))
+            readers += [f"pretrain {slug} to {p.label}" for p in points_of(args)]
+            continue
         if v.ablation is not None:
             pre = stage_args(args, v)
             work.append(Stage(f"pretrain {slug}", f"pretrain {v.name} ({v.ablation}, {args.steps} steps)",
@@ -294,9 +328,10 @@ def run(args: StudyArgs) -> Path:
                           out / slug / "eval" / "results.json"))
     work = [Stage("collect", f"collect {args.demos} expert demonstrations",
                   lambda: collect_stage(args.task, args.demos, out / "demos.zarr"), out / "demos.zarr", tuple(readers)),
-            *work, Stage("table", "write the table", lambda: write_table(args, out))]
+            *work, Stage("table", "write the table", lambda: tabulate(args, out))]
     minutes = run_stages(state, work, always=("table",))
-    print(f"hgar study {name}: done in {minutes:.1f} min; wrote {out / 'table.md'} and {out / 'table.png'}")
+    curves = f", {out / 'curve.md'} and {out / 'curve.png'}" if args.curve else ""
+    print(f"hgar study {name}: done in {minutes:.1f} min; wrote {out / 'table.md'}, {out / 'table.png'}{curves}")
     return out / "table.md"
 
 
@@ -375,7 +410,8 @@ def command(args: StudyArgs) -> str:
     return (f"hgar study {args.name} --task {args.task} --budget {args.budget} --steps {args.steps} "
             f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}"
             + (" --no-goal-frame" if default_frame and not args.goal_frame else "")
-            + (f" --lerobot-steps {args.lerobot_steps}" if args.lerobot_steps else ""))
+            + (f" --lerobot-steps {args.lerobot_steps}" if args.lerobot_steps else "")
+            + (f" --curve {' '.join(f'{c:g}' for c in args.curve)} --curve-unit {args.curve_unit}" if args.curve else ""))
 
 
 def write_table(args: StudyArgs, out: Path) -> Path:

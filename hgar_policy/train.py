@@ -38,7 +38,7 @@ from hgar_policy.vae import DiffusersVAE
 STATE = "train_state.pt"
 # settings a resumed run may change: budgets, display and where the run lives (a copied run resumes), never
 # what shapes the model or its data
-RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "steps", "val_every", "log_every", "progress"}
+RESUMABLE_CHANGES = {"resume", "overwrite", "out", "minutes", "stop_at", "steps", "val_every", "log_every", "progress"}
 # options removed once measured to give nothing (docs/results.md), with the value that turned each off
 REMOVED_OPTIONS = {"shift": 0}
 # the optimiser's settings per preset: ours for the CPU presets; for "paper", those of UVA, whose code
@@ -98,6 +98,8 @@ class TrainArgs:
     """optimiser steps"""
     minutes: float | None = None
     """stop early, with a checkpoint, after this many minutes of wall time"""
+    stop_at: int | None = None
+    """stop early, with a checkpoint, at this optimiser step; the learning-rate schedule still ends at --steps (a learning curve's points)"""
     batch_size: int = 64
     """windows per optimiser step"""
     lr: float | None = None
@@ -155,6 +157,7 @@ class TrainArgs:
             ("val_episodes", 0 < self.val_episodes < 1, "in (0, 1)"), ("vae_steps", self.vae_steps >= 0, "0 or more"),
             ("vae_batch_size", self.vae_batch_size >= 1, "at least 1"), ("patch_size", self.patch_size >= 0, "0 or more"),
             ("minutes", self.minutes is None or self.minutes > 0, "positive"),
+            ("stop_at", self.stop_at is None or 1 <= self.stop_at <= self.steps, f"in [1, --steps {self.steps}]"),
             ("bank_dropout", 0 <= self.bank_dropout < 1, "in [0, 1)"),
             ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
         ):
@@ -276,8 +279,8 @@ def train(args: TrainArgs) -> dict:
     # torchrun sets these: one process per device (gloo on CPU), gradients averaged by DDP
     world, rank = int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("RANK", 0))
     device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
-    if world > 1 and args.minutes is not None:
-        raise UserError("--minutes cannot stop several torchrun processes together; use --steps")
+    if world > 1 and (args.minutes is not None or args.stop_at is not None):
+        raise UserError("--minutes and --stop-at cannot stop several torchrun processes together; use --steps")
     if rank == 0:
         start_run(out, asdict(args), STATE, args.resume, args.overwrite, RESUMABLE_CHANGES, REMOVED_OPTIONS)
     if world > 1:
@@ -543,7 +546,7 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
     t.policy.train()
     try:
         with StopAtStepEnd(" and saving a checkpoint") as stop:
-            while t.step < args.steps:
+            while t.step < min(args.steps, args.stop_at or args.steps):
                 loss, info = t.train_step()
                 bar.update(1)
                 val = ""
@@ -552,7 +555,10 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
                     writer.add_scalar("val/action_l2", val, t.step)
                     last_val = {"step": t.step, "val/action_l2": val}
                     t.validated(out, val)
-                if t.step % args.log_every == 0 or val != "":
+                out_of_time = (args.minutes is not None and time.perf_counter() - start > 60 * args.minutes) or \
+                    t.step == args.stop_at
+                # a row where a budget stops the run too: a resumed run's clock goes on from that step
+                if t.step % args.log_every == 0 or val != "" or out_of_time:
                     losses = [info.get(f"loss_{k}", torch.tensor(float("nan"))).item()
                               for k in ("goal", "coarse", "inter", "fine")]
                     log.writerow([t.step, round(time.perf_counter() - clock, 1), loss.item(), *losses,
@@ -560,7 +566,6 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
                     log_file.flush()
                     writer.add_scalar("train/loss", loss.item(), t.step)
                     bar.set_postfix(loss=f"{loss.item():.3f}", **({"val_l2": f"{val:.3g}"} if val != "" else {}))
-                out_of_time = args.minutes is not None and time.perf_counter() - start > 60 * args.minutes
                 if stop.requested or out_of_time:
                     if val == "":
                         t.checkpoint(out)

@@ -18,7 +18,7 @@ def test_smoke_budget_runs_says_so_and_reuses_its_own_stages(tmp_path, capsys):
     assert f"next: open {out / 'report.md'}" in printed
     report = (out / "report.md").read_text()
     assert "**A smoke run**" in report and "Its numbers mean nothing" in report
-    assert "| pretrained (imitation) |" in report and "| fine-tuned (dppo) |" in report
+    assert "| pretrained (imitation) |" in report and "| fine-tuned (qc) |" in report  # PushT's method
     assert "![pretrain_loss](pretrain_loss.png)" in report and "eval_pretrained/prediction.png" in report
     assert "(no fine-tuning curve: the run has 1 iteration)" in report and not (out / "finetune_curve.png").exists()
     assert "episodes of at most 24 steps (the smoke budget's 24)" in report
@@ -84,12 +84,25 @@ def test_expected_minutes_are_stated(task, budget):
     assert (expected_minutes(task, budget) > 15) == (budget == "default")
 
 
+@pytest.mark.parametrize("task, algo, iterations, envs", [("pusht", "qc", 120, 16), ("pusht-m", "dppo", 20, 4),
+                                                         ("aloha-mouse", "dppo", 10, 4)])
+def test_the_quickstart_fine_tunes_with_its_tasks_winning_method_at_its_budget(tmp_path, task, algo, iterations, envs):
+    from hgar_app.quickstart import stage_args
+
+    _, ft, _ = stage_args(task, "default", tmp_path)
+    assert (ft.algo, ft.iterations, ft.num_envs, ft.frames_per_batch) == (algo, iterations, envs, 256)
+    assert ft.critic_warmup <= iterations // 4 and ft.eval_every == 0
+    if algo == "qc":  # qc's replay holds the quickstart's own demonstrations
+        assert ft.demos == str(tmp_path / "demos.zarr")
+
+
 def test_an_aloha_quickstart_runs_every_stage_and_reports_its_stages(tmp_path, capsys):
     out = tmp_path / "qs"
     assert hgar(["quickstart", "--task", "aloha-mouse", "--budget", "smoke", "--out", str(out)]) == 0
     report = (out / "report.md").read_text()
     assert "# hgar quickstart: HGAR-AlohaMouse-v0, budget `smoke`" in report
     assert "| policy | success rate (95% CI) | score | mean length | mouse_on_pad |" in report  # the stage table
+    assert "| fine-tuned (dppo) |" in report  # ALOHA's method
     assert "(eval_pretrained/videos/seed_100000.gif)" in report
     assert not (out / "eval_pretrained" / "prediction.png").exists()  # a state policy: no picture, and says so
     assert "No prediction picture" in (out / "eval_pretrained" / "summary.md").read_text()
