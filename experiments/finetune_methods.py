@@ -64,7 +64,8 @@ def plot(runs: dict[str, Path], finals: dict[str, Path], out_png: Path) -> Path:
                     ax.errorbar([end(run)[x]], [k / n], yerr=[[k / n - lo1], [hi1 - k / n]], fmt="s", color=line.get_color(),
                                 capsize=3, label=f"{name}, hgar eval on {n} other seeds")
         axes[0].set_xlabel("wall-clock minutes (2-core CPU)")
-        axes[1].set_xlabel("env steps")
+        axes[1].set_xlabel("env steps (thousands)")
+        axes[1].xaxis.set_major_formatter(lambda v, _: f"{v / 1000:g}")
         for ax in axes:
             ax.set_ylabel("success rate")
             ax.set_ylim(0, 1)

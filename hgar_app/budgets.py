@@ -47,11 +47,11 @@ class Rates(NamedTuple):
 
 # PushT: the default quickstart with DPPO (24.6 min in all): expert episodes 0.27 s each, 3,000 steps in
 # 14.7 min, 50 evaluation episodes in 90 s (a weak policy's episodes run to the time limit), 20 DPPO
-# iterations of 256 chunks in 346 s; qc: 321 iterations of 256 chunks from 16 envs in 22.6 min of collection,
-# updates and demonstration replay (its PushT recipe's 30-minute run). ALOHA: the mouse's default quickstart
+# iterations of 256 chunks in 346 s; with qc (24.6 min in all, 726a812), its 120 iterations of 256 chunks
+# from 16 envs in 7.2 min, the stage's set-up and the demonstrations' replay included. ALOHA: the mouse's default quickstart
 # (35.2 min in all, docs/results.md): 200 demonstrations in 4.05 min, 6,000 steps in 27.8, 50 evaluation
 # episodes in 1.1 min, the fine-tuning stage (10 iterations of 256 chunks) in 1.1.
-RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, {"dppo": 16 / 256, "qc": 22.6 * 60 / (321 * 256)}),
+RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, {"dppo": 16 / 256, "qc": (7.2 * 60 - 20) / (120 * 256)}),
          "aloha": Rates(1.2, 0.278, 1.32, 20, {"dppo": 0.018})}
 # seconds per expert demonstration, where a task's differs from its family's: 200 collected in 14 min
 # (placement), 18 min (drawer), 10.4 min (towel)

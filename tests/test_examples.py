@@ -254,3 +254,35 @@ def test_chain_noise_floor_plays_the_named_seeds_each_repeat(tmp_path):
     done = subprocess.run([sys.executable, "experiments/chain_noise_floor.py", str(ckpt), "--ft-steps", "5"], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and "ft_steps must lie in [1, 2]" in done.stderr  # the tiny chain has 2 steps
+
+
+def test_probe_positions_recovers_a_linear_position_and_scores_each_object_held_out(tmp_path):
+    import numpy as np
+
+    from hgar_env.data.collect import collect
+    from hgar_policy.train import TrainArgs, train
+
+    spec = importlib.util.spec_from_file_location("probe_positions", ROOT / "experiments" / "probe_positions.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 12))
+    y = x @ rng.normal(size=(12, 2))  # a position that is all in the features
+    inner = np.arange(300) < 60
+    assert probe.r2(probe.fit_ridge(x[:300], y[:300], x[300:], inner), y[300:]).min() > 0.999
+    assert probe.r2(probe.fit_mlp(x[:300], y[:300], x[300:], steps=1500), y[300:]).min() > 0.9
+    noise = rng.normal(size=(400, 2))  # one that is not: no better than its mean
+    assert probe.r2(probe.fit_ridge(x[:300], noise[:300], x[300:], inner), noise[300:]).max() < 0.1
+
+    collect("aloha-mouse", 5, tmp_path / "d.zarr", obs_size=32, progress=False)
+    train(TrainArgs(data=str(tmp_path / "d.zarr"), task="aloha-mouse", obs_mode="pixels", out=str(tmp_path / "run"),
+                    vae_steps=2, vae_batch_size=4, patch_size=2, batch_size=4, warmup=1, val_every=2, steps=2,
+                    val_episodes=0.5, progress=False))
+    out = run_example("probe_positions.py", tmp_path / "run" / "checkpoint", tmp_path / "d.zarr", "--every", "8",
+                      "--out", tmp_path / "probe.json")
+    result = json.loads((tmp_path / "probe.json").read_text())
+    assert result["objects"] == ["mouse_x", "mouse_y", "mouse_z"]  # the mouse's position, not its orientation
+    assert set(result["r2"]) == {"latents/ridge", "latents/mlp", "context/ridge", "context/mlp"}
+    assert result["frames"]["test"] > 0 and result["frames"]["train"] > result["frames"]["test"]
+    assert all(v <= 1 for r in result["r2"].values() for v in r.values())
+    assert "| view / probe | mouse_x | mouse_y | mouse_z |" in out and "| latents/ridge |" in out
