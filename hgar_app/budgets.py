@@ -30,9 +30,10 @@ QUICKSTART_BUDGETS = {
     "pusht": {"default": QuickstartBudget(200, 3000, 20, 256, 4, 50, None), "smoke": SMOKE},
     "aloha": {"default": QuickstartBudget(200, 6000, 10, 256, 4, 50, None), "smoke": SMOKE},
 }
-# a task whose winning method is not DPPO has its own fine-tuning budget: PushT's qc takes 120 iterations
-# of 256 chunks from 16 envs, what fits the quickstart's 30 minutes beside its other stages
-TASK_BUDGETS = {"HGAR-PushT-v0": {"default": QuickstartBudget(200, 3000, 120, 256, 16, 50, None), "smoke": SMOKE}}
+# a task whose winning method is not DPPO has its own fine-tuning budget: PushT's qc takes 180 iterations
+# of 256 chunks from 16 envs, what fits the quickstart's 30 minutes beside its other stages (120 gave
+# 26 % -> 46 % on 50 seeds, the intervals overlapping; the weak start's in-run evaluations rise past 120)
+TASK_BUDGETS = {"HGAR-PushT-v0": {"default": QuickstartBudget(200, 3000, 180, 256, 16, 50, None), "smoke": SMOKE}}
 
 
 class Rates(NamedTuple):

@@ -84,7 +84,7 @@ def test_expected_minutes_are_stated(task, budget):
     assert (expected_minutes(task, budget) > 15) == (budget == "default")
 
 
-@pytest.mark.parametrize("task, algo, iterations, envs", [("pusht", "qc", 120, 16), ("pusht-m", "dppo", 20, 4),
+@pytest.mark.parametrize("task, algo, iterations, envs", [("pusht", "qc", 180, 16), ("pusht-m", "dppo", 20, 4),
                                                          ("aloha-mouse", "dppo", 10, 4)])
 def test_the_quickstart_fine_tunes_with_its_tasks_winning_method_at_its_budget(tmp_path, task, algo, iterations, envs):
     from hgar_app.quickstart import stage_args
