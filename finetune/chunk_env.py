@@ -160,7 +160,9 @@ class ChunkEnv(gym.Env):
         self._phi = 0.0
         self.stage_names = tuple(info.get("stages") or ())  # an ALOHA task's stages, in order; () elsewhere
         self.privileged = privileged_state(obs, info) is not None  # else the state is the time left alone
-        obs_spaces["state"] = spaces.Box(-np.inf, np.inf, self._state(obs, info).shape, np.float32)
+        # not "state": torchrl's Gym wrapper renames a "state" key to "observation" where the dict has none,
+        # as a pixel policy's has not, and the critic would then find no state
+        obs_spaces["critic_state"] = spaces.Box(-np.inf, np.inf, self._state(obs, info).shape, np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
         # the probe above reset with seed 0: an env made without seeds would otherwise play seed 0's episode
         # first, as every other such env does; it starts from fresh entropy instead, as a Gymnasium env does
@@ -180,7 +182,7 @@ class ChunkEnv(gym.Env):
             out["agent_pos"] = np.stack([a for _, a in frames])
         out["bank_entries"] = self.loop.bank.entries[0].numpy().copy()
         out["bank_count"] = self.loop.bank.count.numpy().copy()
-        out["state"] = self._state(obs, info)
+        out["critic_state"] = self._state(obs, info)
         return out
 
     def _state(self, obs, info: dict) -> np.ndarray:

@@ -199,7 +199,7 @@ class ChainActor(nn.Module):
 
 
 class Critic(nn.Module):
-    """V(s) on the chunk env's ``state``: the privileged state where the task gives one; else the frozen
+    """V(s) on the chunk env's ``critic_state``: the privileged state where the task gives one; else the frozen
     backbone's pooled latents of the observation (detached) beside the state, which then holds the time
     left alone (``latents``). ``in_keys`` are what it reads.
 
@@ -211,7 +211,7 @@ class Critic(nn.Module):
         self._actor = [actor]  # a list, not a submodule: the actor's weights are not the critic's
         self.latents = latents
         obs_keys = ["observation"] if actor.cfg.obs_mode == "lowdim" else ["pixels", "agent_pos"]
-        self.in_keys = (obs_keys if latents else []) + ["state"]
+        self.in_keys = (obs_keys if latents else []) + ["critic_state"]
         dim = state_dim + (actor.cfg.width if latents else 0)
         self.net = nn.Sequential(nn.Linear(dim, width), nn.Tanh(), nn.Linear(width, width), nn.Tanh(), nn.Linear(width, 1))
 

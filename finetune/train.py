@@ -286,7 +286,7 @@ def _setup(args: FinetuneArgs, out: Path, source: Path, device: str) -> _Run:
                        tuple(s for s in args.trainable.split(",") if s), autocast_dtype(args.amp, device),
                        args.explore_frozen).to(device)
     probe = ChunkEnv(policy, args.task, args.reward, args.max_episode_steps)  # one env, for the state's size
-    state_dim, privileged, stage_names = probe.observation_space["state"].shape[-1], probe.privileged, probe.stage_names
+    state_dim, privileged, stage_names = probe.observation_space["critic_state"].shape[-1], probe.privileged, probe.stage_names
     probe.close()
     critic = Critic(actor, state_dim, latents=not privileged).to(device)
     env_id = policy.cfg.env_id if args.task is None else hgar_env.env_id(args.task)

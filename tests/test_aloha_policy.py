@@ -127,7 +127,7 @@ def test_an_aloha_policy_fine_tunes_with_the_stages_as_its_progress(lowdim, tmp_
     from finetune.train import FinetuneArgs, train
 
     env = ChunkEnv(lowdim, max_episode_steps=16)
-    assert env.privileged and env.observation_space["state"].shape == (7 + 7 + 1 + 1,)  # joints, mouse, stages, time
+    assert env.privileged and env.observation_space["critic_state"].shape == (7 + 7 + 1 + 1,)  # joints, mouse, stages, time
     lowdim.save_pretrained(tmp_path / "pre")
     result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1,
                                 frames_per_batch=8, num_envs=2, minibatch=4, epochs=1, critic_warmup=0, eval_every=1,

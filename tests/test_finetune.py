@@ -214,9 +214,9 @@ def test_only_the_chosen_parameters_change():
     policy = tiny_policy()
     actor = ChainActor(policy, trainable=("fine_head",))
     env = ChunkEnv(policy)
-    critic = Critic(actor, env.observation_space["state"].shape[0])
+    critic = Critic(actor, env.observation_space["critic_state"].shape[0])
     td = actor(obs_batch(env, [0, 1, 2, 3]))
-    td["state"] = torch.as_tensor(np.stack([env.reset(seed=s)[0]["state"] for s in range(4)]))
+    td["critic_state"] = torch.as_tensor(np.stack([env.reset(seed=s)[0]["critic_state"] for s in range(4)]))
     td["advantage"] = torch.tensor([[1.0], [-1.0], [0.5], [2.0]])
     td["value_target"] = torch.zeros(4, 1)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
@@ -236,11 +236,11 @@ def test_ppo_updates_move_the_chain_towards_actions_with_positive_advantage():
     policy = tiny_policy()
     actor = ChainActor(policy, ft_steps=2, min_std=0.1)
     env = ChunkEnv(policy)
-    critic = Critic(actor, env.observation_space["state"].shape[0])
+    critic = Critic(actor, env.observation_space["critic_state"].shape[0])
     loss_fn = DPPOLoss(actor, critic, clip_epsilon=0.1)
     opt = torch.optim.Adam(actor.trainable_parameters(), lr=1e-3)
     obs = obs_batch(env, list(range(64)))
-    obs["state"] = torch.zeros(64, env.observation_space["state"].shape[0])
+    obs["critic_state"] = torch.zeros(64, env.observation_space["critic_state"].shape[0])
     obs["value_target"] = torch.zeros(64, 1)
 
     def mean_x():  # over the same noise each time (common random numbers), so only the weights differ
@@ -266,13 +266,13 @@ def test_the_critic_values_a_state_with_no_time_left_at_zero():
     policy = tiny_policy()
     env = ChunkEnv(policy, max_episode_steps=16)
     obs, _ = env.reset(seed=0)
-    assert obs["state"][-1] == 1.0
+    assert obs["critic_state"][-1] == 1.0
     obs = env.step(np.full((8, 2), 200.0, np.float32))[0]
-    assert obs["state"][-1] == 0.5
+    assert obs["critic_state"][-1] == 0.5
     obs, _, _, truncated, _ = env.step(np.full((8, 2), 200.0, np.float32))
-    assert truncated and obs["state"][-1] == 0.0
-    critic = Critic(ChainActor(policy), obs["state"].shape[0])
-    states = torch.as_tensor(np.stack([obs["state"], env.reset(seed=1)[0]["state"]]))
+    assert truncated and obs["critic_state"][-1] == 0.0
+    critic = Critic(ChainActor(policy), obs["critic_state"].shape[0])
+    states = torch.as_tensor(np.stack([obs["critic_state"], env.reset(seed=1)[0]["critic_state"]]))
     v = critic(states)
     assert v[0, 0] == 0.0 and v[1, 0] != 0.0
 
@@ -510,9 +510,9 @@ def test_ratios_beyond_the_clip_are_held_at_it():
     policy = tiny_policy()
     actor = ChainActor(policy, ft_steps=3)
     env = ChunkEnv(policy)
-    critic = Critic(actor, env.observation_space["state"].shape[0])
+    critic = Critic(actor, env.observation_space["critic_state"].shape[0])
     td = actor(obs_batch(env, [0, 1]))
-    td["state"] = torch.zeros(2, env.observation_space["state"].shape[0])
+    td["critic_state"] = torch.zeros(2, env.observation_space["critic_state"].shape[0])
     td["advantage"], td["value_target"] = torch.ones(2, 1), torch.zeros(2, 1)
     with torch.no_grad():
         td["sample_log_prob"] = actor.chain_log_prob(td) - 0.005  # every ratio exp(0.005), about 1.005
@@ -551,7 +551,7 @@ def test_without_a_privileged_state_the_critic_reads_the_latents_and_the_time_le
     env = ChunkEnv(policy, max_episode_steps=40)
     assert env.privileged  # PushT's; a task without one has the time left alone as its state
     critic = Critic(actor, 1, latents=True)
-    assert critic.in_keys == ["observation", "state"]
+    assert critic.in_keys == ["observation", "critic_state"]
     obs = torch.as_tensor(np.stack([env.reset(seed=s)[0]["observation"] for s in range(6)])).view(2, 3, 2, 20)
     time_left = torch.tensor([1.0, 0.5, 0.0]).expand(2, 3)[..., None]
     v = critic(obs, time_left)  # GAE's (envs, time) lead dimensions
@@ -675,3 +675,17 @@ def test_ddp_ranks_draw_distinct_streams_however_a_run_was_resumed():
     assert len(set(seeds)) == len(seeds)
     assert stream_seed(0, 1, 1000) != stream_seed(0, 2, 0)  # where seed + 1000 * rank + step collided
     assert stream_seed(0, 1, 1000) == stream_seed(0, 1, 1000) and 0 <= stream_seed(3, 1, 5) < 2**63
+
+
+@pytest.mark.parametrize("name", ["pusht-pixels", "aloha-mouse-pixels"])
+def test_dppo_fine_tunes_a_pixel_policy(tmp_path, name):
+    """A pixel policy's chunk env has no "observation" key, where torchrl's Gym wrapper would rename a
+    "state" key to it: the critic's state is "critic_state", which it keeps."""
+    from test_eval_defaults import CHECKPOINTS, _checkpoint
+
+    _checkpoint(tmp_path / "pre", **CHECKPOINTS[name])
+    result = train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1,
+                                frames_per_batch=4, num_envs=2, epochs=1, minibatch=4, critic_warmup=0, eval_every=1,
+                                eval_episodes=1, max_episode_steps=16, progress=False))
+    assert result["iterations"] == 1 and result["env_steps"] > 0
+    assert HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg.obs_mode == "pixels"
