@@ -8,8 +8,10 @@ The objects are those whose position the demonstrations' state records: on ALOHA
 ``<name>_y`` (and ``_z``) of the environment state (the mouse, the cube and toy, the drawer's handle), on
 PushT the block's x and y. Each is regressed from
 
-- ``latents``: the policy's VAE latents of the step's frame, every camera's, flattened (what its
-  observation tokens are: the tokens are these latents cut into patches);
+- ``tokens``: the policy's observation tokens of the step's frame, every camera's, flattened: for the VAE
+  encoder its latents cut into patches; for the keypoint encoder (``--encoder keypoints``) each camera's
+  keypoints and their features;
+- ``vae``: for a keypoint policy, also the VAE latents of the frame (what the VAE encoder's tokens are);
 - ``context``: the backbone's coarse action latent (what the action heads read), from the step's
   observation history with the agent's joints set to the dataset's mean, so that only the frames can
   tell where an object is;
@@ -31,6 +33,7 @@ import torch
 from hgar_env.data.dataset import load
 from hgar_policy.data import camera_images
 from hgar_policy.policy import HGARPolicy
+from hgar_policy.vae import images_to_tensor
 
 
 def targets(demos) -> dict[str, np.ndarray]:
@@ -56,14 +59,17 @@ def features(policy: HGARPolicy, demos, steps: np.ndarray, batch: int = 128) -> 
     episode = np.searchsorted(ends, steps, side="right")
     joints = demos.data["agent_pos"] if "agent_pos" in demos.data else demos.data["state"][:, :2]  # PushT: the agent's x, y
     mean_joints = joints.mean(axis=0)
-    out = {"latents": [], "context": []}
+    out = {"tokens": [], "context": [], **({"vae": []} if cfg.encoder == "keypoints" else {})}
     for i in range(0, len(steps), batch):
         rows = steps[i : i + batch]
         hist = np.array([_history(s, starts[e], cfg.obs_offsets) for s, e in zip(rows, episode[i : i + batch])])
         frames = np.stack([img[idx[hist]] for img, idx in images], axis=2)  # (B, To, cameras, H, W, 3)
         same = np.broadcast_to(mean_joints, (*hist.shape, mean_joints.shape[0])).astype(np.float32)
         tokens, agent = policy.observation_inputs(torch.as_tensor(frames), torch.as_tensor(same))
-        out["latents"].append(tokens[:, -1].flatten(1).numpy())
+        out["tokens"].append(tokens[:, -1].flatten(1).numpy())
+        if "vae" in out:  # the last frame's every camera through the VAE, flattened per step
+            last = torch.as_tensor(frames[:, -1].reshape(-1, *frames.shape[-3:]))
+            out["vae"].append(policy.vae.encode(images_to_tensor(last)).reshape(len(rows), -1).numpy())
         _, coarse = policy.net.encode(tokens, policy.instruction_inputs(len(rows)), agent)
         out["context"].append(coarse.flatten(1).numpy())
     return {k: np.concatenate(v) for k, v in out.items()}

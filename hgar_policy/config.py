@@ -15,8 +15,10 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from hgar_env.errors import UserError
+from hgar_policy.keypoints import WIDTH as KEYPOINT_WIDTH
 
 OBS_MODES = ("pixels", "lowdim")
+ENCODERS = ("vae", "keypoints")
 BANK_STRATEGIES = ("similarity", "fifo", "random")
 GOAL_STRATEGIES = ("goal", "random", "uniform")
 
@@ -54,6 +56,12 @@ class HGARConfig:
     latent_channels: int = 4
     vae_downsample: int = 8
     patch_size: int = 3
+    # what the past frames' tokens are for pixels: "vae", the VAE latents' patches (the paper's); or
+    # "keypoints" (hgar_policy.keypoints), a conv net's spatial-softmax keypoints per camera, trained end to
+    # end on random crop_size crops (centre crops at inference); the future frames stay VAE latents
+    encoder: str = "vae"
+    keypoints: int = 16
+    crop_size: int = 0  # 0: no crop (the VAE encoder); the keypoint encoder's crop, a multiple of 4
     # backbone and heads
     width: int = 128
     depth: int = 4
@@ -99,6 +107,9 @@ class HGARConfig:
     # the policy learns to continue its history rather than read the observation; 0: the paper's training)
     bank_dropout: float = 0.0
     goal_strategy: str = "goal"
+    # share of pixel training windows whose agent_pos tokens are hidden (the mask token): a policy that
+    # cannot always read its own joint history must read the image (the copycat problem, as bank_dropout)
+    proprio_dropout: float = 0.0
     # what the env is made with for this policy, beside obs_type (hgar eval, fine-tuning): PushT-M's
     # frame="goal" for a policy that observes and acts in the goal's frame (hgar_env.pusht_m)
     env_kwargs: dict = field(default_factory=dict)
@@ -137,6 +148,15 @@ class HGARConfig:
         need(self.select_samples == 1 or self.critic_members >= 1, "select_samples > 1 needs a critic (critic_members >= 1)")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),
              f"cameras must name one or more distinct image keys, got {self.cameras!r}")
+        need(self.encoder in ENCODERS, f"encoder {self.encoder!r} is not one of {ENCODERS}")
+        need(self.encoder == "vae" or self.obs_mode == "pixels", "the keypoint encoder reads images: it needs obs_mode pixels")
+        need(0.0 <= self.proprio_dropout < 1.0, f"proprio_dropout must lie in [0, 1), got {self.proprio_dropout}")
+        need(not self.proprio_dropout or self.obs_mode == "pixels", "proprio_dropout hides pixel policies' agent_pos tokens: "
+             "it needs obs_mode pixels (a low-dim state holds the joints in its one vector)")
+        if self.encoder == "keypoints":
+            need(self.keypoints >= 1, "keypoints must be at least 1")
+            need(0 < self.crop_size <= self.image_size and self.crop_size % 4 == 0,
+                 f"crop_size must be a positive multiple of 4 up to image_size {self.image_size}, got {self.crop_size}")
         if self.obs_mode == "pixels":
             need(self.image_size % self.vae_downsample == 0, "image_size must be a multiple of vae_downsample")
             need(self.latent_size % self.patch_size == 0, "the latent size must be a multiple of patch_size")
@@ -157,6 +177,14 @@ class HGARConfig:
     @property
     def token_dim(self) -> int:  # what one observation token encodes
         return self.latent_channels * self.patch_size**2 if self.obs_mode == "pixels" else self.lowdim_dim
+
+    @property
+    def past_tokens_per_frame(self) -> int:  # a past frame's tokens: N, or each camera's keypoints
+        return self.keypoints * len(self.cameras) if self.encoder == "keypoints" else self.tokens_per_frame
+
+    @property
+    def past_token_dim(self) -> int:  # what one past frame's token encodes
+        return 2 + KEYPOINT_WIDTH if self.encoder == "keypoints" else self.token_dim
 
     @property
     def obs_offsets(self) -> list[int]:

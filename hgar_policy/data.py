@@ -16,6 +16,7 @@ from hgar_env.data.dataset import Demos, Windows
 from hgar_env.errors import UserError
 from hgar_env.pusht_m import keypoints_in_goal_frame, to_goal_frame
 from hgar_policy.config import HGARConfig
+from hgar_policy.keypoints import center_offset, crop_offsets, crop_windows
 from hgar_policy.normalize import Normalizer
 
 
@@ -111,9 +112,10 @@ def fit_normalizer(demos: Demos, cfg: HGARConfig) -> Normalizer:
 
 class TrainingData:
     def __init__(self, demos: Demos, cfg: HGARConfig, normalizer: Normalizer, episodes: np.ndarray,
-                 obs_tokens: np.ndarray | None = None):
+                 obs_tokens: np.ndarray | None = None, images: list[tuple[np.ndarray, np.ndarray]] | None = None):
         """``obs_tokens`` (T, N, Dt): per-step observation tokens (VAE latents for pixels); for lowdim
-        they are built here from the state."""
+        they are built here from the state. ``images``: for the keypoint encoder, each camera's images and
+        each step's image among them (``camera_images``), which batches crop."""
         self.cfg, self.episodes = cfg, episodes
         norm = lambda key, a: normalizer.normalize(key, torch.as_tensor(a, dtype=torch.float32)).numpy()  # noqa: E731
         if obs_tokens is None:
@@ -122,7 +124,10 @@ class TrainingData:
             obs_tokens = norm("obs", lowdim_obs(demos.data, frame_of(cfg)))[:, None, :]  # (T, 1, lowdim_dim)
         action = norm("action", actions(demos.data, frame_of(cfg)))
         data = {"tokens": obs_tokens.astype(np.float32), "action": action, "past_action": action,
-                "agent_pos": norm("agent_pos", agent_pos(demos.data))}
+                "agent_pos": norm("agent_pos", agent_pos(demos.data)), "step": np.arange(len(action))}
+        if cfg.encoder == "keypoints" and images is None:
+            raise UserError("training the keypoint encoder needs the cameras' images")
+        self.images = images if cfg.encoder == "keypoints" else None
         steps = Demos(data=data, episode_ends=demos.episode_ends, meta=demos.meta, attrs=demos.attrs)
         Ta = cfg.n_action_steps
         offsets = {
@@ -130,6 +135,7 @@ class TrainingData:
             "action": range(0, cfg.horizon),
             "past_action": range(-cfg.bank_history * Ta, 0),
             "agent_pos": cfg.obs_offsets,
+            "step": cfg.obs_offsets,
         }
         self.windows = Windows(steps, offsets, episodes)
         # every window is conditioned on the task's instruction, as the closed loop is (HGARPolicy.instruction_inputs):
@@ -139,12 +145,15 @@ class TrainingData:
     def __len__(self) -> int:
         return len(self.windows)
 
-    def batch(self, index: np.ndarray, device="cpu") -> dict:
-        """The windows at ``index``."""
+    def batch(self, index: np.ndarray, device="cpu", rng: np.random.Generator | None = None) -> dict:
+        """The windows at ``index``; for the keypoint encoder with their past frames' crops, each window's
+        and camera's at a corner drawn from ``rng`` (the same over the window's frames), or the centre
+        crop without one (validation)."""
         w = self.windows.get(index)
         To = self.cfg.n_obs_steps
         t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
-        return {
+        extra = {} if self.images is None else {"obs_images": t(self.crops(w["step"], rng))}
+        return {**extra,
             "obs_tokens": t(w["tokens"][:, :To]),  # (B, To, N, Dt)
             "future_tokens": t(w["tokens"][:, To:]),  # (B, F, N, Dt)
             "agent_pos": t(w["agent_pos"]),  # (B, To, Dp)
@@ -154,3 +163,14 @@ class TrainingData:
             "past_action_is_pad": t(w["past_action_is_pad"]),
             "instruction": [self.instruction] * len(index),
         }
+
+    def crops(self, steps: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        """(B, To) past steps -> their images (B, To, cameras, crop, crop, 3) uint8, cropped."""
+        crop, out = self.cfg.crop_size, []
+        for images, at in self.images:
+            frames = images[at[steps]]  # (B, To, H, W, 3)
+            size = frames.shape[2]
+            corner = crop_offsets(rng, len(steps), size, crop) if rng is not None else \
+                np.full((len(steps), 2), center_offset(size, crop))
+            out.append(crop_windows(frames, corner, crop))
+        return np.stack(out, axis=2)

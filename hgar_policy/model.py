@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from hgar_env.errors import UserError
 from hgar_policy.config import HGARConfig
 from hgar_policy.diffusion import NoiseSchedule, randint
+from hgar_policy.keypoints import KeypointEncoder
 from hgar_policy.memory import MemoryBank
 
 
@@ -232,7 +233,8 @@ def chunk_encoder(cfg: HGARConfig) -> nn.Module:
 class HGARModel(nn.Module):
     """Backbone, goal head, coarse head, GOS, IAAR and fine head; ``forward(batch) -> (loss, info)``.
 
-    Batch keys (normalised): ``obs_tokens`` (B, To, N, Dt), ``future_tokens`` (B, F, N, Dt),
+    Batch keys (normalised): ``obs_tokens`` (B, To, N, Dt) or, with the keypoint encoder, ``obs_images``
+    (B, To, cameras, crop, crop, 3) uint8 that it turns into (B, To, Nk, Dk), ``future_tokens`` (B, F, N, Dt),
     ``agent_pos`` (B, To, Dp) (pixels only), ``action`` (B, H, Da), ``action_is_pad`` (B, H),
     ``text`` (B, Dtext), ``past_action`` (B, P, Da) with ``past_action_is_pad`` (B, P) for the bank.
     """
@@ -242,6 +244,11 @@ class HGARModel(nn.Module):
         self.cfg = cfg
         To, n_future, N, D = cfg.n_obs_steps, cfg.n_future_frames, cfg.tokens_per_frame, cfg.width
         self.obs_proj = nn.Linear(cfg.token_dim, D)
+        # the keypoint encoder's past-frame tokens: their own projection and positions (the future frames'
+        # VAE tokens keep obs_proj and token_pos)
+        self.obs_encoder = KeypointEncoder(cfg.keypoints, cfg.crop_size) if cfg.encoder == "keypoints" else None
+        self.past_proj = nn.Linear(cfg.past_token_dim, D) if self.obs_encoder is not None else None
+        self.past_token_pos = nn.Parameter(torch.randn(1, cfg.past_tokens_per_frame, D) * 0.02) if self.obs_encoder is not None else None
         self.agent_proj = nn.Linear(cfg.agent_pos_dim, D) if cfg.obs_mode == "pixels" else None
         self.text_proj = nn.Linear(text_dim, D)
         self.mask_token = nn.Parameter(torch.zeros(D))
@@ -288,16 +295,24 @@ class HGARModel(nn.Module):
                 nn.init.zeros_(m.bias)
 
     # -- the shared trunk ---------------------------------------------------------------------------------
-    def encode(self, obs_tokens, text, agent_pos=None, future_tokens=None, future_mask=None):
+    def past_tokens(self, batch: dict) -> torch.Tensor:
+        """A training batch's past-frame tokens (B, To, Np, Dp): its VAE tokens, or its crops through the
+        keypoint encoder (trained with the rest)."""
+        return batch["obs_tokens"] if self.obs_encoder is None else self.obs_encoder(batch["obs_images"])
+
+    def encode(self, obs_tokens, text, agent_pos=None, future_tokens=None, future_mask=None, hide_agent=None):
         """Backbone -> Z (B, F, N, D) and the coarse action latent A_c (B, H, D).
 
-        ``future_mask`` (B, N) True where future tokens are hidden (the same positions in every future
-        frame); at inference no future tokens are given and all are hidden.
+        ``obs_tokens`` (B, To, Np, Dp) are the past frames' (``past_tokens``). ``future_mask`` (B, N) True
+        where future tokens are hidden (the same positions in every future frame); at inference no future
+        tokens are given and all are hidden. ``hide_agent`` (B,) True: that row's agent_pos tokens are the
+        mask token (proprio_dropout in training).
         """
         cfg = self.cfg
-        B, To, N, _ = obs_tokens.shape
-        n_future = cfg.n_future_frames
-        past = self.obs_proj(obs_tokens) + self.frame_pos[:To] + self.token_pos + self.type_emb[0]  # (B, To, N, D)
+        B, To, Np, _ = obs_tokens.shape
+        N, n_future = cfg.tokens_per_frame, cfg.n_future_frames
+        proj, pos = (self.obs_proj, self.token_pos) if self.past_proj is None else (self.past_proj, self.past_token_pos)
+        past = proj(obs_tokens) + self.frame_pos[:To] + pos + self.type_emb[0]  # (B, To, Np, D)
         mask_tok = self.mask_token.expand(B, n_future, N, -1)
         if future_tokens is None:
             fut = mask_tok
@@ -306,13 +321,16 @@ class HGARModel(nn.Module):
         fut = fut + self.frame_pos[To:] + self.token_pos + self.type_emb[0]  # (B, F, N, D)
         parts = [past.flatten(1, 2), fut.flatten(1, 2)]
         if self.agent_proj is not None:
-            parts.append(self.agent_proj(agent_pos) + self.frame_pos[:To, 0] + self.type_emb[1])  # (B, To, D)
+            agent = self.agent_proj(agent_pos)  # (B, To, D)
+            if hide_agent is not None:
+                agent = torch.where(hide_agent[:, None, None], self.mask_token.to(agent.dtype), agent)
+            parts.append(agent + self.frame_pos[:To, 0] + self.type_emb[1])
         parts.append((self.text_proj(text) + self.type_emb[2])[:, None])  # (B, 1, D)
         x = torch.cat(parts, dim=1)
         for block in self.backbone:
             x = block(x)
         x = self.backbone_norm(x)
-        z = x[:, To * N : (To + n_future) * N].reshape(B, n_future, N, -1)  # (B, F, N, D)
+        z = x[:, To * Np : To * Np + n_future * N].reshape(B, n_future, N, -1)  # (B, F, N, D)
         a = self.aggregate(self.action_queries[None].expand(B, -1, -1), z.flatten(1, 2))
         return z, self.aggregate_ff(a)  # (B, F, N, D), (B, H, D)
 
@@ -357,13 +375,14 @@ class HGARModel(nn.Module):
     # -- training -----------------------------------------------------------------------------------------
     def forward(self, batch) -> tuple[torch.Tensor, dict]:
         cfg = self.cfg
-        obs, fut, action = batch["obs_tokens"], batch["future_tokens"], batch["action"]
+        obs, fut, action = self.past_tokens(batch), batch["future_tokens"], batch["action"]
         B, F, N, _ = fut.shape
         dev = obs.device
         ratio = torch.empty(B, 1, device=dev).uniform_(cfg.mask_ratio_min, 1.0)
         future_mask = torch.rand(B, N, device=dev) < ratio  # (B, N), shared across future frames
         future_mask[torch.arange(B), torch.randint(0, N, (B,), device=dev)] = True  # at least one per sample
-        z, a_coarse = self.encode(obs, batch["text"], batch.get("agent_pos"), fut, future_mask)
+        hide_agent = torch.rand(B, device=dev) < cfg.proprio_dropout if cfg.proprio_dropout > 0 and self.training else None
+        z, a_coarse = self.encode(obs, batch["text"], batch.get("agent_pos"), fut, future_mask, hide_agent)
         act_weight = (~batch["action_is_pad"]).float()[..., None]  # (B, H, 1): no loss on padding
 
         losses = {}

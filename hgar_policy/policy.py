@@ -36,6 +36,7 @@ from hgar_policy.model import HGARModel
 from hgar_policy.normalize import Normalizer
 from hgar_policy.runs import replace_dir
 from hgar_policy.text import make_text_encoder
+from hgar_policy.keypoints import center_crop
 from hgar_policy.vae import images_to_tensor, make_vae, patchify, tensor_to_images, unpatchify
 
 CONFIG, WEIGHTS, NORMALIZER = "config.json", "model.safetensors", "normalizer.safetensors"
@@ -138,8 +139,9 @@ class HGARPolicy(nn.Module):
     def observation_inputs(self, obs: torch.Tensor, agent_pos: torch.Tensor | None = None):
         """Observation histories -> the network's inputs: low-dim ``obs`` (B, To, d) -> tokens (B, To, 1, d)
         and None; pixel ``obs`` (B, To, cameras, H, W, 3) uint8 (or (B, To, H, W, 3) for a one-camera
-        policy) with ``agent_pos`` (B, To, Dp) -> VAE tokens (B, To, N, Dt), each camera's side by side,
-        and the normalised agent_pos."""
+        policy) with ``agent_pos`` (B, To, Dp) -> VAE tokens (B, To, N, Dt), each camera's side by side (or
+        the keypoint encoder's (B, To, cameras x K, Dk) of each camera's centre crop), and the normalised
+        agent_pos."""
         if self.cfg.obs_mode == "lowdim":
             return self.normalizer.normalize("obs", obs.float())[:, :, None, :], None
         if obs.dim() == 5:
@@ -148,9 +150,12 @@ class HGARPolicy(nn.Module):
         if n_cameras != len(self.cfg.cameras):
             raise UserError(f"{n_cameras} camera images per frame; this policy reads {len(self.cfg.cameras)} "
                             f"({', '.join(self.cfg.cameras)})")
+        agent = self.normalizer.normalize("agent_pos", agent_pos.float())
+        if self.net.obs_encoder is not None:  # keypoints of the centre crop, the view random crops centre on
+            return self.net.obs_encoder(center_crop(obs, self.cfg.crop_size)), agent
         latents = self.vae.encode(images_to_tensor(obs.flatten(0, 2)))  # (B To C, c, h, w)
         tokens = patchify(latents, self.cfg.patch_size).view(B, To, self.cfg.tokens_per_frame, -1)
-        return tokens, self.normalizer.normalize("agent_pos", agent_pos.float())
+        return tokens, agent
 
     def instruction_inputs(self, batch: int, device=None) -> torch.Tensor:
         """The instruction embedding (B, Dtext) every env is conditioned on: the config's instruction, which

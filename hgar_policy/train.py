@@ -90,6 +90,14 @@ class TrainArgs:
     """low-dim on PushT-M: observe and act in the goal's frame (default: on for low-dim PushT-M; --no-goal-frame: the table frame)"""
     vae: str = "own"
     """pixels: own (a KL-VAE trained as stage 1) or diffusers:<dir> (a local pretrained AutoencoderKL)"""
+    encoder: Literal["vae", "keypoints"] = "vae"
+    """pixels: the past frames' tokens: vae (VAE latent patches, the paper's) or keypoints (a conv net's spatial-softmax keypoints, trained on random crops)"""
+    keypoints: int = 16
+    """pixels, --encoder keypoints: keypoints per camera"""
+    crop: int = 0
+    """pixels, --encoder keypoints: the random crop's side in pixels, a multiple of 4 (0: 7/8 of the image, 84 of 96)"""
+    proprio_dropout: float = 0.0
+    """pixels: share of training windows whose agent_pos (joint history) tokens are hidden, so the policy must read the image"""
     text_encoder: str = "learned"
     """instruction encoder: learned, minilm, minilm:<dir> or clip:<dir> (local directories only)"""
     init: str | None = None
@@ -159,6 +167,8 @@ class TrainArgs:
             ("minutes", self.minutes is None or self.minutes > 0, "positive"),
             ("stop_at", self.stop_at is None or 1 <= self.stop_at <= self.steps, f"in [1, --steps {self.steps}]"),
             ("bank_dropout", 0 <= self.bank_dropout < 1, "in [0, 1)"),
+            ("proprio_dropout", 0 <= self.proprio_dropout < 1, "in [0, 1)"), ("keypoints", self.keypoints >= 1, "at least 1"),
+            ("crop", self.crop >= 0 and self.crop % 4 == 0, "0 or a positive multiple of 4"),
             ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
         ):
             if not ok:
@@ -174,6 +184,8 @@ class TrainArgs:
                             "observations and actions; images stay in the table frame)")
         if self.goal_frame is None:
             self.goal_frame = goal_frame_applies(self.task, self.obs_mode)
+        if self.obs_mode != "pixels" and (self.encoder != "vae" or self.proprio_dropout):
+            raise UserError("--encoder and --proprio-dropout are for --obs-mode pixels (a low-dim policy reads its state vector)")
         if self.vae != "own" and not self.vae.startswith("diffusers:"):
             raise UserError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
         kind, _, directory = self.text_encoder.partition(":")
@@ -207,7 +219,7 @@ def validate(policy: HGARPolicy, data: TrainingData, n: int = 256, seed: int = 0
     gen = torch.Generator().manual_seed(seed)
     text = policy.text(batch["instruction"])
     bank = policy.net.bank_from_history(batch["past_action"], batch["past_action_is_pad"]) if policy.cfg.use_bank else None
-    out = policy.net.predict(batch["obs_tokens"], text, batch["agent_pos"], bank=bank, generator=gen)
+    out = policy.net.predict(policy.net.past_tokens(batch), text, batch["agent_pos"], bank=bank, generator=gen)
     Ta = policy.cfg.n_action_steps
     pred = policy.normalizer.unnormalize("action", out["action"][:, :Ta])
     true = policy.normalizer.unnormalize("action", batch["action"][:, :Ta])
@@ -334,7 +346,8 @@ class _Trainer:
 
     def train_step(self) -> tuple[torch.Tensor, dict]:
         args = self.args
-        batch = self.train_data.batch(self.rng.integers(0, len(self.train_data), args.batch_size), device=self.device)
+        batch = self.train_data.batch(self.rng.integers(0, len(self.train_data), args.batch_size), device=self.device,
+                                      rng=self.rng)
         with autocast(self.amp, self.device):
             loss, info = self.model(batch)
         self.optim.zero_grad(set_to_none=True)
@@ -414,6 +427,18 @@ def _env_kwargs(args: TrainArgs, env_id: str, data: dict) -> dict:
     return kwargs
 
 
+def _encoder_fields(args: TrainArgs, data: dict) -> dict:
+    """The config's encoder fields: a keypoint encoder's crop (7/8 of the image by default, as Diffusion
+    Policy's 84 of 96, rounded down to the trunk's stride of 4)."""
+    if args.encoder == "vae":
+        return {"proprio_dropout": args.proprio_dropout}
+    size = data["img"].shape[1]
+    crop = args.crop or size * 7 // 8 // 4 * 4
+    if crop > size:
+        raise UserError(f"--crop {crop} is larger than the dataset's {size} x {size} images")
+    return {"encoder": "keypoints", "keypoints": args.keypoints, "crop_size": crop, "proprio_dropout": args.proprio_dropout}
+
+
 def init_weights(policy: HGARPolicy, checkpoint: str | Path) -> None:
     """Copy the weights of ``checkpoint`` into ``policy`` (``--init``). A weight of the same shape is copied;
     one that is as large or larger in every dimension here (an input or output layer over more observation
@@ -477,6 +502,7 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
                  env_kwargs=_env_kwargs(args, env_id, demos.data), bank_dropout=args.bank_dropout,
                  **{k: v for k, v in (("bank_strategy", args.bank_strategy), ("bank_size", args.bank_size)) if v},
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
+                 **_encoder_fields(args, demos.data),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())],
                         **({"init": str(args.init)} if args.init else {})})
     pretrained_vae = None
@@ -515,8 +541,9 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
         tokens = np.concatenate([_per_step(encode_frames(policy.vae, im, cfg.patch_size, device), at)
                                  for im, at in cameras], axis=1)
         _say(f"encoded in {(time.perf_counter() - began) / 60:.1f} min; H-GAR's steps begin")
-    train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens)
-    val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens)
+    images = cameras if cfg.encoder == "keypoints" else None  # cropped per batch
+    train_data = TrainingData(demos, cfg, normalizer, train_eps, tokens, images)
+    val_data = TrainingData(demos, cfg, normalizer, val_eps, tokens, images)
     ema = copy.deepcopy(policy).eval()
     for p in ema.parameters():
         p.requires_grad_(False)

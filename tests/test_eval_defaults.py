@@ -37,6 +37,9 @@ CHECKPOINTS = {
     "aloha-mouse-lowdim": dict(obs_mode="lowdim", lowdim_dim=14, state_keys=("agent_pos", "environment_state"), **ALOHA),
     "aloha-mouse-pixels": dict(obs_mode="pixels", image_size=32, patch_size=2,
                                cameras=("pixels_top", "pixels_left_wrist"), **ALOHA),
+    # the keypoint encoder (issue 51): both cameras' centre crops
+    "aloha-mouse-pixels-keypoints": dict(obs_mode="pixels", image_size=32, patch_size=2, encoder="keypoints", keypoints=4,
+                                         crop_size=28, cameras=("pixels_top", "pixels_left_wrist"), **ALOHA),
 }
 
 

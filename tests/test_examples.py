@@ -256,7 +256,8 @@ def test_chain_noise_floor_plays_the_named_seeds_each_repeat(tmp_path):
     assert done.returncode == 2 and "ft_steps must lie in [1, 2]" in done.stderr  # the tiny chain has 2 steps
 
 
-def test_probe_positions_recovers_a_linear_position_and_scores_each_object_held_out(tmp_path):
+@pytest.mark.parametrize("encoder", ["vae", "keypoints"])
+def test_probe_positions_recovers_a_linear_position_and_scores_each_object_held_out(tmp_path, encoder):
     import numpy as np
 
     from hgar_env.data.collect import collect
@@ -277,12 +278,13 @@ def test_probe_positions_recovers_a_linear_position_and_scores_each_object_held_
     collect("aloha-mouse", 5, tmp_path / "d.zarr", obs_size=32, progress=False)
     train(TrainArgs(data=str(tmp_path / "d.zarr"), task="aloha-mouse", obs_mode="pixels", out=str(tmp_path / "run"),
                     vae_steps=2, vae_batch_size=4, patch_size=2, batch_size=4, warmup=1, val_every=2, steps=2,
-                    val_episodes=0.5, progress=False))
+                    val_episodes=0.5, progress=False, encoder=encoder, keypoints=4))
     out = run_example("probe_positions.py", tmp_path / "run" / "checkpoint", tmp_path / "d.zarr", "--every", "8",
                       "--out", tmp_path / "probe.json")
     result = json.loads((tmp_path / "probe.json").read_text())
     assert result["objects"] == ["mouse_x", "mouse_y", "mouse_z"]  # the mouse's position, not its orientation
-    assert set(result["r2"]) == {"latents/ridge", "latents/mlp", "context/ridge", "context/mlp"}
+    views = ["tokens", "context"] + (["vae"] if encoder == "keypoints" else [])  # a keypoint policy: its VAE's latents too
+    assert set(result["r2"]) == {f"{v}/{p}" for v in views for p in ("ridge", "mlp")}
     assert result["frames"]["test"] > 0 and result["frames"]["train"] > result["frames"]["test"]
     assert all(v <= 1 for r in result["r2"].values() for v in r.values())
-    assert "| view / probe | mouse_x | mouse_y | mouse_z |" in out and "| latents/ridge |" in out
+    assert "| view / probe | mouse_x | mouse_y | mouse_z |" in out and "| tokens/ridge |" in out
