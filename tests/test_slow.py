@@ -19,12 +19,13 @@ def _overlaps(ci, lo, hi) -> bool:
 @pytest.mark.slow
 def test_the_full_quickstart_reaches_the_readmes_figure(tmp_path):
     out = tmp_path / "qs"
-    assert hgar(["quickstart", "--out", str(out)]) == 0  # about 25 minutes
+    assert hgar(["quickstart", "--out", str(out)]) == 0  # about 26 minutes
     before = json.loads((out / "eval_pretrained" / "results.json").read_text())["metrics"]
     after = json.loads((out / "eval_finetuned" / "results.json").read_text())["metrics"]
-    # measured: 26 % (16-40 %) before fine-tuning, 46 % (33-60 %) after qc (docs/results.md)
+    # measured: 26 % (16-40 %) before fine-tuning, 72 % (58-83 %) after 180 qc iterations (docs/results.md)
     assert _overlaps(before["success_ci95"], 0.16, 0.40), before
-    assert _overlaps(after["success_ci95"], 0.33, 0.60), after
+    assert _overlaps(after["success_ci95"], 0.58, 0.83), after
+    assert after["success_ci95"][0] > before["success_ci95"][1], (before, after)  # the intervals apart
     assert (out / "report.md").exists() and (out / "finetune" / "checkpoint" / "config.json").exists()
 
 
