@@ -436,6 +436,7 @@ class HGARModel(nn.Module):
         base = None
         if self.base_iaar is not None:  # the first steps from the frozen pretrained refiner
             base = self.base_iaar(a_coarse, z_inter if z_inter is not None else z, bank if cfg.use_bank else None)
+        row_generator = generator  # one per row: the predicted frames' (one sample of them per row)
         if samples > 1:  # each row's conditioning n times, its n chains drawn one after another from its stream
             cond, base = (None if c is None else c.repeat_interleave(samples, 0) for c in (cond, base))
             if isinstance(generator, (list, tuple)):
@@ -456,7 +457,7 @@ class HGARModel(nn.Module):
         if with_frames:
             # from copies of the random streams: looking at the predicted frames (videos, the prediction
             # picture) must not shift the noise of the next chunks, or recording would change the episode
-            gen = _forked(generator)
+            gen = _forked(row_generator)
             devices = [obs_tokens.device] if obs_tokens.device.type == "cuda" else []
             with torch.random.fork_rng(devices=devices, enabled=generator is None):
                 goal = self._sample_tokens(z[:, -1:], n_steps, gen)

@@ -179,6 +179,19 @@ def test_a_qc_run_writes_a_policy_that_corrects_and_picks_and_resumes_with_its_r
         train(FinetuneArgs(**{**vars(args), "iterations": 4, "resume": True}))
 
 
+def test_a_best_of_n_checkpoint_evaluates_at_hgar_eval_s_defaults(tmp_path):
+    """With the prediction picture (the defaults), the predicted frames are one per row, drawn from the
+    row's generator, not one per candidate chunk."""
+    from hgar_app.cli import main as hgar
+
+    base = tiny_policy()
+    policy = HGARPolicy(base.cfg.replace(select_samples=4, critic_members=2, critic_width=16), base.normalizer)
+    policy.save_pretrained(tmp_path / "bo4")
+    assert hgar(["eval", "--policy", str(tmp_path / "bo4"), "--episodes", "1", "--max-steps", "24",
+                 "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
+    assert (tmp_path / "eval" / "prediction.png").exists()
+
+
 def test_qc_refuses_what_it_cannot_run(tmp_path, demos):
     tiny_policy().save_pretrained(tmp_path / "pre")
     with pytest.raises(ValueError, match="--num-collectors 1"):
