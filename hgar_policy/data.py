@@ -124,10 +124,12 @@ class TrainingData:
             obs_tokens = norm("obs", lowdim_obs(demos.data, frame_of(cfg)))[:, None, :]  # (T, 1, lowdim_dim)
         action = norm("action", actions(demos.data, frame_of(cfg)))
         data = {"tokens": obs_tokens.astype(np.float32), "action": action, "past_action": action,
-                "agent_pos": norm("agent_pos", agent_pos(demos.data)), "step": np.arange(len(action))}
+                "agent_pos": norm("agent_pos", agent_pos(demos.data))}
         if cfg.encoder == "keypoints" and images is None:
             raise UserError("training the keypoint encoder needs the cameras' images")
         self.images = images if cfg.encoder == "keypoints" else None
+        if self.images is not None:  # the past frames' steps, whose images each batch crops
+            data["step"] = np.arange(len(action))
         steps = Demos(data=data, episode_ends=demos.episode_ends, meta=demos.meta, attrs=demos.attrs)
         Ta = cfg.n_action_steps
         offsets = {
@@ -135,7 +137,7 @@ class TrainingData:
             "action": range(0, cfg.horizon),
             "past_action": range(-cfg.bank_history * Ta, 0),
             "agent_pos": cfg.obs_offsets,
-            "step": cfg.obs_offsets,
+            **({"step": cfg.obs_offsets} if self.images is not None else {}),
         }
         self.windows = Windows(steps, offsets, episodes)
         # every window is conditioned on the task's instruction, as the closed loop is (HGARPolicy.instruction_inputs):
