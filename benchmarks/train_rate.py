@@ -32,15 +32,16 @@ def hgar_rate(data: str, task: str, steps: int, out: Path) -> float:
     return (last - first) / (clock[last] - clock[first])
 
 
-def lerobot_rate(data: Path, steps: int, out: Path) -> tuple[float, float]:
-    """Steps/s of ``lerobot-train`` over the log intervals after the first, and the share of each step
-    spent loading data."""
+def lerobot_rate(data: Path, steps: int, out: Path, workers: int = 0) -> tuple[float, float]:
+    """Steps/s of ``lerobot-train`` with ``workers`` data-loading processes over the log intervals after the
+    first, and the share of each step spent waiting for data."""
     from hgar_app.budgets import STUDY_BUDGETS
-    from hgar_app.study import lerobot_train
+    from hgar_app.lerobot_run import lerobot_train
 
     log = out.with_name("lerobot-train.log")
     try:
-        lerobot_train(data, out, steps, STUDY_BUDGETS["default"].lerobot, log, log_freq=max(1, steps // 3))
+        lerobot_train(data, out, steps, STUDY_BUDGETS["default"].lerobot, log, log_freq=max(1, steps // 3),
+                      workers=workers)
     except ValueError as err:  # the log lies in a temporary directory that is about to go: show its end
         raise SystemExit(f"{err.args[0].split(';')[0]}; the end of its output:\n{log.read_text()[-3000:]}") from None
     rows = [(float(re.search(r"updt_s:([\d.]+)", line)[1]), float(re.search(r"data_s:([\d.]+)", line)[1]))
@@ -57,11 +58,16 @@ def main():
     parser.add_argument("--steps", type=int, default=300, help="training steps for each (at least 12)")
     parser.add_argument("--match-steps", type=int, default=6600,
                         help="H-GAR steps whose wall time the Diffusion Policy steps should match (hgar study's budget)")
+    parser.add_argument("--lerobot-workers", type=int, nargs="+", default=[0],
+                        help="lerobot-train's data-loading processes (--num_workers), one measurement each (hgar study "
+                             "--lerobot-workers)")
     parser.add_argument("--lerobot-data", default=None,
                         help="an export of --data made before (hgar export --format lerobot --no-images --env-state)")
     args = parser.parse_args()
     if args.steps < 12:
         parser.error(f"--steps must be at least 12, got {args.steps}")
+    if min(args.lerobot_workers) < 0:
+        parser.error(f"--lerobot-workers must be 0 or more, got {' '.join(map(str, args.lerobot_workers))}")
     from hgar_env.data import dataset
     from hgar_env.data.export import ExportArgs
     from hgar_env.data.lerobot_format import export_lerobot
@@ -77,11 +83,14 @@ def main():
         if not args.lerobot_data:
             export_lerobot(ExportArgs(data=args.data, format="lerobot", out=str(demos), images=False, env_state=True,
                                       progress=False))
-        dp, loading = lerobot_rate(demos, args.steps, tmp / "lerobot")
+        rates = {w: lerobot_rate(demos, args.steps, tmp / f"lerobot-{w}", w) for w in args.lerobot_workers}
     print(f"{task}, batch 64, {args.steps} steps each, the CPU:")
     print(f"  H-GAR tiny (low-dim, float32)          {hgar:.3f} steps/s")
-    print(f"  LeRobot Diffusion Policy (64-128-256)  {dp:.3f} steps/s ({loading:.0%} of each step loading data)")
-    print(f"  ratio H-GAR / Diffusion Policy         {hgar / dp:.2f}x")
+    for workers, (dp, loading) in rates.items():
+        print(f"  LeRobot Diffusion Policy (64-128-256)  {dp:.3f} steps/s ({loading:.0%} of each step loading data), "
+              f"{workers} workers")
+    workers, (dp, _) = max(rates.items(), key=lambda kv: kv[1][0])
+    print(f"  ratio H-GAR / Diffusion Policy         {hgar / dp:.2f}x ({workers} workers)")
     print(f"  Diffusion Policy steps in the time of {args.match_steps} H-GAR steps: {round(dp * args.match_steps / hgar, -2):.0f}")
 
 

@@ -2,6 +2,7 @@
 
     hgar study table1 --task pusht --steps 36000 --curve 15 30 60 120 240     # minutes of each variant's training
     hgar study table1 --task pusht --steps 36000 --curve 2000 4000 --curve-unit steps   # another machine's points
+    hgar study table1 --task pusht --steps 48000 --lerobot-steps 80000 --curve 15 30 60 120 240   # LeRobot's venv
 
 Each trained variant trains once, to its last point; at each point its training stops with a checkpoint
 (``hgar pretrain --minutes`` or ``--stop-at``, its learning-rate schedule still the one that ends at
@@ -13,6 +14,10 @@ replay the curve by steps. Every point is a stage of the study: an interrupted s
 it stopped in, with the earlier points unchanged. ``curve.md``, ``curve.json`` and ``curve.png`` (success
 with its 95 % interval against training hours, one line per variant; the reference policies as levels)
 are rewritten after each evaluation; the last point is also the variant's row of ``table.md``.
+
+LeRobot's Diffusion Policy (``--lerobot-steps``, its own schedule's end) gets a curve the same way from
+its own ``lerobot-train``: its run saves every 200 steps (in steps: at every point), stops at its first
+save at or past each point, and resumes from it for the next (``hgar_app.lerobot_run``).
 """
 
 from __future__ import annotations
@@ -104,6 +109,52 @@ def curve_stages(args, variant, slug: str, out: Path, pre, ev_kw: dict, tabulate
     return work
 
 
+def lerobot_to(args, point: Point, data: Path, train_dir: Path, here: Path) -> None:
+    """``train_to`` for LeRobot's Diffusion Policy (``hgar_app.lerobot_run``): its run, whose schedule ends at
+    ``--lerobot-steps``, trained (or resumed) to its first save at or after ``point``, then stopped; that
+    save's model copied to ``here/pretrained_model``, its seconds and step to ``here/point.json``."""
+    from hgar_app.budgets import STUDY_BUDGETS
+    from hgar_app.lerobot_run import CURVE_SAVE_EVERY, curve_save_every, lerobot_train_to, snapshot
+
+    total = args.lerobot_steps
+    if args.curve_unit == "minutes":
+        point_at = dict(seconds=point.target * 60, save_every=min(CURVE_SAVE_EVERY, total))
+    else:
+        point_at = dict(step=int(point.target), save_every=curve_save_every([int(c) for c in args.curve], total))
+    seconds, save = lerobot_train_to(data, train_dir, total, STUDY_BUDGETS[args.budget].lerobot,
+                                     train_dir.with_name(train_dir.name + ".log"), workers=args.lerobot_workers,
+                                     **point_at)
+    snapshot(save, here / "pretrained_model")
+    write_text(here / "point.json", json.dumps({"unit": args.curve_unit, "target": point.target, "seconds": seconds,
+                                                "steps": int(save.name), "schedule_steps": total}, indent=1))
+
+
+def lerobot_curve_stages(args, variant, slug: str, out: Path, data: Path, train_dir: Path, ev_kw: dict,
+                         tabulate: Callable[[], object]) -> list[Stage]:
+    """``curve_stages`` for LeRobot's Diffusion Policy: for each point, train its run to it (``lerobot_to``),
+    then evaluate that point's copy of the model through ``hgar eval --policy lerobot:DIR`` (the last
+    point's into the variant's ``eval/``, the study table's row)."""
+    points = points_of(args)
+    unit = "min" if args.curve_unit == "minutes" else "steps"
+    work = []
+    for k, point in enumerate(points):
+        last = k == len(points) - 1
+        here = out / slug / "curve" / point.label
+        eval_dir = out / slug / "eval" if last else here / "eval"
+        later = () if last else (f"pretrain {slug} to {points[k + 1].label}",)
+        work += [Stage(f"pretrain {slug} to {point.label}",
+                       f"train {variant.name} with lerobot-train to {point.target:g} {unit} "
+                       f"(its schedule: {args.lerobot_steps} steps)",
+                       lambda p=point, h=here: lerobot_to(args, p, data, train_dir, h),
+                       here / "pretrained_model", (f"eval {slug} at {point.label}", *later)),
+                 Stage(f"eval {slug} at {point.label}", f"evaluate {variant.name} at {point.target:g} {unit} "
+                       f"({args.episodes} seeds)",
+                       lambda h=here, e=eval_dir: (evaluate_stage(f"lerobot:{h / 'pretrained_model'}", args.task, e,
+                                                                  ev_kw), tabulate()),
+                       eval_dir / "results.json")]
+    return work
+
+
 def curve_rows(args, out: Path, variants: list[tuple[str, str, bool]]) -> list[dict]:
     """Every trained variant's points (measured or not yet) and every reference policy's level;
     ``variants``: (name, directory, trained) of each."""
@@ -138,7 +189,9 @@ def write_curve(args, out: Path, variants: list[tuple[str, str, bool]], title: s
     rows = curve_rows(args, out, variants)
     lines = [f"# hgar study {args.name} as learning curves: {title}", "",
              f"{args.task}, {args.obs_mode}; {args.demos} demonstrations; each trained variant's learning-rate "
-             f"schedule ends at {args.steps} steps; evaluated at {', '.join(p.label for p in points_of(args))} of its "
+             f"schedule ends at {args.steps} steps"
+             + (f" (LeRobot's Diffusion Policy's at {args.lerobot_steps} of its own)" if args.lerobot_steps else "")
+             + f"; evaluated at {', '.join(p.label for p in points_of(args))} of its "
              f"own training, {args.episodes} seeds from {args.seed_start} each.", "",
              "| variant | point | training minutes | steps | success (95 % CI) | score |", "|---|---|---|---|---|---|"]
     for r in rows:

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import ClassVar, Literal, NamedTuple
 
 from hgar_app.budgets import STUDY_BUDGETS
-from hgar_app.curve import curve_stages, points_of, write_curve
+from hgar_app.curve import curve_stages, lerobot_curve_stages, points_of, write_curve
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 from hgar_env.errors import UserError
 from hgar_env.seeds import EVAL
@@ -119,6 +119,8 @@ class StudyArgs:
     """envs per evaluation"""
     lerobot_steps: int = 0
     """table1: also train LeRobot's Diffusion Policy for this many steps with lerobot-train (in LeRobot's venv); 0: none"""
+    lerobot_workers: int = 0
+    """--lerobot-steps: lerobot-train's data-loading processes (its --num_workers); 0 loads in its training process"""
     curve: tuple[float, ...] | None = None
     """learning curves: evaluate each trained variant at these points of its own training (in --curve-unit), e.g. 15 30 60 120 240; needs --steps, the schedule's end"""
     curve_unit: Literal["minutes", "steps"] = "minutes"
@@ -143,6 +145,8 @@ class StudyArgs:
         if self.lerobot_steps < 0 or (self.lerobot_steps and "table1" not in COMBINED.get(self.name, (self.name,))):
             raise UserError(f"--lerobot-steps adds Table 1's Diffusion Policy row: 0 or more, for table1 and paper "
                             f"only (got {self.lerobot_steps} for {self.name})")
+        if self.lerobot_workers < 0:
+            raise UserError(f"--lerobot-workers must be 0 or more, got {self.lerobot_workers}")
         from hgar_policy.train import goal_frame_applies
 
         if self.goal_frame and not goal_frame_applies(self.task, self.obs_mode):
@@ -164,9 +168,9 @@ class StudyArgs:
         if self.curve_unit == "steps" and (any(c != int(c) for c in curve) or curve[-1] > self.steps):
             raise UserError(f"--curve in steps takes whole steps up to --steps {self.steps}, got "
                             f"{' '.join(f'{c:g}' for c in curve)}")
-        if self.lerobot_steps:
-            raise UserError("--curve trains H-GAR's variants only; LeRobot's Diffusion Policy has no curve here yet "
-                            "(run its row as its own study, with --lerobot-steps and no --curve)")
+        if self.lerobot_steps and self.curve_unit == "steps" and curve[-1] > self.lerobot_steps:
+            raise UserError(f"--curve in steps takes whole steps up to --lerobot-steps {self.lerobot_steps} too, got "
+                            f"{' '.join(f'{c:g}' for c in curve)}")
 
 
 def _slug(name: str) -> str:
@@ -206,57 +210,18 @@ def variants_of(args: StudyArgs) -> list[Variant]:
     return list(seen.values())
 
 
-def lerobot_train(data: Path, out: Path, steps: int, options: tuple[str, ...], log: Path, log_freq: int = 200,
-                  save_every: int | None = None) -> None:
-    """LeRobot's own training script (``lerobot-train``) for ``steps`` steps of its Diffusion Policy on the
-    LeRobotDataset in ``data``, into ``out`` (its output directory), with ``options`` for the policy's size;
-    its output goes to ``log``. Used by the study's stage and ``benchmarks/train_rate.py``.
-
-    Without ``save_every``, ``out`` is removed first and the run saves once, at its end. With it, the run
-    saves every ``save_every`` steps, and one interrupted after a save resumes from its last (LeRobot's own
-    ``--resume``: its step, optimiser, schedule and random state; the batches drawn after it are not the
-    uninterrupted run's); once it is done, only the last checkpoint is kept."""
-    import os
-    import shutil
-    import subprocess
-    import sys
-
-    import torch
-
-    from hgar_env.data.lerobot_format import lerobot_dataset_class
-
-    lerobot_dataset_class()  # a missing LeRobot is said before anything runs
-    train = shutil.which("lerobot-train", path=str(Path(sys.executable).parent)) or shutil.which("lerobot-train")
-    saved = out / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    if save_every and saved.exists():
-        cmd, mode = [train, f"--config_path={saved}", "--resume=true"], "a"
-    else:
-        shutil.rmtree(out, ignore_errors=True)
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-        cmd, mode = [train, f"--dataset.repo_id=local/{data.name}", f"--dataset.root={data}",
-                     "--policy.type=diffusion", f"--policy.device={device}", "--policy.push_to_hub=false",
-                     f"--steps={steps}", f"--save_freq={save_every or steps}", "--eval_freq=0", "--num_workers=0",
-                     "--wandb.enable=false", "--seed=0", f"--log_freq={log_freq}", *options,
-                     f"--output_dir={out}"], "w"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, mode) as f:
-        done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    if done.returncode != 0:
-        raise UserError(f"lerobot-train failed (exit {done.returncode}); its output is in {log}")
-    last = (out / "checkpoints" / "last").resolve()
-    for old in (out / "checkpoints").iterdir():
-        if old.is_dir() and not old.is_symlink() and old.resolve() != last:
-            shutil.rmtree(old)
-
-
 def lerobot_train_stage(args: StudyArgs, data: Path, out: Path) -> None:
     """The study's Diffusion Policy row: ``lerobot_train`` for ``--lerobot-steps`` at the budget's size,
     saved every tenth of its steps, so that an interrupted run resumes from its last save."""
+    from hgar_app.lerobot_run import lerobot_train
+
     lerobot_train(data, out, args.lerobot_steps, STUDY_BUDGETS[args.budget].lerobot, out.with_name(out.name + ".log"),
-                  save_every=max(1, args.lerobot_steps // 10))
+                  save_every=max(1, args.lerobot_steps // 10), workers=args.lerobot_workers)
 
 
-def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:
+def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str, ev_kw: dict) -> list[Stage]:
+    """The Diffusion Policy row's stages: the export, then its training and evaluation (with ``--curve``,
+    at each point)."""
     from hgar_env.data.export import ExportArgs
     from hgar_env.data.lerobot_format import export_lerobot
 
@@ -264,11 +229,18 @@ def _lerobot_stages(args: StudyArgs, out: Path, v: Variant, slug: str) -> list:
     export = ExportArgs(data=str(out / "demos.zarr"), format="lerobot", out=str(data), overwrite=True,
                         images=args.obs_mode == "pixels", env_state=args.obs_mode == "lowdim", progress=False)
     model = train_dir / "checkpoints" / "last" / "pretrained_model"
+    if args.curve:
+        stages = lerobot_curve_stages(args, v, slug, out, data, train_dir, ev_kw, lambda: tabulate(args, out))
+        readers = tuple(s.name for s in stages if s.name.startswith("pretrain "))  # every point's training reads it
+        return [Stage("export lerobot", "export the demonstrations to LeRobot's format", lambda: export_lerobot(export),
+                      data, readers), *stages]
     return [Stage("export lerobot", "export the demonstrations to LeRobot's format", lambda: export_lerobot(export),
                   data, (f"pretrain {slug}",)),
             Stage(f"pretrain {slug}", f"train {v.name} ({args.lerobot_steps} lerobot-train steps)",
                   lambda: lerobot_train_stage(args, data, train_dir), model, (f"eval {slug}",)),
-            f"lerobot:{model}"]
+            Stage(f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
+                  lambda: _evaluate_and_tabulate(f"lerobot:{model}", args, out / slug / "eval", ev_kw, out),
+                  out / slug / "eval" / "results.json")]
 
 
 def _evaluate_and_tabulate(policy: str, args: StudyArgs, eval_dir: Path, ev_kw: dict, out: Path) -> None:
@@ -282,7 +254,7 @@ def tabulate(args: StudyArgs, out: Path) -> None:
     """The table, and with ``--curve`` the curves, of what is measured so far."""
     write_table(args, out)
     if args.curve:
-        variants = [(v.name, _slug(v.name), v.ablation is not None) for v in variants_of(args)]
+        variants = [(v.name, _slug(v.name), v.policy is None) for v in variants_of(args)]
         write_curve(args, out, variants, title_of(args.name), command(args))
 
 
@@ -297,7 +269,8 @@ def run(args: StudyArgs) -> Path:
     ev_kw = dict(episodes=args.episodes, seed_start=args.seed_start, num_envs=args.num_envs, videos=0,
                  progress=False, max_episode_steps=b.max_steps)
     # the goal frame is a setting on PushT-M's low-dim observations only (elsewhere there is nothing to map)
-    skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",))
+    skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",)) + \
+        (() if args.lerobot_workers else ("lerobot_workers",))  # so that a study made before the option still matches
     settings = {"study": name, "env_id": hgar_env.env_id(args.task),
                 **{k: list(v) if isinstance(v, tuple) else v for k, v in asdict(args).items() if k not in skip},
                 **({"lerobot_options": list(b.lerobot)} if args.lerobot_steps else {}),
@@ -320,9 +293,10 @@ def run(args: StudyArgs) -> Path:
                               lambda pre=pre: train_stage(pre), Path(policy), (f"eval {slug}",)))
             readers.append(f"pretrain {slug}")
         elif v.lerobot is not None:
-            *stages, policy = _lerobot_stages(args, out, v, slug)
+            stages = _lerobot_stages(args, out, v, slug, ev_kw)
             work += stages
             readers.append(stages[0].name)  # the export; lerobot-train reads what it wrote
+            continue
         work.append(Stage(f"eval {slug}", f"evaluate {v.name} ({args.episodes} seeds)",
                           lambda p=policy, s=slug: _evaluate_and_tabulate(p, args, out / s / "eval", ev_kw, out),
                           out / slug / "eval" / "results.json"))
@@ -411,6 +385,7 @@ def command(args: StudyArgs) -> str:
             f"--demos {args.demos} --episodes {args.episodes} --obs-mode {args.obs_mode}"
             + (" --no-goal-frame" if default_frame and not args.goal_frame else "")
             + (f" --lerobot-steps {args.lerobot_steps}" if args.lerobot_steps else "")
+            + (f" --lerobot-workers {args.lerobot_workers}" if args.lerobot_workers else "")
             + (f" --curve {' '.join(f'{c:g}' for c in args.curve)} --curve-unit {args.curve_unit}" if args.curve else ""))
 
 

@@ -80,7 +80,8 @@ def test_a_curve_in_minutes_stops_each_variant_at_its_own_clock(tmp_path):
     (dict(curve=(0, 15), steps=100), "increasing positive points"),
     (dict(curve=(50, 200), steps=100, curve_unit="steps"), "whole steps up to --steps 100"),
     (dict(curve=(50, 60.5), steps=100, curve_unit="steps"), "whole steps"),
-    (dict(curve=(15,), steps=100, lerobot_steps=10), "LeRobot's Diffusion Policy has no curve here yet"),
+    (dict(curve=(5, 20), steps=100, lerobot_steps=10, curve_unit="steps"), "up to --lerobot-steps 10 too"),
+    (dict(lerobot_steps=10, lerobot_workers=-1), "--lerobot-workers must be 0 or more, got -1"),
 ])
 def test_a_bad_curve_is_refused_in_one_line(kw, said):
     with pytest.raises(UserError, match=said):

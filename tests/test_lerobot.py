@@ -187,7 +187,7 @@ def test_an_interrupted_lerobot_train_resumes_from_its_last_save_and_keeps_only_
     """The study's Diffusion Policy stage saves as it goes: a 4-step run stopped after its save at step 2
     (made here as a 2-step run whose saved config asks for 4) goes on from step 2, not from the start."""
     from hgar_app.budgets import STUDY_BUDGETS
-    from hgar_app.study import lerobot_train
+    from hgar_app.lerobot_run import lerobot_train
 
     _export(collected / "pusht.zarr", tmp_path / "lr", images=False, env_state=True)
     out, log, smoke = tmp_path / "dp", tmp_path / "dp.log", STUDY_BUDGETS["smoke"].lerobot
@@ -219,6 +219,50 @@ def test_table1_with_lerobot_s_diffusion_policy_row_runs_every_stage(tmp_path):
     config = json.loads((tmp_path / "s" / "diffusion-policy-lerobot" / "lerobot-train" / "checkpoints" / "last" /
                          "pretrained_model" / "config.json").read_text())
     assert config["normalization_mapping"]["ENV"] == "MIN_MAX"  # LeRobot's default leaves the block pose raw
+
+
+def test_a_curve_study_trains_lerobot_s_diffusion_policy_to_each_point_and_evaluates_each(tmp_path):
+    """``hgar study table1 --lerobot-steps 4 --curve 2 4 --curve-unit steps``: LeRobot's save at step 2 is
+    copied and evaluated, and so is its save at 4, its schedule's end."""
+    from hgar_app.study import StudyArgs, run
+
+    out = tmp_path / "s"
+    run(StudyArgs("table1", task="pusht", budget="smoke", steps=4, lerobot_steps=4, curve=(2, 4), curve_unit="steps",
+                  out=str(out)))
+    rows = [r for r in json.loads((out / "curve.json").read_text()) if r["variant"] == "Diffusion Policy (LeRobot)"]
+    assert [(r["point"], r["steps"]) for r in rows] == [("step2", 2), ("step4", 4)]
+    assert all(r["success"] is not None and r["seconds"] > 0 for r in rows)
+    assert rows[0]["seconds"] <= rows[1]["seconds"]
+    slug = out / "diffusion-policy-lerobot"
+    first, second = slug / "curve" / "step2", slug / "curve" / "step4"
+    assert json.loads((first / "point.json").read_text())["schedule_steps"] == 4
+    assert json.loads((first / "eval" / "results.json").read_text())["policy"]["kind"] == "lerobot:diffusion"
+    assert (first / "pretrained_model" / "config.json").exists()  # the point's own copy of the weights
+    assert (first / "pretrained_model" / "model.safetensors").read_bytes() != \
+        (second / "pretrained_model" / "model.safetensors").read_bytes()
+    assert sorted(p.name for p in (slug / "lerobot-train" / "checkpoints").iterdir()) == ["000004", "last"]
+    assert "| Diffusion Policy (LeRobot) | step2 |" in (out / "curve.md").read_text()
+    assert "| Diffusion Policy (LeRobot) | `lerobot:diffusion` |" in (out / "table.md").read_text()
+
+
+def test_lerobot_s_run_stops_at_its_first_save_past_a_point_s_minutes_and_resumes_on_its_clock(collected, tmp_path):
+    """A curve in minutes: LeRobot's run, whose schedule ends far beyond, stops at the first save after the
+    point's seconds; the next point resumes it from its last save and counts on from that save's seconds."""
+    from hgar_app.budgets import STUDY_BUDGETS
+    from hgar_app.lerobot_run import SECONDS, lerobot_train_to, saved_step
+
+    _export(collected / "pusht.zarr", tmp_path / "lr", images=False, env_state=True)
+    out, log, smoke = tmp_path / "dp", tmp_path / "dp.log", STUDY_BUDGETS["smoke"].lerobot
+    seconds, save = lerobot_train_to(tmp_path / "lr", out, 100000, smoke, log, seconds=1.0, save_every=1)
+    step, last = int(save.name), saved_step(out)
+    assert seconds >= 1.0 and 1 <= step <= last < 100000 and (save / "pretrained_model" / "config.json").exists()
+    assert json.loads((out / SECONDS).read_text())[str(step)] == seconds
+    later, later_save = lerobot_train_to(tmp_path / "lr", out, 100000, smoke, log, seconds=seconds + 3, save_every=1)
+    assert later >= seconds + 3 and last < int(later_save.name) < 100000
+    assert save.name not in {p.name for p in (out / "checkpoints").iterdir()}  # the earlier point's save is gone
+    first_run, resumed = log.read_text().split("Output dir:")[1:]
+    assert [int(m) for m in re.findall(r"step:(\d+)", resumed)][0] == last + 1  # from the last save on
+    assert lerobot_train_to(tmp_path / "lr", out, 100000, smoke, log, seconds=later) == (later, later_save)  # reached
 
 
 def test_the_train_rate_benchmark_gives_both_rates_and_the_lerobot_steps_that_match_h_gar_s(collected):
