@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import ClassVar, Literal, NamedTuple
 
@@ -111,6 +111,11 @@ class StudyArgs:
     """evaluation seeds per variant, from --seed-start (default: the budget's)"""
     seed_start: int = EVAL
     """first evaluation seed"""
+    seed: int = 0
+    """the trained variants' training seed (hgar pretrain --seed): another seed of the same study tells a
+    variant's cost from one run's"""
+    variants: tuple[str, ...] | None = None
+    """only these of the study's rows, by ablation (full, iaar-no-bank, ...), expert, random or lerobot:diffusion (default: all)"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """what the policies observe"""
     goal_frame: bool | None = None
@@ -147,6 +152,12 @@ class StudyArgs:
                             f"only (got {self.lerobot_steps} for {self.name})")
         if self.lerobot_workers < 0:
             raise UserError(f"--lerobot-workers must be 0 or more, got {self.lerobot_workers}")
+        if self.variants is not None:
+            known = [_key(v) for v in variants_of(replace(self, variants=None))]
+            unknown = [v for v in self.variants if v not in known]
+            if unknown or not self.variants:
+                raise UserError(f"--variants takes rows of {self.name}: {', '.join(known)}; got "
+                                f"{' '.join(self.variants) or 'none'}")
         from hgar_policy.train import goal_frame_applies
 
         if self.goal_frame and not goal_frame_applies(self.task, self.obs_mode):
@@ -187,7 +198,7 @@ def stage_args(args: StudyArgs, variant: Variant):
     # dropout (pretraining's default where a bank is kept): the paper's tables compare its models as it trains them
     return TrainArgs(task=args.task, data=str(out / "demos.zarr"), out=str(out / _slug(variant.name) / "pretrain"),
                      obs_mode=args.obs_mode, goal_frame=args.goal_frame, ablation=variant.ablation, steps=args.steps,
-                     val_every=max(1, args.steps // 4), amp=False, progress=False, bank_dropout=0.0)
+                     val_every=max(1, args.steps // 4), amp=False, progress=False, bank_dropout=0.0, seed=args.seed)
 
 
 def title_of(name: str) -> str:
@@ -197,8 +208,10 @@ def title_of(name: str) -> str:
 
 
 def table_variants(args: StudyArgs, table: str) -> list[Variant]:
-    """One table's rows: Table 1's with the Diffusion Policy's when ``--lerobot-steps`` asks for it."""
-    return STUDIES[table][1] + ([DIFFUSION_POLICY] if table == "table1" and args.lerobot_steps else [])
+    """One table's rows: Table 1's with the Diffusion Policy's when ``--lerobot-steps`` asks for it; with
+    ``--variants``, those alone."""
+    rows = STUDIES[table][1] + ([DIFFUSION_POLICY] if table == "table1" and args.lerobot_steps else [])
+    return [v for v in rows if args.variants is None or _key(v) in args.variants]
 
 
 def variants_of(args: StudyArgs) -> list[Variant]:
@@ -269,8 +282,9 @@ def run(args: StudyArgs) -> Path:
     ev_kw = dict(episodes=args.episodes, seed_start=args.seed_start, num_envs=args.num_envs, videos=0,
                  progress=False, max_episode_steps=b.max_steps)
     # the goal frame is a setting on PushT-M's low-dim observations only (elsewhere there is nothing to map)
-    skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",)) + \
-        (() if args.lerobot_workers else ("lerobot_workers",))  # so that a study made before the option still matches
+    # the options at their defaults that a study made before them did not record, so that it still matches
+    unset = tuple(k for k in ("lerobot_workers", "seed", "variants") if getattr(args, k) in (0, None))
+    skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",)) + unset
     settings = {"study": name, "env_id": hgar_env.env_id(args.task),
                 **{k: list(v) if isinstance(v, tuple) else v for k, v in asdict(args).items() if k not in skip},
                 **({"lerobot_options": list(b.lerobot)} if args.lerobot_steps else {}),
@@ -386,6 +400,8 @@ def command(args: StudyArgs) -> str:
             + (" --no-goal-frame" if default_frame and not args.goal_frame else "")
             + (f" --lerobot-steps {args.lerobot_steps}" if args.lerobot_steps else "")
             + (f" --lerobot-workers {args.lerobot_workers}" if args.lerobot_workers else "")
+            + (f" --seed {args.seed}" if args.seed else "")
+            + (f" --variants {' '.join(args.variants)}" if args.variants else "")
             + (f" --curve {' '.join(f'{c:g}' for c in args.curve)} --curve-unit {args.curve_unit}" if args.curve else ""))
 
 
@@ -398,7 +414,8 @@ def write_table(args: StudyArgs, out: Path) -> Path:
     frame = ", in the goal frame" if args.goal_frame else ""
     lines = [f"# hgar study {args.name}: {title_of(args.name)}", "",
              f"{args.task}, {args.obs_mode}{frame}; {args.demos} demonstrations, {args.steps} pretraining steps per "
-             f"trained variant (tiny preset, float32), {args.episodes} evaluation seeds from {args.seed_start}.", ""]
+             f"trained variant (tiny preset, float32{f', training seed {args.seed}' if args.seed else ''}), "
+             f"{args.episodes} evaluation seeds from {args.seed_start}.", ""]
     if args.budget == "smoke":
         lines += ["**A smoke run**: it checks that every stage runs; its numbers mean nothing.", ""]
     if args.lerobot_steps:

@@ -288,3 +288,27 @@ def test_probe_positions_recovers_a_linear_position_and_scores_each_object_held_
     assert result["frames"]["test"] > 0 and result["frames"]["train"] > result["frames"]["test"]
     assert all(v <= 1 for r in result["r2"].values() for v in r.values())
     assert "| view / probe | mouse_x | mouse_y | mouse_z |" in out and "| tokens/ridge |" in out
+
+
+def test_pooled_rows_pools_two_training_seeds_of_a_study_and_pairs_them_on_the_seeds(tmp_path):
+    """``experiments/pooled_rows.py``: two smoke studies of Table 4's bank row, training seeds 0 and 1; the
+    pooled figures are those of the two runs' own evaluations."""
+    import re
+
+    import numpy as np
+
+    from hgar_app.study import StudyArgs, run
+
+    for seed in (0, 1):
+        run(StudyArgs("table4", task="pusht", budget="smoke", seed=seed, variants=("full", "iaar-no-bank"),
+                      out=str(tmp_path / f"s{seed}")))
+    out = run_example("pooled_rows.py", tmp_path / "s0", tmp_path / "s1", "--rows", "full", "iaar-no-bank")
+    assert "2 training seeds, 2 shared evaluation seeds" in out
+    scores = {}
+    for row, slug in (("full", "h-gar-gos-iaar-with-the-bank"), ("iaar-no-bank", "gos-iaar-without-the-bank")):
+        runs = [json.loads((tmp_path / f"s{k}" / slug / "eval" / "results.json").read_text())["episodes"] for k in (0, 1)]
+        scores[row] = np.array([[e["score"] for e in r] for r in runs])
+        pooled = float(re.search(rf"{row} pooled: success \d+% \(\d+%-\d+%\), score ([\d.]+)", out)[1])
+        assert pooled == round(scores[row].mean(), 3)
+    diff = float(re.search(r"iaar-no-bank minus full, pooled: ([-+][\d.]+)", out)[1])
+    assert diff == round((scores["iaar-no-bank"] - scores["full"]).mean(), 3)

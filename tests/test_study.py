@@ -152,3 +152,30 @@ def test_the_table_compares_each_row_with_h_gar_seed_by_seed(tmp_path):
     lines = study._markdown(list(table.values()))
     assert "| GOS only | `gos-only` | 20% (0%-100%) | 0.580 (" in lines[4] and "| -0.175 (" in lines[4]
     assert "| no GOS, no IAAR | `no-gos-no-iaar` | not evaluated yet | - | - | PushT 0.90, PushT-M 0.78 |" in lines
+
+
+def test_a_study_of_chosen_rows_trains_those_alone_with_its_training_seed(tmp_path):
+    """``--variants full iaar-no-bank --seed 1``: Table 4's bank row again with another training seed; the
+    other rows are neither trained nor tabled, and the seed is the pretraining's own and said."""
+    args = StudyArgs("table4", task="pusht", budget="smoke", seed=1, variants=("full", "iaar-no-bank"),
+                     out=str(tmp_path / "s"))
+    assert [study._key(v) for v in study.variants_of(args)] == ["full", "iaar-no-bank"]
+    assert {study.stage_args(args, v).seed for v in study.variants_of(args)} == {1}
+    table = run(args).read_text()
+    assert sorted(p.parent.name for p in (tmp_path / "s").glob("*/pretrain")) == \
+        ["gos-iaar-without-the-bank", "h-gar-gos-iaar-with-the-bank"]
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "`" in line]
+    assert [re.search(r"`([^`]+)`", r)[1] for r in rows] == ["full", "iaar-no-bank"]
+    assert "training seed 1" in table and "--seed 1 --variants full iaar-no-bank" in table
+    saved = json.loads((tmp_path / "s" / "h-gar-gos-iaar-with-the-bank" / "pretrain" / "run.json").read_text())
+    assert saved["args"]["seed"] == 1
+
+
+@pytest.mark.parametrize("kw, said", [
+    (dict(variants=("full", "bank-8")), r"--variants takes rows of table4: full, no-gos-no-iaar, gos-only, "
+                                        r"iaar-no-bank; got full bank-8"),
+    (dict(variants=()), "got none"),
+])
+def test_unknown_rows_are_refused_in_one_line(kw, said):
+    with pytest.raises(ValueError, match=said):
+        StudyArgs("table4", task="pusht", **kw)
