@@ -8,7 +8,8 @@ Q-chunking (Li et al. 2025) and ResFiT (Ankile et al. 2025) on this library's ch
   ``residual_scale`` per normalised action element, zero at the start) corrects each one's executed
   actions; with N > 1 the critic's ensemble mean picks one. The refiner's weights are not changed, so
   every executed chunk stays within ``residual_scale`` of one the pretrained policy would run. During the
-  critic-only warm-up the first sample runs, with the residual's exploration noise.
+  critic-only warm-up the first sample runs, with the residual's exploration noise. With a refiner
+  rate (``--refiner-lr``), the refiner itself learns instead of staying frozen (below).
 - **critic**: an ensemble of LayerNorm MLPs Q(features, chunk) (``hgar_policy.critic.ChunkCritic``),
   trained by TD on the chunk's reward: y = r + gamma (1 - terminated) max_j min_{2 members} Q'(s', a'_j),
   a'_j the target residual's correction (with TD3's clipped smoothing noise) of the N candidates the
@@ -19,6 +20,11 @@ Q-chunking (Li et al. 2025) and ResFiT (Ankile et al. 2025) on this library's ch
 - **replay**: torchrl replay buffers, one of the pretraining demonstrations replayed through the chunk
   env (their rewards, flags and the base's candidates computed once), one of the online chunks; every
   batch draws ``demo_share`` of its rows from the first (RLPD's symmetric sampling).
+- **refiner** (``--refiner-lr`` > 0; PA-RL's policy update, Sobol Mark et al. 2024): every
+  ``actor_every`` critic updates after the warm-up, one step of the fine head's own denoising loss
+  toward, at the batch's states, the candidate the critic rates highest among those the refiner sampled
+  there (``distill_loss``); exploration is then the refiner's own sampling, and what improves is the
+  refiner ``hgar eval`` runs.
 - **update-to-data**: ``utd`` critic updates per collected chunk; features are computed once per chunk
   at collection (the backbone is frozen), so an update costs a few small matmuls.
 
@@ -40,6 +46,8 @@ from hgar_policy.memory import MemoryBank
 from hgar_policy.policy import HGARPolicy
 
 TARGET_MEMBERS = 2  # members the TD target takes its min over (REDQ, RLPD)
+DISTILL_KEYS = ("horizons", "refiner_cond")  # what the replay keeps for distill_loss
+COND_DTYPE = torch.bfloat16  # the replay's copy of the refiner's conditioning (H x D a row): half float32's memory
 
 
 class CandidateActor(nn.Module):
@@ -50,21 +58,29 @@ class CandidateActor(nn.Module):
     and ``chunk`` (C,) as executed, normalised (C = Ta x Da)."""
 
     def __init__(self, policy: HGARPolicy, critic: ChunkCritic, residual: ChunkResidual | None, samples: int,
-                 explore: float = 0.0):
+                 explore: float = 0.0, distill: bool = False):
         super().__init__()
         if not policy.cfg.use_iaar:
             raise UserError("this checkpoint has no refiner (use_iaar is off): there is nothing to sample chunks from")
         if residual is None and samples < 2:
             raise UserError("with no residual (--residual-scale 0) best-of-N is all qc learns: give --samples 2 or more")
         self.policy, self.cfg, self.samples, self.explore = policy.eval(), policy.cfg, samples, explore
+        self.distill = distill  # also keep what distillation into the refiner reads (``distill_loss``)
         self._learned = [critic, residual]  # a list, not submodules: trained and saved by the run
         self.greedy = False
         for p in policy.parameters():
             p.requires_grad_(False)
 
-    @torch.no_grad()
     def candidates(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Observations (B rows) -> (features (B, F), candidates (B, N, C) as sampled, normalised)."""
+        out = self.sample(td)
+        return out["features"], out["candidates"]
+
+    @torch.no_grad()
+    def sample(self, td: TensorDictBase) -> dict:
+        """Observations (B rows) -> ``features`` (B, F), ``candidates`` (B, N, C) (executed steps) and
+        ``horizons`` (B, N, H x Da) (whole chunks) as sampled, normalised, and ``refiner_cond`` (B, H, D),
+        the fine head's conditioning (IAAR's refined latent)."""
         pol, cfg = self.policy, self.cfg
         if cfg.obs_mode == "lowdim":
             tokens, agent = pol.observation_inputs(td["observation"])
@@ -74,7 +90,9 @@ class CandidateActor(nn.Module):
         out = pol.net.predict(tokens, pol.instruction_inputs(tokens.shape[0], tokens.device), agent, bank=bank,
                               samples=self.samples)
         action = out["action"] if self.samples > 1 else out["action"][:, None]
-        return features(cfg, tokens, agent, out["summary"]), action[:, :, : cfg.n_action_steps].flatten(2)
+        return {"features": features(cfg, tokens, agent, out["summary"]),
+                "candidates": action[:, :, : cfg.n_action_steps].flatten(2), "horizons": action.flatten(2),
+                "refiner_cond": out["action_latent"]}
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -82,7 +100,10 @@ class CandidateActor(nn.Module):
             return self.forward(tensordict.unsqueeze(0)).squeeze(0)
         td = tensordict
         critic, residual = self._learned
-        feats, cands = self.candidates(td)
+        sampled = self.sample(td)
+        feats, cands = sampled["features"], sampled["candidates"]
+        if self.distill:
+            td["horizons"], td["refiner_cond"] = sampled["horizons"], sampled["refiner_cond"].to(COND_DTYPE)
         corrected = residual(feats[:, None], cands, noise=self.explore) if residual is not None else cands
         rows = torch.arange(cands.shape[0], device=cands.device)
         pick = critic.select(feats, corrected) if self.greedy and self.samples > 1 else torch.zeros_like(rows)
@@ -114,9 +135,31 @@ def transitions(batch: TensorDictBase, actor: CandidateActor) -> TensorDict:
     need &= ~terminated  # a terminal state's value is 0: nothing to sample there
     if need.any():
         next_feats[need], next_cands[need] = actor.candidates(after[need])
-    return TensorDict({"features": feats, "base": batch["base"], "chunk": batch["chunk"], "reward": after["reward"].reshape(feats.shape[:2]).float(),
-                       "terminated": terminated, "next_features": next_feats, "next_candidates": next_cands},
-                      feats.shape[:2]).reshape(-1)
+    rows = {"features": feats, "base": batch["base"], "chunk": batch["chunk"], "reward": after["reward"].reshape(feats.shape[:2]).float(),
+            "terminated": terminated, "next_features": next_feats, "next_candidates": next_cands}
+    rows.update({k: batch[k] for k in DISTILL_KEYS if k in batch.keys()})
+    return TensorDict(rows, feats.shape[:2]).reshape(-1)
+
+
+def distill_loss(policy: HGARPolicy, critic: ChunkCritic, residual: ChunkResidual | None,
+                 batch: TensorDictBase) -> tuple[torch.Tensor, dict]:
+    """PA-RL's policy update (Sobol Mark et al. 2024) on the refiner: at each of the batch's states, of the
+    chunks the refiner sampled there (``horizons``, stored when the state was collected or replayed), the
+    one the critic's ensemble mean rates highest (corrected by the residual, as it would run) becomes the
+    fine head's denoising target, its whole horizon, on the state's stored conditioning. Only the fine
+    head learns; what it samples next is what the critic preferred. Returns the loss and its statistics."""
+    cfg = policy.cfg
+    horizons = batch["horizons"]
+    B, N = horizons.shape[:2]
+    with torch.no_grad():
+        executed = horizons[..., : cfg.n_action_steps * cfg.action_dim]
+        if residual is not None:
+            executed = residual(batch["features"][:, None], executed)
+        pick = critic.select(batch["features"], executed)
+        target = horizons[torch.arange(B, device=horizons.device), pick].view(B, cfg.horizon, cfg.action_dim)
+    weight = torch.ones(B, cfg.horizon, 1, device=target.device)
+    loss = policy.net.fine_loss(target, batch["refiner_cond"].float(), weight)
+    return loss, {"distill_loss": float(loss.detach())}
 
 
 def critic_loss(critic: ChunkCritic, target: ChunkCritic, target_residual: ChunkResidual | None, batch: TensorDictBase,
@@ -229,8 +272,8 @@ def _demo_rows(obs_rows, chunks, rewards, terms, truncs, policy, actor, batch: i
     its last chunk) and chunks: features and candidates of every state in batches through ``actor``."""
     keys = obs_rows[0].keys()
     stacked = TensorDict({k: torch.as_tensor(np.stack([o[k] for o in obs_rows])) for k in keys}, [len(obs_rows)])
-    feats, cands = zip(*(actor.candidates(stacked[i : i + batch]) for i in range(0, len(stacked), batch)))
-    feats, cands = torch.cat(feats), torch.cat(cands)
+    parts = [actor.sample(stacked[i : i + batch]) for i in range(0, len(stacked), batch)]
+    feats, cands = (torch.cat([p[k] for p in parts]) for k in ("features", "candidates"))
     # row j of the replay is state j; its next state is j + 1 within the episode (an episode's states
     # are followed by the state after its last chunk, which is no row's own state)
     own, nxt, j = [], [], 0
@@ -241,10 +284,13 @@ def _demo_rows(obs_rows, chunks, rewards, terms, truncs, policy, actor, batch: i
     own, nxt = torch.as_tensor(own), torch.as_tensor(nxt)
     normalised = policy.normalizer.normalize("action", torch.as_tensor(np.stack(chunks)))
     # a demonstration's "base" is the refiner's first sample at its state: what the residual learns to correct
-    return TensorDict({"features": feats[own], "base": cands[own, 0], "chunk": normalised.flatten(1).float(),
-                       "reward": torch.as_tensor(rewards, dtype=torch.float32),
-                       "terminated": torch.as_tensor(terms, dtype=torch.bool),
-                       "next_features": feats[nxt], "next_candidates": cands[nxt]}, [len(own)])
+    rows = {"features": feats[own], "base": cands[own, 0], "chunk": normalised.flatten(1).float(),
+            "reward": torch.as_tensor(rewards, dtype=torch.float32), "terminated": torch.as_tensor(terms, dtype=torch.bool),
+            "next_features": feats[nxt], "next_candidates": cands[nxt]}
+    if actor.distill:  # the refiner's own samples at the demonstrations' states, which distillation re-ranks
+        rows["horizons"] = torch.cat([p["horizons"] for p in parts])[own]
+        rows["refiner_cond"] = torch.cat([p["refiner_cond"] for p in parts])[own].to(COND_DTYPE)
+    return TensorDict(rows, [len(own)])
 
 
 def exported(policy: HGARPolicy, critic: ChunkCritic, residual: ChunkResidual | None, samples: int,

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 import hgar_env
-from finetune.qc import (CandidateActor, MixedReplay, critic_loss, demo_transitions, exported, make_critic, make_residual,
-                         polyak, residual_loss, transitions)
+from finetune.qc import (CandidateActor, MixedReplay, critic_loss, demo_transitions, distill_loss, exported, make_critic,
+                         make_residual, polyak, residual_loss, transitions)
 from finetune.run import LOG_COLUMNS, STATE, Run
 from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.policy import HGARPolicy
@@ -34,7 +34,7 @@ from hgar_policy.runs import replace_dir
 REPLAY = "replay"
 ACTOR_EVERY = 2  # critic updates per residual update (TD3's delay)
 COLUMNS = [c for c in LOG_COLUMNS if not c.startswith(("train/kl", "train/clip", "train/value"))] + [
-    "train/updates", "train/q", "train/td_target", "train/td_mse", "train/greedy", "train/demo_rows"]
+    "train/updates", "train/q", "train/td_target", "train/td_mse", "train/greedy", "train/demo_rows", "train/distill_loss"]
 
 
 class QCRun(Run):
@@ -54,9 +54,21 @@ class QCRun(Run):
             self.residual.to(device)
             self.target_residual = copy.deepcopy(self.residual).requires_grad_(False)
             self.residual_optim = torch.optim.AdamW(self.residual.parameters(), lr=args.actor_lr, weight_decay=0.0)
-        self.actor = CandidateActor(policy, self.critic, self.residual, args.samples, args.explore).to(device)
+        distill = bool(args.refiner_lr)
+        self.actor = CandidateActor(policy, self.critic, self.residual, args.samples, args.explore, distill).to(device)
+        self.refiner_optim = None  # with --refiner-lr: the fine head learns (finetune.qc.distill_loss)
+        if distill:
+            if args.samples < 2:
+                raise UserError("--refiner-lr distils the critic's pick among the refiner's samples into it: give "
+                                "--samples 2 or more")
+            if cfg.frozen_refiner_steps:
+                raise UserError(f"{source} was fine-tuned by DPPO on its last denoising steps; --refiner-lr distils "
+                                "into a whole refiner: start from the checkpoint it was made from")
+            head = policy.net.fine_head.requires_grad_(True)
+            self.refiner_optim = torch.optim.AdamW(head.parameters(), lr=args.refiner_lr, weight_decay=0.0)
         self.replay: MixedReplay | None = None
         self.updates = 0
+        self.distill_losses: list[float] = []  # this iteration's
 
     # -- the replay ---------------------------------------------------------------------------------------
     def prepare(self) -> None:
@@ -108,15 +120,18 @@ class QCRun(Run):
         _save(rows, self.out / REPLAY / f"iter_{self.iteration + 1:04d}.pt")
         self.replay.extend(rows)
         n = max(1, int(round(args.utd * len(rows))))
+        self.distill_losses = []
         stats = [self._step() for _ in range(n)]
         self.actor.greedy = self.iteration + 1 >= args.critic_warmup
         mean = {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
         return batch.reshape(-1), {"train/updates": self.updates, "train/q": mean["q"], "train/td_target": mean["target"],
                                    "train/td_mse": mean["td_mse"], "train/greedy": int(self.actor.greedy),
-                                   "train/demo_rows": self.replay.split()[0]}
+                                   "train/demo_rows": self.replay.split()[0],
+                                   "train/distill_loss": float(np.mean(self.distill_losses)) if self.distill_losses else ""}
 
     def _step(self) -> dict:
-        """One critic update and, every ``ACTOR_EVERY`` after the warm-up, one residual update."""
+        """One critic update and, every ``ACTOR_EVERY`` after the warm-up, one residual update and (with
+        --refiner-lr) one distillation step of the refiner."""
         args, batch = self.args, self.replay.sample()
         loss, stats = critic_loss(self.critic, self.target, self.target_residual, batch, args.gamma)
         if not torch.isfinite(loss):
@@ -132,6 +147,12 @@ class QCRun(Run):
                 raise FloatingPointError(f"the residual's loss diverged ({loss.item()})")
             _descend(self.residual_optim, loss, self.residual, args.grad_clip)
             polyak(self.target_residual, self.residual, args.tau)
+        if self.refiner_optim is not None and self.actor.greedy and self.updates % ACTOR_EVERY == 0:
+            loss, distilled = distill_loss(self.policy, self.critic, self.residual, batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"the refiner's distillation loss diverged ({loss.item()})")
+            _descend(self.refiner_optim, loss, self.policy.net.fine_head, args.grad_clip)
+            self.distill_losses.append(distilled["distill_loss"])
         return stats
 
     # -- the checkpoint -----------------------------------------------------------------------------------
@@ -140,7 +161,7 @@ class QCRun(Run):
         if self.updates == 0:
             return self.policy
         info = {"algo": "qc", "iterations": self.iteration, "env_steps": self.frames, "reward": self.args.reward,
-                "samples": self.args.samples, "critic_updates": self.updates}
+                "samples": self.args.samples, "critic_updates": self.updates, "refiner_lr": self.args.refiner_lr}
         return exported(self.policy, self.critic, self.residual, self.args.samples, {"finetune": info})
 
     def checkpoint(self) -> None:
@@ -150,6 +171,8 @@ class QCRun(Run):
         learned = {} if self.residual is None else {
             "residual": self.residual.state_dict(), "target_residual": self.target_residual.state_dict(),
             "residual_optim": self.residual_optim.state_dict()}
+        if self.refiner_optim is not None:  # a resumed run starts from the pretrained policy: its distilled head
+            learned |= {"fine_head": self.policy.net.fine_head.state_dict(), "refiner_optim": self.refiner_optim.state_dict()}
         torch.save({"critic": self.critic.state_dict(), "target": self.target.state_dict(),
                     "optim": self.optim.state_dict(), **learned, "torch_rng": torch.get_rng_state(),
                     "iteration": torch.tensor(self.iteration), "frames": torch.tensor(self.frames),
@@ -164,6 +187,11 @@ class QCRun(Run):
             self.residual.load_state_dict(state["residual"])
             self.target_residual.load_state_dict(state["target_residual"])
             self.residual_optim.load_state_dict(state["residual_optim"])
+        if self.refiner_optim is not None:
+            if "fine_head" not in state:
+                raise UserError("this run was not distilling into the refiner: resume it without --refiner-lr")
+            self.policy.net.fine_head.load_state_dict(state["fine_head"])
+            self.refiner_optim.load_state_dict(state["refiner_optim"])
         torch.set_rng_state(state["torch_rng"])
         self.iteration, self.frames, self.updates = int(state["iteration"]), int(state["frames"]), int(state["updates"])
 

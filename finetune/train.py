@@ -156,6 +156,8 @@ class FinetuneArgs:
     """qc: the largest correction of each sampled chunk's executed actions, normalised units (0: none, best-of-N only) (default: the recipe's)"""
     explore: float | None = None
     """qc: std of the residual's exploration noise in collection, in units of --residual-scale (default: the recipe's)"""
+    refiner_lr: float | None = None
+    """qc: rate of distilling the critic's pick of --samples chunks into the refiner (PA-RL); 0: it stays frozen (default: the recipe's)"""
     replay_size: int = 300_000
     """qc: online chunks the replay keeps (the oldest are dropped)"""
     seed: int = 0
@@ -191,7 +193,8 @@ class FinetuneArgs:
                  "samples": at_least_1, "utd": positive, "demo_share": unit,
                  "demo_episodes": at_least_1, "critic_members": (lambda v: v >= 2, "at least 2"),
                  "critic_width": at_least_1, "batch_size": at_least_1, "tau": (lambda v: 0 < v <= 1, "in (0, 1]"),
-                 "replay_size": at_least_1, "residual_scale": unit, "explore": zero_or_more}
+                 "replay_size": at_least_1, "residual_scale": unit, "explore": zero_or_more,
+                 "refiner_lr": zero_or_more}
         for name, (ok, valid) in rules.items():
             value = getattr(self, name)
             if value is not None and not ok(value):

@@ -411,6 +411,12 @@ class HGARModel(nn.Module):
         w = future_mask.view(B, *([1] * (err.dim() - 2)), -1).expand_as(err).float()
         return (err * w).sum() / w.sum()
 
+    def fine_loss(self, action, cond, weight) -> torch.Tensor:
+        """The fine head's denoising loss, as pretraining minimises it, toward ``action`` (B, H, Da) in
+        [-1, 1] on its conditioning ``cond`` (B, H, D) (IAAR's refined latent), each step weighted by
+        ``weight`` (B, H, 1): RL fine-tuning's distillation into the refiner (``finetune.qc``)."""
+        return self._action_loss(self.fine_head, action, cond, weight)
+
     def _action_loss(self, head, action, cond, weight):
         t = torch.randint(0, self.cfg.diffusion_steps, (action.shape[0],), device=action.device)
         noise = torch.randn_like(action)

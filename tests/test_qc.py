@@ -7,11 +7,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from finetune.qc import MixedReplay, critic_loss, polyak, residual_loss
+from finetune.chunk_env import ChunkEnv
+from finetune.qc import CandidateActor, MixedReplay, critic_loss, distill_loss, polyak, residual_loss
 from finetune.train import FinetuneArgs, train
-from hgar_policy.critic import ChunkCritic, ChunkResidual
+from hgar_policy.critic import ChunkCritic, ChunkResidual, feature_dim
 from hgar_policy.policy import HGARPolicy
-from test_finetune import tiny_policy
+from test_finetune import obs_batch, tiny_policy
 
 F, C = 3, 4  # features and chunk widths of the bandits
 
@@ -123,6 +124,44 @@ def test_best_of_n_runs_the_sampled_chunk_the_critic_values_most():
     assert np.mean(picked) > np.mean(plain) + 5.0 and sum(p >= q - 1e-3 for p, q in zip(picked, plain)) >= 18
 
 
+def test_distilling_the_critics_pick_moves_the_refiners_own_samples_toward_the_higher_value():
+    """PA-RL's update on a bandit: a chunk is worth its mean x action; after distillation the refiner's
+    own samples (not the critic's pick among them) carry most of best-of-8's gain."""
+    policy = tiny_policy()
+    cfg = policy.cfg
+    C = cfg.n_action_steps * cfg.action_dim
+    critic = ChunkCritic(feature_dim(cfg), C, members=2, width=32)
+    torch.manual_seed(0)
+    chunks, feats = torch.rand(512, C) * 2 - 1, torch.rand(512, feature_dim(cfg)) * 2 - 1
+    fit(critic, rows(feats, chunks, chunks.view(512, -1, 2)[:, :, 0].mean(1), np.ones(512, bool), feats,
+                     chunks[:, None]), updates=400)
+    actor = CandidateActor(policy, critic, None, samples=8, distill=True)
+    env = ChunkEnv(policy, reward="progress")
+    obs = obs_batch(env, range(16))
+    env.close()
+
+    def value(chunk):  # (..., C) -> the bandit's value of each
+        return chunk.unflatten(-1, (-1, 2))[..., 0].mean(-1)
+
+    torch.manual_seed(1)
+    sampled = actor.sample(obs)
+    before = float(value(sampled["candidates"]).mean())
+    best = float(value(sampled["candidates"]).max(1).values.mean())
+    batch = TensorDict({k: sampled[k] for k in ("features", "horizons", "refiner_cond")}, [16])
+    head = policy.net.fine_head.requires_grad_(True)
+    optim = torch.optim.Adam(head.parameters(), lr=1e-3)
+    for _ in range(300):
+        loss, _ = distill_loss(policy, critic, None, batch)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    torch.manual_seed(2)
+    after = float(value(actor.sample(obs)["candidates"]).mean())
+    assert best > before + 0.2  # the picks are worth more than a sample
+    assert after > before + 0.5 * (best - before)
+    assert all(not p.requires_grad or n.startswith("net.fine_head.") for n, p in policy.named_parameters())
+
+
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     from hgar_env.data.collect import collect
@@ -177,6 +216,33 @@ def test_a_qc_run_writes_a_policy_that_corrects_and_picks_and_resumes_with_its_r
     (replay / "iter_0002.pt").write_bytes(b"not a replay")  # a damaged shard is named, not half-read
     with pytest.raises(ValueError, match="iter_0002.pt: unreadable replay file"):
         train(FinetuneArgs(**{**vars(args), "iterations": 4, "resume": True}))
+
+
+def test_a_qc_run_distilling_into_the_refiner_saves_and_resumes_its_fine_head(tmp_path, demos):
+    from finetune.qc_run import setup
+    from finetune.train import _with_recipe
+
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    args = qc_args(tmp_path, demos, refiner_lr=1e-3, residual_scale=0.0, samples=4)
+    assert train(args)["iterations"] == 2
+    pretrained = HGARPolicy.from_pretrained(tmp_path / "pre").state_dict()
+    tuned = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")
+    changed = {k for k, v in pretrained.items() if not torch.equal(tuned.state_dict()[k], v)}
+    assert changed and all(k.startswith("net.fine_head.") for k in changed)  # the fine head learned, nothing else
+    assert tuned.cfg.extra["finetune"]["refiner_lr"] == 1e-3 and tuned.cfg.select_samples == 4
+    with open(tmp_path / "ft" / "log.csv", newline="") as f:
+        log = list(csv.DictReader(f))
+    assert log[1]["train/distill_loss"] == "" and float(log[2]["train/distill_loss"]) > 0  # after the warm-up only
+    demo_rows = torch.load(tmp_path / "ft" / "replay" / "demos.pt", weights_only=False)
+    assert demo_rows["horizons"].shape[1:] == (4, 16 * 2) and demo_rows["refiner_cond"].shape[1:] == (16, 32)
+    resumed = FinetuneArgs(**{**vars(args), "iterations": 3, "resume": True})
+    run = setup(_with_recipe(resumed, tmp_path / "pre"), tmp_path / "ft", tmp_path / "ft" / "checkpoint", "cpu")
+    run.load(torch.load(tmp_path / "ft" / "checkpoint" / "finetune_state.pt", weights_only=True))
+    saved = {k.removeprefix("net.fine_head."): v for k, v in tuned.state_dict().items() if k.startswith("net.fine_head.")}
+    assert all(torch.equal(run.policy.net.fine_head.state_dict()[k], v) for k, v in saved.items())
+    assert train(resumed)["iterations"] == 3
+    with pytest.raises(ValueError, match="give --samples 2 or more"):
+        train(qc_args(tmp_path, demos, refiner_lr=1e-3, samples=1, out=str(tmp_path / "e")))
 
 
 def test_a_best_of_n_checkpoint_evaluates_at_hgar_eval_s_defaults(tmp_path):
