@@ -5,8 +5,9 @@ the policy computes of its frames, on held-out episodes.
     python experiments/probe_positions.py CHECKPOINT DATA --every 8 --out runs/probe/mouse.json
 
 The objects are those whose position the demonstrations' state records: on ALOHA each ``<name>_x``,
-``<name>_y`` (and ``_z``) of the environment state (the mouse, the cube and toy, the drawer's handle), on
-PushT the block's x and y. Each is regressed from
+``<name>_y`` (and ``_z``) of the environment state (the mouse, the cube and toy, the drawer's handle) and
+each object's heading (``<name>_cos2yaw``, ``_sin2yaw``: twice its yaw, as a grasp across it does not
+tell its ends apart), on PushT the block's x and y. Each is regressed from
 
 - ``tokens``: the policy's observation tokens of the step's frame, every camera's, flattened: for the VAE
   encoder its latents cut into patches; for the keypoint encoder (``--encoder keypoints``) each camera's
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hgar_env.aloha.base import yaw_of
 from hgar_env.data.dataset import load
 from hgar_policy.data import camera_images
 from hgar_policy.policy import HGARPolicy
@@ -43,6 +45,30 @@ def targets(demos) -> dict[str, np.ndarray]:
         return {"block_x": 2, "block_y": 3}
     names = ["agent_pos"] * 7 + [n.strip() for n in re.search(r"environment_state \((.*)\)", convention).group(1).split(",")]
     return {n: i for i, n in enumerate(names) if re.fullmatch(r".+_[xyz]", n)}
+
+
+def headings(demos) -> dict[str, tuple[int, int, int, int]]:
+    """ALOHA object name -> the state's columns of its quaternion (qw, qx, qy, qz); none on PushT."""
+    convention = demos.attrs["state_convention"]
+    if convention.startswith("agent_x"):
+        return {}
+    names = ["agent_pos"] * 7 + [n.strip() for n in re.search(r"environment_state \((.*)\)", convention).group(1).split(",")]
+    index = {n: i for i, n in enumerate(names)}
+    return {n[:-3]: tuple(index[n[:-3] + q] for q in ("_qw", "_qx", "_qy", "_qz"))
+            for n in names if n.endswith("_qw") and all(n[:-3] + q in index for q in ("_qx", "_qy", "_qz"))}
+
+
+def target_values(demos, steps: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """The probed coordinates of each step: each object's position, and on ALOHA its heading about the
+    vertical as cos and sin of twice its yaw (a grasp across the object is the same turned by 180°)."""
+    state = demos.data["state"][:][steps].astype(np.float64)
+    cols = targets(demos)
+    names, values = list(cols), [state[:, list(cols.values())]]
+    for obj, (w, x, y, z) in headings(demos).items():
+        yaw = np.array([yaw_of(q) for q in state[:, [w, x, y, z]]])
+        names += [f"{obj}_cos2yaw", f"{obj}_sin2yaw"]
+        values.append(np.stack([np.cos(2 * yaw), np.sin(2 * yaw)], 1))
+    return names, np.concatenate(values, 1)
 
 
 def _history(step: int, start: int, offsets: list[int]) -> list[int]:
@@ -117,14 +143,13 @@ def probe(checkpoint: str, data: str, every: int = 4, seed: int = 0) -> dict:
     if policy.cfg.obs_mode != "pixels":
         raise SystemExit(f"{checkpoint} is a {policy.cfg.obs_mode} policy: the probe reads a pixel policy's frames")
     demos = load(data)
-    cols = targets(demos)
     rng = np.random.default_rng(seed)
     held = rng.permutation(demos.n_episodes)[: max(1, demos.n_episodes // 5)]
     steps = np.arange(0, demos.n_steps, every)
     episode = np.searchsorted(demos.episode_ends, steps, side="right")
     test = np.isin(episode, held)
     inner = np.isin(episode[~test], rng.permutation(np.setdiff1d(np.arange(demos.n_episodes), held))[: max(1, demos.n_episodes // 5)])
-    y = demos.data["state"][:][steps][:, list(cols.values())].astype(np.float64)
+    cols, y = target_values(demos, steps)
     views = features(policy, demos, steps)
     result = {"checkpoint": checkpoint, "data": data, "frames": {"train": int((~test).sum()), "test": int(test.sum())},
               "objects": list(cols), "r2": {}}

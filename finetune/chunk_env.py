@@ -25,7 +25,11 @@ in success earns less than one hovering just under the threshold: fine-tuning on
 potential Phi (``potential``: PushT's ``info["reward_coverage"]`` = clip(coverage / 0.95), an ALOHA
 task's share of stages done) plus 1 in the chunk that succeeds: over an episode it sums to Phi(end) - Phi(start) + success, so it is the success reward with
 potential-based shaping (Ng et al., 1999) that also credits ending closer. It gives a checkpoint that
-seldom succeeds a signal in every chunk, and never pays for hovering.
+seldom succeeds a signal in every chunk, and never pays for hovering. On an ALOHA task the stages are
+few (the mouse has one), so ``progress`` there is nearly the success reward; ``"shaped"`` is ``progress``
+with the stage under way's dense terms (gripper to object, object to target) inside Phi (``potential``),
+still potential-based, so it credits every chunk that brings the arm or the object closer. On PushT it
+is ``progress``.
 
 Time-limit ends are bootstrapped, so the critic must know the deadline: success has to come within the
 episode's steps, and a critic blind to time values every state as if it had all the time in the world
@@ -45,6 +49,7 @@ import torch
 from gymnasium import spaces
 
 import hgar_env
+from hgar_env.aloha.base import DENSE_MAX
 from hgar_env.errors import UserError
 from hgar_policy.config import HGARConfig
 from hgar_policy.executor import ClosedLoop
@@ -52,18 +57,27 @@ from hgar_policy.model import chunk_encoder
 from hgar_policy.normalize import Normalizer
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, check_observation, encode_executed, obs_type_of
 
-REWARDS = ("success", "dense", "progress")
+REWARDS = ("success", "dense", "progress", "shaped")
+SHAPING = 0.5  # "shaped": the weight of the stage under way's dense terms in an ALOHA task's progress
 
 
-def potential(info: dict) -> float | None:
+def potential(info: dict, shaped: bool = False) -> float | None:
     """The task's progress Phi in [0, 1] for the ``progress`` reward: PushT's clip(coverage / 0.95)
-    (``info["reward_coverage"]``), an ALOHA task's share of stages done; None for a task with neither."""
+    (``info["reward_coverage"]``), an ALOHA task's share of stages done; None for a task with neither.
+    ``shaped`` (the ``shaped`` reward) adds, within an ALOHA task's stage under way, its dense terms
+    (``info["reward_<term>"]``, from an env made with ``reward="dense"``) scaled to [0, ``SHAPING``]: Phi =
+    (stages done + SHAPING x terms / DENSE_MAX) / stages, so finishing a stage still raises it."""
     if "reward_coverage" in info:
         return float(info["reward_coverage"])
-    if "stages" in info:
-        return info["stage"] / max(1, len(info["stages"]))
-    return None
-
+    if "stages" not in info:
+        return None
+    within = 0.0
+    if shaped and not info.get("is_success"):
+        terms = [v for k, v in info.items() if k.startswith("reward_") and k != "reward_stage"]
+        if not terms:
+            raise UserError("the 'shaped' reward needs the task's dense terms in info (an env made with reward='dense')")
+        within = SHAPING * min(1.0, float(sum(terms)) / DENSE_MAX)
+    return (info["stage"] + within) / max(1, len(info["stages"]))
 
 
 def privileged_state(obs, info: dict) -> np.ndarray | None:
@@ -136,6 +150,8 @@ class ChunkEnv(gym.Env):
             kwargs = {**hgar_env.image_kwargs(env_id, cfg.image_size), **kwargs}
         if env_id in hgar_env.ALOHA_IDS and cfg.obs_mode == "pixels":
             kwargs["environment_state"] = True  # for the critic's state; the policy reads its own keys only
+        if env_id in hgar_env.ALOHA_IDS and reward == "shaped":
+            kwargs["reward"] = "dense"  # its terms, in info, shape the progress; the env's own reward is not used
         self.env = gym.make(env_id, obs_type=policy.obs_type, **kwargs)
         self._seeds, self._seed, self._stepped = seeds, None, False
         inner = self.env.action_space
@@ -154,8 +170,9 @@ class ChunkEnv(gym.Env):
         self._limit = self.env.spec.max_episode_steps if self.env.spec is not None else None
         self._t = 0
         obs, info = self.env.reset(seed=0)
-        if reward == "progress" and potential(info) is None:
-            raise UserError(f"reward 'progress' needs the task's progress (PushT's coverage, ALOHA's stages), "
+        self._shaped = reward == "shaped"
+        if reward in ("progress", "shaped") and potential(info, self._shaped) is None:
+            raise UserError(f"reward {reward!r} needs the task's progress (PushT's coverage, ALOHA's stages), "
                             f"which {env_id} does not give")
         self._phi = 0.0
         self.stage_names = tuple(info.get("stages") or ())  # an ALOHA task's stages, in order; () elsewhere
@@ -205,7 +222,7 @@ class ChunkEnv(gym.Env):
         self._t = 0
         self.loop.reset_env(0)
         self.loop.observe(0, self._frame(obs))
-        self._phi = potential(info) or 0.0
+        self._phi = potential(info, self._shaped) or 0.0
         return self._obs(obs, info), self._info(info, bool(info.get("is_success")), 0, 0.0)
 
     def step(self, chunk):
@@ -230,7 +247,7 @@ class ChunkEnv(gym.Env):
         elif self.reward_mode == "dense":
             reward = total
         else:
-            phi = potential(info)
+            phi = potential(info, self._shaped)
             reward, self._phi = phi - self._phi + float(success), phi
         return self._obs(obs, info), reward, terminated, truncated, self._info(info, success, executed, total)
 

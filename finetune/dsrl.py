@@ -190,7 +190,7 @@ class DSRLArgs:
     """stop after this many env steps as well"""
     num_envs: int = 16
     """chunk envs, denoised in one batch"""
-    reward: Literal["success", "dense", "progress"] = "progress"
+    reward: Literal["success", "dense", "progress", "shaped"] = "progress"
     """the chunk env's reward (finetune.chunk_env), as DPPO's recipe"""
     gamma: float = 0.99
     """discount per chunk"""

@@ -76,8 +76,8 @@ class FinetuneArgs:
     """run directory (default: runs/finetune/<the checkpoint's run>)"""
     algo: Literal["dppo", "qc"] | None = None
     """dppo: PPO on the refiner's denoising chain; qc: an off-policy chunk critic and a residual over the frozen refiner (default: the task's recipe)"""
-    reward: Literal["success", "dense", "progress"] | None = None
-    """success: 1 when the chunk succeeds; dense: the env's reward summed; progress: the change of the task's progress, plus 1 on success (default: the recipe's)"""
+    reward: Literal["success", "dense", "progress", "shaped"] | None = None
+    """success: 1 on success; dense: the env's reward; progress: the progress's change, +1 on success; shaped: progress with ALOHA's dense terms (default: recipe's)"""
     iterations: int | None = None
     """iterations (collect, then update) (default: the recipe's)"""
     minutes: float | None = None

@@ -137,6 +137,33 @@ def test_an_aloha_policy_fine_tunes_with_the_stages_as_its_progress(lowdim, tmp_
     assert rows[-1]["eval/success_rate"] != ""  # evaluated through hgar eval's code on the ALOHA env
 
 
+def test_the_shaped_reward_credits_the_reach_and_sums_to_the_change_of_its_potential(mouse, lowdim):
+    """The expert's demonstration replayed chunk by chunk: ``progress`` pays nothing before the mouse's one
+    stage, ``shaped`` pays the arm's approach from the first chunk; each sums to Phi(end) - Phi(start) + 1."""
+    from finetune.chunk_env import ChunkEnv, potential
+
+    demos = dataset.load(mouse)
+    episode, seed = demos.episode(0), int(demos.meta["episode_seeds"][0])
+    Ta = lowdim.cfg.n_action_steps
+    sums = {}
+    for reward in ("progress", "shaped"):
+        env = ChunkEnv(lowdim, reward=reward)
+        _, info = env.reset(seed=seed)
+        start, rewards, done, t = potential(info, reward == "shaped"), [], False, 0
+        while not done:
+            chunk = episode["action"][t : t + Ta]
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], Ta - len(chunk), 0)])  # past its end: hold
+            _, r, terminated, truncated, info = env.step(chunk)
+            rewards.append(r)
+            t, done = t + Ta, terminated or truncated
+        assert info["is_success"] and terminated
+        assert sum(rewards) == pytest.approx(1.0 - start + 1.0, abs=1e-9)
+        sums[reward] = (start, rewards)
+    assert sums["progress"][0] == 0.0 and all(r == 0.0 for r in sums["progress"][1][:-1])
+    start, shaped = sums["shaped"]
+    assert 0.0 < start < 0.5 and sum(r > 0 for r in shaped[:-1]) > len(shaped) // 2
+
+
 def test_fine_tuning_logs_each_stage_of_the_training_rollouts_and_the_evaluations(lowdim, tmp_path):
     from finetune.train import FinetuneArgs
     from finetune.train import train as finetune

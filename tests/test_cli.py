@@ -65,7 +65,7 @@ def test_required_inputs_are_required(capsys):
     (["pretrain", "--data", "x.zarr", "--preset", "huge"], "invalid choice: 'huge' (choose from 'tiny', 'small', 'paper')"),
     (["pretrain", "--data", "x.zarr", "--task", "pushy"], "unknown task 'pushy'; valid: pusht, pusht-m"),
     (["pretrain", "--data", "missing.zarr"], "missing.zarr: no such dataset"),
-    (["finetune", "--checkpoint", "x", "--reward", "sucess"], "invalid choice: 'sucess' (choose from 'success', 'dense', 'progress')"),
+    (["finetune", "--checkpoint", "x", "--reward", "sucess"], "invalid choice: 'sucess' (choose from 'success', 'dense', 'progress', 'shaped')"),
     (["finetune", "--checkpoint", "nowhere"], "no H-GAR checkpoint at nowhere"),
     (["finetune", "--checkpoint", "x", "--gamma", "2"], "--gamma must be in (0, 1], got 2.0"),
     (["collect", "--episodes", "0"], "--episodes must be at least 1, got 0"),

@@ -17,7 +17,9 @@ and fast RL) drops the cameras: ``agent_pos`` and ``environment_state`` only, no
 Stages are completed in order: a stage counts once its condition holds with all earlier stages done,
 and stays done. ``info["stages"]`` holds each flag, ``info["stage"]`` the count, ``info["is_success"]``
 the task's success. Reward: ``"sparse"`` (default) pays the stage count at each step; ``"dense"`` adds the
-task's shaping terms, each reported in ``info`` as ``reward_<term>``. The episode terminates on success
+task's shaping terms, each reported in ``info`` as ``reward_<term>`` (at reset too): every task's are a reach term
+(0.25 at most) and one of its own (0.5), for the stage under way, so they sum to at most ``DENSE_MAX``
+(0.75), reached when the task is done. The episode terminates on success
 (``terminate_on_success``). A physics blow-up (a non-finite acceleration, which MuJoCo answers by
 resetting the data, or velocities above 1e3) restores the last good state and truncates the episode with
 ``info["physics_unstable"] = True``.
@@ -39,6 +41,7 @@ from hgar_env.errors import UserError
 ACTION_LOW = np.append(scene.JOINT_RANGES[:, 0], scene.GRIPPER_RANGE[0]).astype(np.float32)
 ACTION_HIGH = np.append(scene.JOINT_RANGES[:, 1], scene.GRIPPER_RANGE[1]).astype(np.float32)
 REWARDS = ("sparse", "dense")
+DENSE_MAX = 0.75  # the dense terms' sum when the task is done (reach 0.25 + the task's own 0.5)
 OBS_TYPES = ("pixels_agent_pos", "state")
 MAX_QVEL = 1e3
 
@@ -164,7 +167,10 @@ class AlohaTask(gym.Env):
         options = copy.deepcopy(options or {})
         self._episode = {"rng": self.np_random.bit_generator.state, "options": options, "actions": []}
         self._start(options)
-        return self._obs(), self._info(False, False)
+        info = self._info(False, False)
+        if self.reward_mode != "sparse":  # the start's shaping terms, as each step reports its own
+            info.update({f"reward_{k}": v for k, v in self._reward()[1].items()})
+        return self._obs(), info
 
     def _start(self, options: dict) -> None:
         """The start state of an episode, drawn from ``self.np_random``."""
