@@ -110,6 +110,11 @@ class HGARConfig:
     # share of pixel training windows whose agent_pos tokens are hidden (the mask token): a policy that
     # cannot always read its own joint history must read the image (the copycat problem, as bank_dropout)
     proprio_dropout: float = 0.0
+    # pixels: the weight of an auxiliary loss that keeps the objects' state in the action latent the heads
+    # read: a linear head regresses the window's current object state (aux_state_dim values, z-scored;
+    # hgar_policy.data.object_state) from the coarse action latent. Training only: never an input
+    aux_state: float = 0.0
+    aux_state_dim: int = 0
     # what the env is made with for this policy, beside obs_type (hgar eval, fine-tuning): PushT-M's
     # frame="goal" for a policy that observes and acts in the goal's frame (hgar_env.pusht_m)
     env_kwargs: dict = field(default_factory=dict)
@@ -153,6 +158,9 @@ class HGARConfig:
         need(0.0 <= self.proprio_dropout < 1.0, f"proprio_dropout must lie in [0, 1), got {self.proprio_dropout}")
         need(not self.proprio_dropout or self.obs_mode == "pixels", "proprio_dropout hides pixel policies' agent_pos tokens: "
              "it needs obs_mode pixels (a low-dim state holds the joints in its one vector)")
+        need(self.aux_state >= 0.0, f"aux_state must be 0 or more, got {self.aux_state}")
+        need(not self.aux_state or (self.obs_mode == "pixels" and self.aux_state_dim >= 1),
+             "aux_state regresses the objects' state a pixel policy must see: it needs obs_mode pixels and aux_state_dim >= 1")
         if self.encoder == "keypoints":
             need(self.keypoints >= 1, "keypoints must be at least 1")
             need(0 < self.crop_size <= self.image_size and self.crop_size % 4 == 0,

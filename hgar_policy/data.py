@@ -81,6 +81,24 @@ def agent_pos(data: dict[str, np.ndarray]) -> np.ndarray:
     return data["agent_pos"] if is_aloha_layout(data) else data["state"][:, :2]
 
 
+def object_state(data: dict[str, np.ndarray]) -> np.ndarray:
+    """The objects' state per step (T, S), what a pixel policy must find in its frames: an ALOHA task's
+    environment_state (each object's pose, the drawer's slide), PushT's block (x, y, cos, sin of its angle)."""
+    if is_aloha_layout(data):
+        return np.asarray(data["state"][:, data["agent_pos"].shape[1]:], dtype=np.float64)
+    if data["state"].shape[1] < 5:
+        raise UserError("the objects' state needs the block's pose in the dataset's state (agent_x, agent_y, block_x, "
+                        f"block_y, block_angle); this one has {data['state'].shape[1]} columns")
+    block = np.asarray(data["state"][:, 2:5], dtype=np.float64)
+    return np.concatenate([block[:, :2], np.cos(block[:, 2:]), np.sin(block[:, 2:])], axis=1)
+
+
+def zscore(values: np.ndarray, floor: float = 1e-2) -> np.ndarray:
+    """Each column to zero mean and unit spread over the dataset; a column that barely moves (a flat
+    object's tilt) is divided by ``floor`` instead, so that its noise stays small."""
+    return ((values - values.mean(0)) / np.maximum(values.std(0), floor)).astype(np.float32)
+
+
 def observation_spec(data: dict[str, np.ndarray], obs_mode: str, goal_image: bool = False) -> dict:
     """The config fields that say what a policy trained on ``data`` observes and outputs (HGARConfig);
     ``goal_image``: pixels also read PushT-M's goal image as a second camera."""
@@ -130,6 +148,8 @@ class TrainingData:
         self.images = images if cfg.encoder == "keypoints" else None
         if self.images is not None:  # the past frames' steps, whose images each batch crops
             data["step"] = np.arange(len(action))
+        if cfg.aux_state:  # the auxiliary loss's target: the objects' state at the window's step
+            data["object_state"] = zscore(object_state(demos.data))
         steps = Demos(data=data, episode_ends=demos.episode_ends, meta=demos.meta, attrs=demos.attrs)
         Ta = cfg.n_action_steps
         offsets = {
@@ -138,6 +158,7 @@ class TrainingData:
             "past_action": range(-cfg.bank_history * Ta, 0),
             "agent_pos": cfg.obs_offsets,
             **({"step": cfg.obs_offsets} if self.images is not None else {}),
+            **({"object_state": [0]} if cfg.aux_state else {}),
         }
         self.windows = Windows(steps, offsets, episodes)
         # every window is conditioned on the task's instruction, as the closed loop is (HGARPolicy.instruction_inputs):
@@ -155,6 +176,8 @@ class TrainingData:
         To = self.cfg.n_obs_steps
         t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
         extra = {} if self.images is None else {"obs_images": t(self.crops(w["step"], rng))}
+        if "object_state" in w:
+            extra["object_state"] = t(w["object_state"][:, 0])  # (B, S)
         return {**extra,
             "obs_tokens": t(w["tokens"][:, :To]),  # (B, To, N, Dt)
             "future_tokens": t(w["tokens"][:, To:]),  # (B, F, N, Dt)

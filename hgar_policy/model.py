@@ -236,7 +236,8 @@ class HGARModel(nn.Module):
     Batch keys (normalised): ``obs_tokens`` (B, To, N, Dt) or, with the keypoint encoder, ``obs_images``
     (B, To, cameras, crop, crop, 3) uint8 that it turns into (B, To, Nk, Dk), ``future_tokens`` (B, F, N, Dt),
     ``agent_pos`` (B, To, Dp) (pixels only), ``action`` (B, H, Da), ``action_is_pad`` (B, H),
-    ``text`` (B, Dtext), ``past_action`` (B, P, Da) with ``past_action_is_pad`` (B, P) for the bank.
+    ``text`` (B, Dtext), ``past_action`` (B, P, Da) with ``past_action_is_pad`` (B, P) for the bank;
+    with ``cfg.aux_state``, ``object_state`` (B, S) z-scored.
     """
 
     def __init__(self, cfg: HGARConfig, text_dim: int):
@@ -271,6 +272,8 @@ class HGARModel(nn.Module):
         self.base_fine_head = ChunkDenoiser(cfg.action_dim, D, cfg.head_width, cfg.head_depth) if cfg.frozen_refiner_steps else None
         # the bank holds one latent per executed chunk (H_t = [A_1, ..., A_{t-1}]): an encoding of its Ta actions
         self.chunk_encoder = chunk_encoder(cfg) if cfg.use_iaar and cfg.use_bank else None
+        # training only: the objects' state read back from the coarse action latent (cfg.aux_state)
+        self.aux_head = nn.Linear(D, cfg.aux_state_dim) if cfg.aux_state else None
         # The cosine schedule's last alpha-bar is ~2e-7, so the first x0 estimate divides the noise error
         # by ~5e-4: clip it to the tokens' range, or the sample blows up. Low-dim tokens are min-max
         # normalised to [-1, 1]; VAE latents have unit variance (|z| < 4 on PushT frames).
@@ -388,6 +391,9 @@ class HGARModel(nn.Module):
         losses = {}
         losses["goal"] = self._obs_loss(fut[:, -1], z[:, -1], future_mask)
         losses["coarse"] = self._action_loss(self.coarse_head, action, a_coarse, act_weight)
+        if self.aux_head is not None and "object_state" in batch:
+            pred = self.aux_head(a_coarse.mean(1)).float()
+            losses["aux_state"] = cfg.aux_state * ((pred - batch["object_state"]) ** 2).mean()
         past_is_pad = batch["past_action_is_pad"]
         if cfg.bank_dropout > 0 and self.training:  # these windows see the empty bank of an episode's start
             past_is_pad = past_is_pad | (torch.rand(B, 1, device=dev) < cfg.bank_dropout)

@@ -28,7 +28,7 @@ import hgar_env
 from hgar_env.data import dataset
 from hgar_env.errors import MissingInputError, UserError
 from hgar_policy.config import ABLATIONS, OPTIMIZERS, AblationName, PresetName, preset
-from hgar_policy.data import TrainingData, camera_images, fit_normalizer, observation_spec, required_arrays
+from hgar_policy.data import TrainingData, camera_images, fit_normalizer, object_state, observation_spec, required_arrays
 from hgar_policy.policy import CONFIG, NORMALIZER, WEIGHTS, HGARPolicy
 from hgar_policy.precision import autocast, autocast_dtype
 from hgar_policy.provenance import git_revision
@@ -98,6 +98,8 @@ class TrainArgs:
     """pixels, --encoder keypoints: the random crop's side in pixels, a multiple of 4 (0: 7/8 of the image, 84 of 96)"""
     proprio_dropout: float = 0.0
     """pixels: share of training windows whose agent_pos (joint history) tokens are hidden, so the policy must read the image"""
+    aux_state: float = 0.0
+    """pixels: weight of an auxiliary loss reading the objects' state (from the dataset) back from the action latent"""
     text_encoder: str = "learned"
     """instruction encoder: learned, minilm, minilm:<dir> or clip:<dir> (local directories only)"""
     init: str | None = None
@@ -168,6 +170,7 @@ class TrainArgs:
             ("stop_at", self.stop_at is None or 1 <= self.stop_at <= self.steps, f"in [1, --steps {self.steps}]"),
             ("bank_dropout", 0 <= self.bank_dropout < 1, "in [0, 1)"),
             ("proprio_dropout", 0 <= self.proprio_dropout < 1, "in [0, 1)"), ("keypoints", self.keypoints >= 1, "at least 1"),
+            ("aux_state", self.aux_state >= 0, "0 or more"),
             ("crop", self.crop >= 0 and self.crop % 4 == 0, "0 or a positive multiple of 4"),
             ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
         ):
@@ -184,8 +187,9 @@ class TrainArgs:
                             "observations and actions; images stay in the table frame)")
         if self.goal_frame is None:
             self.goal_frame = goal_frame_applies(self.task, self.obs_mode)
-        if self.obs_mode != "pixels" and (self.encoder != "vae" or self.proprio_dropout):
-            raise UserError("--encoder and --proprio-dropout are for --obs-mode pixels (a low-dim policy reads its state vector)")
+        if self.obs_mode != "pixels" and (self.encoder != "vae" or self.proprio_dropout or self.aux_state):
+            raise UserError("--encoder, --proprio-dropout and --aux-state are for --obs-mode pixels (a low-dim policy reads "
+                            "its state vector)")
         if self.vae != "own" and not self.vae.startswith("diffusers:"):
             raise UserError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
         kind, _, directory = self.text_encoder.partition(":")
@@ -429,14 +433,18 @@ def _env_kwargs(args: TrainArgs, env_id: str, data: dict) -> dict:
 
 def _encoder_fields(args: TrainArgs, data: dict) -> dict:
     """The config's encoder fields: a keypoint encoder's crop (7/8 of the image by default, as Diffusion
-    Policy's 84 of 96, rounded down to the trunk's stride of 4)."""
+    Policy's 84 of 96, rounded down to the trunk's stride of 4), the joints' dropout and the auxiliary
+    object-state loss with the state's size."""
+    common = {"proprio_dropout": args.proprio_dropout,
+              **({"aux_state": args.aux_state, "aux_state_dim": object_state({k: data[k][:1] for k in ("state", "agent_pos")
+                                                                              if k in data}).shape[1]} if args.aux_state else {})}
     if args.encoder == "vae":
-        return {"proprio_dropout": args.proprio_dropout}
+        return common
     size = data["img"].shape[1]
     crop = args.crop or size * 7 // 8 // 4 * 4
     if crop > size:
         raise UserError(f"--crop {crop} is larger than the dataset's {size} x {size} images")
-    return {"encoder": "keypoints", "keypoints": args.keypoints, "crop_size": crop, "proprio_dropout": args.proprio_dropout}
+    return {"encoder": "keypoints", "keypoints": args.keypoints, "crop_size": crop, **common}
 
 
 def init_weights(policy: HGARPolicy, checkpoint: str | Path) -> None:
@@ -592,6 +600,8 @@ def _loop(args: TrainArgs, t: _Trainer, out: Path, start: float) -> dict:
                                   t.sched.get_last_lr()[0], val])
                     log_file.flush()
                     writer.add_scalar("train/loss", loss.item(), t.step)
+                    if "loss_aux_state" in info:
+                        writer.add_scalar("train/loss_aux_state", info["loss_aux_state"].item(), t.step)
                     bar.set_postfix(loss=f"{loss.item():.3f}", **({"val_l2": f"{val:.3g}"} if val != "" else {}))
                 if stop.requested or out_of_time:
                     if val == "":

@@ -118,6 +118,51 @@ def test_pretraining_trains_the_encoder_with_the_policy_and_the_checkpoint_recor
     assert train(TrainArgs(out=str(tmp_path / "run"), **{**args, "steps": 4}, resume=True))["steps"] == 4
 
 
+@pytest.fixture(scope="module")
+def moving_block_demos(tmp_path_factory):
+    """PushT-shaped episodes whose block moves across the image (a bright 6 x 6 square at its x, y)."""
+    rng = np.random.default_rng(1)
+    episodes = []
+    for n in (30, 30, 30, 30):
+        bx, by = rng.uniform(60, 450, 2)
+        t = np.arange(n, dtype=np.float64)
+        state = np.stack([100 + 0 * t, 200 + 0 * t, bx + 0 * t, by + 2 * t, rng.uniform(-3, 3) + 0.05 * t], axis=1)
+        img = np.zeros((n, 32, 32, 3), np.uint8)
+        for i, (x, y) in enumerate(state[:, 2:4] / 512 * 26):
+            img[i, int(y) : int(y) + 6, int(x) : int(x) + 6] = 255
+        episodes.append({"img": img, "state": state, "keypoint": rng.uniform(50, 450, (n, 9, 2)),
+                         "action": (state[:, :2] + 5).astype(np.float32), "reward": np.zeros(n)})
+    meta = {"episode_seeds": np.arange(4), "episode_instruction": np.zeros(4, np.int64)}
+    path = tmp_path_factory.mktemp("demos") / "moving.zarr"
+    return dataset.write(path, episodes, meta, {"env_id": "HGAR-PushT-v0", "instructions": ["push"]})
+
+
+def test_the_auxiliary_state_loss_teaches_the_action_latent_where_the_block_is(moving_block_demos, tmp_path):
+    from hgar_policy.data import object_state, zscore
+
+    args = dict(data=str(moving_block_demos), obs_mode="pixels", encoder="keypoints", keypoints=4, patch_size=2,
+                steps=60, vae_steps=2, vae_batch_size=4, batch_size=16, warmup=1, lr=1e-3, val_every=60,
+                progress=False, aux_state=1.0, ema_decay=0.0)
+    trainer = _setup(TrainArgs(out=str(tmp_path / "setup"), **args), "cpu")
+    assert (trainer.policy.cfg.aux_state, trainer.policy.cfg.aux_state_dim) == (1.0, 4)  # block x, y, cos, sin
+    demos = dataset.load(moving_block_demos)
+    index = np.arange(5)
+    batch = trainer.train_data.batch(index, rng=trainer.rng)
+    steps = trainer.train_data.windows.get(index)["step"][:, -1]  # each window's current step
+    np.testing.assert_allclose(batch["object_state"].numpy(), zscore(object_state(demos.data))[steps], atol=1e-6)
+    losses = [float(trainer.train_step()[1]["loss_aux_state"]) for _ in range(60)]
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5])  # read from the frames: the block moves, its image too
+    trainer.checkpoint(tmp_path / "setup")
+    policy = HGARPolicy.from_pretrained(tmp_path / "setup" / "checkpoint")
+    assert policy.net.aux_head is not None and policy.cfg.aux_state_dim == 4
+    obs = {"pixels": np.zeros((32, 32, 3), np.uint8), "agent_pos": np.array([100.0, 100.0])}
+    assert policy.select_action(obs, episode_start=True).shape == (2,)  # it acts without any state
+    with pytest.raises(ValueError, match="--aux-state are for --obs-mode pixels"):
+        TrainArgs(data=str(moving_block_demos), aux_state=1.0)
+    with pytest.raises(ValueError, match="--aux-state must be 0 or more"):
+        TrainArgs(data=str(moving_block_demos), obs_mode="pixels", aux_state=-1.0)
+
+
 def test_hidden_joints_leave_the_policy_blind_to_them():
     torch.manual_seed(0)
     cfg = preset("tiny", obs_mode="pixels", image_size=32, patch_size=2, instructions=("push",), proprio_dropout=0.5)
@@ -131,7 +176,7 @@ def test_hidden_joints_leave_the_policy_blind_to_them():
 
 
 def test_the_encoder_options_refuse_what_they_cannot_do(pixel_demos, tmp_path):
-    with pytest.raises(ValueError, match="--encoder and --proprio-dropout are for --obs-mode pixels"):
+    with pytest.raises(ValueError, match="--encoder, --proprio-dropout and --aux-state are for --obs-mode pixels"):
         TrainArgs(data=str(pixel_demos), encoder="keypoints")
     with pytest.raises(ValueError, match="--crop must be 0 or a positive multiple of 4"):
         TrainArgs(data=str(pixel_demos), obs_mode="pixels", encoder="keypoints", crop=30)
