@@ -33,7 +33,7 @@ import torch
 
 from hgar_env.aloha.base import yaw_of
 from hgar_env.data.dataset import load
-from hgar_policy.data import camera_images
+from hgar_policy.data import camera_images, environment_state_names
 from hgar_policy.policy import HGARPolicy
 from hgar_policy.vae import images_to_tensor
 
@@ -43,7 +43,7 @@ def targets(demos) -> dict[str, np.ndarray]:
     convention = demos.attrs["state_convention"]
     if convention.startswith("agent_x"):  # PushT: agent_x, agent_y, block_x, block_y, block_angle
         return {"block_x": 2, "block_y": 3}
-    names = ["agent_pos"] * 7 + [n.strip() for n in re.search(r"environment_state \((.*)\)", convention).group(1).split(",")]
+    names = ["agent_pos"] * 7 + environment_state_names(demos.attrs)
     return {n: i for i, n in enumerate(names) if re.fullmatch(r".+_[xyz]", n)}
 
 
@@ -52,7 +52,7 @@ def headings(demos) -> dict[str, tuple[int, int, int, int]]:
     convention = demos.attrs["state_convention"]
     if convention.startswith("agent_x"):
         return {}
-    names = ["agent_pos"] * 7 + [n.strip() for n in re.search(r"environment_state \((.*)\)", convention).group(1).split(",")]
+    names = ["agent_pos"] * 7 + environment_state_names(demos.attrs)
     index = {n: i for i, n in enumerate(names)}
     return {n[:-3]: tuple(index[n[:-3] + q] for q in ("_qw", "_qx", "_qy", "_qz"))
             for n in names if n.endswith("_qw") and all(n[:-3] + q in index for q in ("_qx", "_qy", "_qz"))}

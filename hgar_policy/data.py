@@ -8,6 +8,8 @@ before it (for the memory bank).
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import torch
 
@@ -81,16 +83,44 @@ def agent_pos(data: dict[str, np.ndarray]) -> np.ndarray:
     return data["agent_pos"] if is_aloha_layout(data) else data["state"][:, :2]
 
 
-def object_state(data: dict[str, np.ndarray]) -> np.ndarray:
-    """The objects' state per step (T, S), what a pixel policy must find in its frames: an ALOHA task's
-    environment_state (each object's pose, the drawer's slide), PushT's block (x, y, cos, sin of its angle)."""
-    if is_aloha_layout(data):
-        return np.asarray(data["state"][:, data["agent_pos"].shape[1]:], dtype=np.float64)
-    if data["state"].shape[1] < 5:
-        raise UserError("the objects' state needs the block's pose in the dataset's state (agent_x, agent_y, block_x, "
-                        f"block_y, block_angle); this one has {data['state'].shape[1]} columns")
-    block = np.asarray(data["state"][:, 2:5], dtype=np.float64)
-    return np.concatenate([block[:, :2], np.cos(block[:, 2:]), np.sin(block[:, 2:])], axis=1)
+def environment_state_names(attrs: dict) -> list[str]:
+    """An ALOHA dataset's environment_state columns by name (``<body>_x`` ... ``<body>_qz``, a joint's
+    name), from its recorded ``state_convention``."""
+    found = re.search(r"environment_state \((.*)\)", attrs.get("state_convention", ""))
+    if found is None:
+        raise UserError("the dataset's state_convention names no environment_state columns")
+    return [n.strip() for n in found.group(1).split(",")]
+
+
+def object_state(demos: Demos) -> np.ndarray:
+    """The objects' state per step (T, S), what a pixel policy must find in its frames. ALOHA: each
+    object's position, its heading about the vertical as cos and sin of its yaw and of twice its yaw (the
+    second pair alone is defined for an object that looks the same turned by 180°), and the task's joints
+    (the drawer's slide); PushT: the block's x, y and the cos and sin of its angle."""
+    data = demos.data
+    if not is_aloha_layout(data):
+        if data["state"].shape[1] < 5:
+            raise UserError("the objects' state needs the block's pose in the dataset's state (agent_x, agent_y, "
+                            f"block_x, block_y, block_angle); this one has {data['state'].shape[1]} columns")
+        block = np.asarray(data["state"][:, 2:5], dtype=np.float64)
+        return np.concatenate([block[:, :2], np.cos(block[:, 2:]), np.sin(block[:, 2:])], axis=1)
+    env = np.asarray(data["state"][:, data["agent_pos"].shape[1]:], dtype=np.float64)
+    names = environment_state_names(demos.attrs)
+    if len(names) != env.shape[1]:
+        raise UserError(f"the dataset's state_convention names {len(names)} environment_state columns, its state "
+                        f"holds {env.shape[1]}")
+    col = {n: i for i, n in enumerate(names)}
+    parts = []
+    for name in names:
+        if name.endswith("_x") and name[:-2] + "_qz" in col:  # a body's pose: x, y, z, qw, qx, qy, qz
+            body = name[:-2]
+            w, x, y, z = (env[:, col[body + q]] for q in ("_qw", "_qx", "_qy", "_qz"))
+            yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))  # hgar_env.aloha.base.yaw_of, per row
+            parts += [env[:, col[body + c]] for c in ("_x", "_y", "_z")]
+            parts += [np.cos(yaw), np.sin(yaw), np.cos(2 * yaw), np.sin(2 * yaw)]
+        elif not re.search(r"_(x|y|z|qw|qx|qy|qz)$", name):  # a joint
+            parts.append(env[:, col[name]])
+    return np.stack(parts, axis=1)
 
 
 def zscore(values: np.ndarray, floor: float = 1e-2) -> np.ndarray:
@@ -149,7 +179,7 @@ class TrainingData:
         if self.images is not None:  # the past frames' steps, whose images each batch crops
             data["step"] = np.arange(len(action))
         if cfg.aux_state:  # the auxiliary loss's target: the objects' state at the window's step
-            data["object_state"] = zscore(object_state(demos.data))
+            data["object_state"] = zscore(object_state(demos))
         steps = Demos(data=data, episode_ends=demos.episode_ends, meta=demos.meta, attrs=demos.attrs)
         Ta = cfg.n_action_steps
         offsets = {

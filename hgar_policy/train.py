@@ -431,16 +431,15 @@ def _env_kwargs(args: TrainArgs, env_id: str, data: dict) -> dict:
     return kwargs
 
 
-def _encoder_fields(args: TrainArgs, data: dict) -> dict:
+def _encoder_fields(args: TrainArgs, demos) -> dict:
     """The config's encoder fields: a keypoint encoder's crop (7/8 of the image by default, as Diffusion
     Policy's 84 of 96, rounded down to the trunk's stride of 4), the joints' dropout and the auxiliary
     object-state loss with the state's size."""
     common = {"proprio_dropout": args.proprio_dropout,
-              **({"aux_state": args.aux_state, "aux_state_dim": object_state({k: data[k][:1] for k in ("state", "agent_pos")
-                                                                              if k in data}).shape[1]} if args.aux_state else {})}
+              **({"aux_state": args.aux_state, "aux_state_dim": object_state(demos).shape[1]} if args.aux_state else {})}
     if args.encoder == "vae":
         return common
-    size = data["img"].shape[1]
+    size = demos.data["img"].shape[1]
     crop = args.crop or size * 7 // 8 // 4 * 4
     if crop > size:
         raise UserError(f"--crop {crop} is larger than the dataset's {size} x {size} images")
@@ -510,7 +509,7 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
                  env_kwargs=_env_kwargs(args, env_id, demos.data), bank_dropout=args.bank_dropout,
                  **{k: v for k, v in (("bank_strategy", args.bank_strategy), ("bank_size", args.bank_size)) if v},
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
-                 **_encoder_fields(args, demos.data),
+                 **_encoder_fields(args, demos),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())],
                         **({"init": str(args.init)} if args.init else {})})
     pretrained_vae = None

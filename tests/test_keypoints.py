@@ -149,7 +149,7 @@ def test_the_auxiliary_state_loss_teaches_the_action_latent_where_the_block_is(m
     index = np.arange(5)
     batch = trainer.train_data.batch(index, rng=trainer.rng)
     steps = trainer.train_data.windows.get(index)["step"][:, -1]  # each window's current step
-    np.testing.assert_allclose(batch["object_state"].numpy(), zscore(object_state(demos.data))[steps], atol=1e-6)
+    np.testing.assert_allclose(batch["object_state"].numpy(), zscore(object_state(demos))[steps], atol=1e-6)
     losses = [float(trainer.train_step()[1]["loss_aux_state"]) for _ in range(60)]
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:5])  # read from the frames: the block moves, its image too
     trainer.checkpoint(tmp_path / "setup")
@@ -161,6 +161,25 @@ def test_the_auxiliary_state_loss_teaches_the_action_latent_where_the_block_is(m
         TrainArgs(data=str(moving_block_demos), aux_state=1.0)
     with pytest.raises(ValueError, match="--aux-state must be 0 or more"):
         TrainArgs(data=str(moving_block_demos), obs_mode="pixels", aux_state=-1.0)
+
+
+def test_an_aloha_object_state_holds_each_body_s_position_heading_and_the_task_s_joints():
+    from hgar_policy.data import object_state
+
+    yaw = np.array([0.0, np.pi / 2, 3.0])
+    pose = np.stack([0.1 + 0 * yaw, 0.2 + 0 * yaw, 0.03 + 0 * yaw, np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], 1)
+    slide = np.array([[0.0], [-0.05], [-0.1]])
+    state = np.concatenate([np.zeros((3, 7)), pose, slide], 1)
+    convention = ("agent_pos (7: waist, ...) then environment_state (toy_x, toy_y, toy_z, toy_qw, toy_qx, toy_qy, toy_qz, "
+                  "drawer_slide)")
+    demos = Demos(data={"state": state, "agent_pos": np.zeros((3, 7))}, episode_ends=np.array([3]), meta={},
+                  attrs={"state_convention": convention})
+    got = object_state(demos)
+    want = np.concatenate([pose[:, :3], np.stack([np.cos(yaw), np.sin(yaw), np.cos(2 * yaw), np.sin(2 * yaw)], 1), slide], 1)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    with pytest.raises(ValueError, match="names 8 environment_state columns, its state holds 7"):
+        object_state(Demos(data={"state": state[:, :-1], "agent_pos": np.zeros((3, 7))}, episode_ends=np.array([3]),
+                           meta={}, attrs={"state_convention": convention}))
 
 
 def test_hidden_joints_leave_the_policy_blind_to_them():
