@@ -282,12 +282,13 @@ def test_probe_positions_recovers_a_linear_position_and_scores_each_object_held_
     out = run_example("probe_positions.py", tmp_path / "run" / "checkpoint", tmp_path / "d.zarr", "--every", "8",
                       "--out", tmp_path / "probe.json")
     result = json.loads((tmp_path / "probe.json").read_text())
-    assert result["objects"] == ["mouse_x", "mouse_y", "mouse_z"]  # the mouse's position, not its orientation
+    # the mouse's position and its heading (modulo 180 degrees), not its quaternion
+    assert result["objects"] == ["mouse_x", "mouse_y", "mouse_z", "mouse_cos2yaw", "mouse_sin2yaw"]
     views = ["tokens", "context"] + (["vae"] if encoder == "keypoints" else [])  # a keypoint policy: its VAE's latents too
     assert set(result["r2"]) == {f"{v}/{p}" for v in views for p in ("ridge", "mlp")}
     assert result["frames"]["test"] > 0 and result["frames"]["train"] > result["frames"]["test"]
     assert all(v <= 1 for r in result["r2"].values() for v in r.values())
-    assert "| view / probe | mouse_x | mouse_y | mouse_z |" in out and "| tokens/ridge |" in out
+    assert "| view / probe | mouse_x | mouse_y | mouse_z | mouse_cos2yaw | mouse_sin2yaw |" in out and "| tokens/ridge |" in out
 
 
 def test_pooled_rows_pools_two_training_seeds_of_a_study_and_pairs_them_on_the_seeds(tmp_path):
@@ -312,3 +313,24 @@ def test_pooled_rows_pools_two_training_seeds_of_a_study_and_pairs_them_on_the_s
         assert pooled == round(scores[row].mean(), 3)
     diff = float(re.search(r"iaar-no-bank minus full, pooled: ([-+][\d.]+)", out)[1])
     assert diff == round((scores["iaar-no-bank"] - scores["full"]).mean(), 3)
+
+
+def test_candidate_spread_measures_the_candidates_against_the_chunk_s_motion(tmp_path):
+    import numpy as np
+    import torch
+    from tensordict import TensorDict
+
+    spec = importlib.util.spec_from_file_location("candidate_spread", ROOT / "experiments" / "candidate_spread.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    ramp = torch.linspace(0, 0.7, 8)[:, None].expand(8, 2)  # one chunk: 8 steps of 2 dims, moving 0.7
+    chunk = ramp.reshape(1, 16).repeat(3, 1)
+    cands = torch.stack([chunk, chunk + 0.1, chunk - 0.1], 1)  # three candidates 0.2 apart at every step
+    (tmp_path / "run" / "replay").mkdir(parents=True)
+    torch.save(TensorDict({"next_candidates": cands, "chunk": chunk}, batch_size=[3]), tmp_path / "run" / "replay" / "iter_0001.pt")
+    s = module.spread(module.load_rows(tmp_path / "run"), action_dim=2)
+    np.testing.assert_allclose(s["within_state"], [0.2, 0.2], atol=1e-6)
+    np.testing.assert_allclose(s["chunk_motion"], [0.7, 0.7], atol=1e-6)
+    np.testing.assert_allclose(s["across_states"], [0.0, 0.0], atol=1e-6)  # the same chunk at every state
+    out = run_example("candidate_spread.py", tmp_path / "run", "--action-dim", "2")
+    assert "| within_state | 0.2000 | 0.2000 |" in out
