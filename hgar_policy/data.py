@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from hgar_env import pusht_geometry as geom
+from hgar_env.aloha.base import yaw_of
 from hgar_env.data.dataset import Demos, Windows
 from hgar_env.errors import UserError
 from hgar_env.pusht_m import keypoints_in_goal_frame, to_goal_frame
@@ -114,8 +115,8 @@ def object_state(demos: Demos) -> np.ndarray:
     for name in names:
         if name.endswith("_x") and name[:-2] + "_qz" in col:  # a body's pose: x, y, z, qw, qx, qy, qz
             body = name[:-2]
-            w, x, y, z = (env[:, col[body + q]] for q in ("_qw", "_qx", "_qy", "_qz"))
-            yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))  # hgar_env.aloha.base.yaw_of, per row
+            quats = env[:, [col[body + q] for q in ("_qw", "_qx", "_qy", "_qz")]]
+            yaw = np.array([yaw_of(q) for q in quats])
             parts += [env[:, col[body + c]] for c in ("_x", "_y", "_z")]
             parts += [np.cos(yaw), np.sin(yaw), np.cos(2 * yaw), np.sin(2 * yaw)]
         elif not re.search(r"_(x|y|z|qw|qx|qy|qz)$", name):  # a joint
