@@ -58,13 +58,16 @@ class CandidateActor(nn.Module):
     and ``chunk`` (C,) as executed, normalised (C = Ta x Da)."""
 
     def __init__(self, policy: HGARPolicy, critic: ChunkCritic, residual: ChunkResidual | None, samples: int,
-                 explore: float = 0.0, distill: bool = False):
+                 explore: float = 0.0, distill: bool = False, spread: float = 0.0):
         super().__init__()
         if not policy.cfg.use_iaar:
             raise UserError("this checkpoint has no refiner (use_iaar is off): there is nothing to sample chunks from")
         if residual is None and samples < 2:
             raise UserError("with no residual (--residual-scale 0) best-of-N is all qc learns: give --samples 2 or more")
+        if spread and samples < 2:
+            raise UserError("--candidate-spread moves best-of-N's candidates apart: give --samples 2 or more")
         self.policy, self.cfg, self.samples, self.explore = policy.eval(), policy.cfg, samples, explore
+        self.spread = spread  # the candidates after the first moved apart (hgar_policy.model.candidate_offsets)
         self.distill = distill  # also keep what distillation into the refiner reads (``distill_loss``)
         self._learned = [critic, residual]  # a list, not submodules: trained and saved by the run
         self.greedy = False
@@ -88,7 +91,7 @@ class CandidateActor(nn.Module):
             tokens, agent = pol.observation_inputs(td["pixels"], td["agent_pos"])
         bank = MemoryBank.from_state(td["bank_entries"], td["bank_count"], cfg.bank_strategy) if cfg.use_bank else None
         out = pol.net.predict(tokens, pol.instruction_inputs(tokens.shape[0], tokens.device), agent, bank=bank,
-                              samples=self.samples)
+                              samples=self.samples, spread=self.spread)
         action = out["action"] if self.samples > 1 else out["action"][:, None]
         return {"features": features(cfg, tokens, agent, out["summary"]),
                 "candidates": action[:, :, : cfg.n_action_steps].flatten(2), "horizons": action.flatten(2),
@@ -294,9 +297,11 @@ def _demo_rows(obs_rows, chunks, rewards, terms, truncs, policy, actor, batch: i
 
 
 def exported(policy: HGARPolicy, critic: ChunkCritic, residual: ChunkResidual | None, samples: int,
-             extra: dict | None = None) -> HGARPolicy:
-    """The pretrained policy with (copies of) the residual and, for ``samples`` > 1, the critic picking."""
-    cfg = policy.cfg.replace(select_samples=samples, critic_members=critic.members if samples > 1 else 0,
+             extra: dict | None = None, spread: float = 0.0) -> HGARPolicy:
+    """The pretrained policy with (copies of) the residual and, for ``samples`` > 1, the critic picking
+    among candidates moved apart by ``spread``."""
+    cfg = policy.cfg.replace(select_samples=samples, select_spread=spread if samples > 1 else 0.0,
+                             critic_members=critic.members if samples > 1 else 0,
                              critic_width=critic.layers[0].weight.shape[-1],
                              residual_scale=residual.scale if residual is not None else 0.0,
                              residual_width=residual.net[0].out_features if residual is not None else policy.cfg.residual_width,

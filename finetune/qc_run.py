@@ -55,7 +55,8 @@ class QCRun(Run):
             self.target_residual = copy.deepcopy(self.residual).requires_grad_(False)
             self.residual_optim = torch.optim.AdamW(self.residual.parameters(), lr=args.actor_lr, weight_decay=0.0)
         distill = bool(args.refiner_lr)
-        self.actor = CandidateActor(policy, self.critic, self.residual, args.samples, args.explore, distill).to(device)
+        self.actor = CandidateActor(policy, self.critic, self.residual, args.samples, args.explore, distill,
+                                    args.candidate_spread).to(device)
         self.refiner_optim = None  # with --refiner-lr: the fine head learns (finetune.qc.distill_loss)
         if distill:
             if args.samples < 2:
@@ -161,8 +162,10 @@ class QCRun(Run):
         if self.updates == 0:
             return self.policy
         info = {"algo": "qc", "iterations": self.iteration, "env_steps": self.frames, "reward": self.args.reward,
-                "samples": self.args.samples, "critic_updates": self.updates, "refiner_lr": self.args.refiner_lr}
-        return exported(self.policy, self.critic, self.residual, self.args.samples, {"finetune": info})
+                "samples": self.args.samples, "candidate_spread": self.args.candidate_spread,
+                "critic_updates": self.updates, "refiner_lr": self.args.refiner_lr}
+        return exported(self.policy, self.critic, self.residual, self.args.samples, {"finetune": info},
+                        self.args.candidate_spread)
 
     def checkpoint(self) -> None:
         tmp = self.out / "checkpoint.tmp-finetune"

@@ -63,7 +63,7 @@ GENERIC = Recipe(name="generic (PushT's, not measured on this task)", settings=d
 QC = Recipe(
     name="qc-residual0.1-n1-utd0.5",
     settings=dict(algo="qc", iterations=2000, reward="progress", gamma=0.99, frames_per_batch=256, num_envs=16,
-                  critic_warmup=10, eval_every=40, samples=1, residual_scale=0.1, explore=0.3, utd=0.5, demo_share=0.5,
+                  critic_warmup=10, eval_every=40, samples=1, candidate_spread=0.0, residual_scale=0.1, explore=0.3, utd=0.5, demo_share=0.5,
                   critic_members=10, critic_width=128, batch_size=256, tau=0.005, critic_lr=3e-4, actor_lr=3e-4,
                   refiner_lr=0.0),
     evidence="PushT: 48 % -> 91 % (84-95) and 90 % (83-94), two seeds of 30 min each, from a 30-minute checkpoint",

@@ -136,6 +136,8 @@ class FinetuneArgs:
     """that bank's entries (default: the checkpoint's)"""
     samples: int | None = None
     """qc: chunks the refiner samples per call; with more than 1 the critic picks one (default: the recipe's)"""
+    candidate_spread: float | None = None
+    """qc: std of the direction that moves each candidate after the first away from the refiner's sample, normalised units (default: the recipe's)"""
     utd: float | None = None
     """qc: critic updates per collected chunk (the update-to-data ratio) (default: the recipe's)"""
     demos: str | None = None
@@ -190,7 +192,7 @@ class FinetuneArgs:
                  "critic_warmup": zero_or_more, "eval_every": zero_or_more,
                  "eval_episodes": at_least_1, "eval_envs": at_least_1, "max_episode_steps": at_least_1,
                  "minutes": positive, "bank_size": (lambda v: v >= 2, "at least 2"),
-                 "samples": at_least_1, "utd": positive, "demo_share": unit,
+                 "samples": at_least_1, "candidate_spread": unit, "utd": positive, "demo_share": unit,
                  "demo_episodes": at_least_1, "critic_members": (lambda v: v >= 2, "at least 2"),
                  "critic_width": at_least_1, "batch_size": at_least_1, "tau": (lambda v: 0 < v <= 1, "in (0, 1]"),
                  "replay_size": at_least_1, "residual_scale": unit, "explore": zero_or_more,

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from hgar_env.errors import UserError
 from hgar_policy.config import HGARConfig
-from hgar_policy.diffusion import NoiseSchedule, randint
+from hgar_policy.diffusion import NoiseSchedule, randint, randn
 from hgar_policy.keypoints import KeypointEncoder
 from hgar_policy.memory import MemoryBank
 
@@ -433,11 +433,14 @@ class HGARModel(nn.Module):
     # -- inference ----------------------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, obs_tokens, text, agent_pos=None, bank: MemoryBank | None = None, generator=None,
-                with_frames: bool = False, init_noise: torch.Tensor | None = None, samples: int = 1):
+                with_frames: bool = False, init_noise: torch.Tensor | None = None, samples: int = 1,
+                spread: float = 0.0):
         """Sample an action chunk (B, H, Da) in [-1, 1]; with ``with_frames`` also the goal and the
         intermediate frames' tokens (B, F, N, Dt); ``init_noise`` (B, H, Da) is the chain's x_T instead of
         a draw (``HGARPolicy.initial_noise``). With ``samples`` = n > 1, ``action`` is (B, n, H, Da): n
-        chains from one pass of the backbone and refiner, each row's from its own generator in turn.
+        chains from one pass of the backbone and refiner, each row's from its own generator in turn;
+        ``spread`` > 0 moves each row's chains after its first by ``candidate_offsets``, so that they differ in
+        where they go, not only by the chain's noise.
         ``summary`` (B, D) is the backbone's latent pooled over frames and tokens (the chunk critic's
         view of pixels). Returns a dict."""
         cfg = self.cfg
@@ -463,6 +466,10 @@ class HGARModel(nn.Module):
         action = self.action_schedule.sample(eps_fn, shape, n_steps, cfg.sample_eta, generator, obs_tokens.device,
                                              min_std=floors, noise_clip=cfg.sample_noise_clip, x_T=init_noise).clamp(-1, 1)
         if samples > 1:
+            if spread > 0:
+                offsets = candidate_offsets(B, samples, cfg.horizon, cfg.n_action_steps, cfg.action_dim, spread,
+                                            generator, obs_tokens.device)
+                action = (action + offsets).clamp(-1, 1)
             action = action.view(B, samples, cfg.horizon, cfg.action_dim)
         out = {"action": action, "action_latent": (a_fine if a_fine is not None else a_coarse),
                "summary": z.flatten(1, 2).mean(1)}
@@ -488,6 +495,18 @@ class HGARModel(nn.Module):
             return eps.view(shape)
 
         return self.obs_schedule.sample(eps_fn, shape, n_steps, generator=generator, device=cond.device)
+
+
+def candidate_offsets(rows: int, samples: int, horizon: int, ramp_steps: int, action_dim: int, spread: float,
+                      generator=None, device=None) -> torch.Tensor:
+    """Offsets (rows x samples, horizon, Da) for best-of-N's candidates: each candidate's direction
+    d ~ N(0, spread^2 I), reached linearly over the first ``ramp_steps`` steps (the executed ones) and held
+    after, so that a candidate starts where the refiner's sample starts and ends elsewhere; zero for each
+    row's first candidate, the refiner's own sample. ``generator`` as in ``randn``, one per chain."""
+    direction = randn((rows * samples, action_dim), generator, device) * spread
+    direction.view(rows, samples, action_dim)[:, 0] = 0.0
+    ramp = ((torch.arange(horizon, device=device, dtype=direction.dtype) + 1) / ramp_steps).clamp(max=1.0)
+    return direction[:, None, :] * ramp[None, :, None]
 
 
 def _forked(generator):

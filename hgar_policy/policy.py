@@ -207,7 +207,7 @@ class HGARPolicy(nn.Module):
         init = self.initial_noise(tokens) if self.initial_noise is not None else None
         out = self.net.predict(tokens, text, agent_pos, bank=loop.bank_of(envs) if self.cfg.use_bank else None,
                                generator=loop.generator(envs), with_frames=self.keep_frames, init_noise=init,
-                               samples=self.cfg.select_samples)
+                               samples=self.cfg.select_samples, spread=self.cfg.select_spread)
         chunks = out["action"]
         if self.residual is not None or self.cfg.select_samples > 1:
             chunks = self._corrected(chunks, critic_features(self.cfg, tokens, agent_pos, out["summary"]))

@@ -124,6 +124,46 @@ def test_best_of_n_runs_the_sampled_chunk_the_critic_values_most():
     assert np.mean(picked) > np.mean(plain) + 5.0 and sum(p >= q - 1e-3 for p, q in zip(picked, plain)) >= 18
 
 
+def test_candidate_offsets_start_at_the_sample_and_ramp_to_a_direction_over_the_executed_steps():
+    from hgar_policy.model import candidate_offsets
+
+    g = torch.Generator().manual_seed(0)
+    off = candidate_offsets(400, 4, 16, 8, 2, 0.1, g).view(400, 4, 16, 2)
+    assert torch.equal(off[:, 0], torch.zeros(400, 16, 2))  # each row's first candidate is the refiner's own
+    end = off[:, 1:, 7]
+    torch.testing.assert_close(off[:, 1:, :8], end[:, :, None] * (torch.arange(8) + 1)[None, None, :, None] / 8)
+    assert torch.equal(off[:, 1:, 8:], end[:, :, None].expand(-1, -1, 8, -1))  # held after the executed steps
+    assert 0.09 < float(end.std()) < 0.11 and abs(float(end.mean())) < 0.01
+    same = candidate_offsets(400, 4, 16, 8, 2, 0.1, torch.Generator().manual_seed(0))
+    assert torch.equal(same.view_as(off), off)  # its generator's stream, nothing else
+
+
+def test_spread_candidates_differ_by_their_direction_and_keep_the_refiners_first_sample():
+    policy = tiny_policy()
+    cfg = policy.cfg
+    critic = ChunkCritic(feature_dim(cfg), cfg.n_action_steps * cfg.action_dim, members=2, width=16)
+    env = ChunkEnv(policy, reward="progress")
+    obs = obs_batch(env, range(8))
+    env.close()
+    from hgar_policy.model import candidate_offsets
+
+    def sample(spread):
+        torch.manual_seed(5)
+        out = CandidateActor(policy, critic, None, samples=4, spread=spread).sample(obs)["horizons"]
+        return out.unflatten(-1, (cfg.horizon, cfg.action_dim))
+
+    plain = sample(0.0)  # the chains alone; the offsets are the next draws of the same stream
+    offsets = candidate_offsets(8, 4, cfg.horizon, cfg.n_action_steps, cfg.action_dim, 0.3).view_as(plain)
+    spread = sample(0.3)
+    torch.testing.assert_close(spread, (plain + offsets).clamp(-1, 1))
+    torch.testing.assert_close(spread[:, 0], plain[:, 0])  # the refiner's own sample is always a candidate
+    assert float((spread - plain)[:, 1:].abs().mean()) > 0.05
+    with pytest.raises(ValueError, match="give --samples 2 or more"):
+        CandidateActor(policy, critic, ChunkResidual(feature_dim(cfg), critic.chunk_dim, 0.1), samples=1, spread=0.1)
+    with pytest.raises(ValueError, match="select_spread"):
+        cfg.replace(select_spread=0.1)  # one sample: nothing to move apart
+
+
 def test_distilling_the_critics_pick_moves_the_refiners_own_samples_toward_the_higher_value():
     """PA-RL's update on a bandit: a chunk is worth its mean x action; after distillation the refiner's
     own samples (not the critic's pick among them) carry most of best-of-8's gain."""
@@ -243,6 +283,16 @@ def test_a_qc_run_distilling_into_the_refiner_saves_and_resumes_its_fine_head(tm
     assert train(resumed)["iterations"] == 3
     with pytest.raises(ValueError, match="give --samples 2 or more"):
         train(qc_args(tmp_path, demos, refiner_lr=1e-3, samples=1, out=str(tmp_path / "e")))
+
+
+def test_a_qc_run_with_spread_candidates_saves_a_policy_that_spreads_them(tmp_path, demos):
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    assert train(qc_args(tmp_path, demos, candidate_spread=0.05, residual_scale=0.0, samples=3))["iterations"] == 2
+    tuned = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint")
+    assert tuned.cfg.select_spread == 0.05 and tuned.cfg.select_samples == 3
+    assert tuned.cfg.extra["finetune"]["candidate_spread"] == 0.05
+    with pytest.raises(ValueError, match=r"--candidate-spread must be in \[0, 1\]"):
+        qc_args(tmp_path, demos, candidate_spread=1.5)
 
 
 def test_a_best_of_n_checkpoint_evaluates_at_hgar_eval_s_defaults(tmp_path):
