@@ -334,3 +334,27 @@ def test_candidate_spread_measures_the_candidates_against_the_chunk_s_motion(tmp
     np.testing.assert_allclose(s["across_states"], [0.0, 0.0], atol=1e-6)  # the same chunk at every state
     out = run_example("candidate_spread.py", tmp_path / "run", "--action-dim", "2")
     assert "| within_state | 0.2000 | 0.2000 |" in out
+
+
+def test_heading_boundary_bins_each_episode_by_its_objects_angle_to_the_grasp_flip(tmp_path):
+    import math
+
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("heading_boundary", ROOT / "experiments" / "heading_boundary.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    pos = np.array([0.3, 0.3, 0.0])  # radial direction 45 degrees
+    assert module.boundary_angle(math.radians(45), pos, 180.0) == pytest.approx(90.0)  # along it: far from a flip
+    assert module.boundary_angle(math.radians(135), pos, 180.0) == pytest.approx(0.0)  # across it: on the flip
+    assert module.boundary_angle(math.radians(-35), pos, 180.0) == pytest.approx(10.0)
+    runs = {"a": {1: 1, 2: 0, 3: 0}, "b": {1: 1, 2: 1, 3: 0}}
+    out = module.table(runs, {1: 5.0, 2: 5.0, 3: 90.0}, bins=(0.0, 9.0, 90.0))
+    assert "| 0-9 | 1/2 | 2/2 |" in out and "| 9-90 | 0/1 | 0/1 |" in out  # the top edge counts in the last bin
+    run = tmp_path / "eval"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps({"env_id": "HGAR-AlohaMouse-v0"}))
+    (run / "episodes.csv").write_text("seed,success\n200000,1\n200001,0\n")
+    out = run_example("heading_boundary.py", run)
+    rows = [line for line in out.splitlines() if line[:3].strip("| ").isdigit()]
+    assert len(rows) == len(module.BINS) - 1 and sum(int(r.split("|")[2].split("/")[1]) for r in rows) == 2
