@@ -473,10 +473,20 @@ def _learner(args: FinetuneArgs, run: _Run, device: str):
     return gae, buffer, DPPOLoss(run.actor, run.critic, args.clip_epsilon)
 
 
+# the settings only --algo qc reads (their help says "qc:"); given to DPPO they are refused, not ignored
+QC_SETTINGS = ("samples", "candidate_spread", "utd", "demos", "demo_episodes", "demo_share", "critic_members",
+               "critic_width", "batch_size", "tau", "residual_scale", "explore", "refiner_lr")
+
+
 def _with_recipe(args: FinetuneArgs, source: Path) -> FinetuneArgs:
     """The settings left to the recipe filled from the task's (``finetune.recipes``), said in one line."""
     cfg = HGARConfig.from_json((source / "config.json").read_text())
     env_id = cfg.env_id if args.task is None else hgar_env.env_id(args.task)
+    algo = recipe_for(env_id, args.algo).settings["algo"]
+    given = [f"--{k.replace('_', '-')}" for k in QC_SETTINGS if getattr(args, k) is not None]
+    if algo != "qc" and given:
+        raise UserError(f"{', '.join(given)} {'is a setting' if len(given) == 1 else 'are settings'} of --algo qc, "
+                        f"and this run is {algo}'s: give --algo qc, or leave {'it' if len(given) == 1 else 'them'} out")
     if args.ft_steps is None and cfg.frozen_refiner_steps:  # fine-tuned before: the same last steps again
         args = replace(args, ft_steps=cfg.sample_steps - cfg.frozen_refiner_steps)
     if args.ft_steps is not None and args.ft_steps > cfg.sample_steps:

@@ -30,7 +30,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from hgar_app.stages import Stage, evaluate_stage, write_text
+from hgar_app.stages import SKIPPED, Stage, evaluate_stage, write_text
 
 
 class Point(NamedTuple):
@@ -85,9 +85,55 @@ def train_to(pre, point: Point, unit: str, record: Path, snapshot: Path | None) 
                                    "steps": _saved_step(checkpoint), "schedule_steps": pre.steps}, indent=1))
 
 
+def agree(a: dict, b: dict) -> bool:
+    """Two evaluations' metrics whose success rates each lie inside the other's 95 % interval."""
+    def inside(x: dict, of: dict) -> bool:
+        return of["success_ci95"][0] <= x["success_rate"] <= of["success_ci95"][1]
+
+    return inside(a, b) and inside(b, a)
+
+
+def flat_before(out: Path, slug: str, points: list[Point], k: int) -> tuple[str, str] | None:
+    """The first two successive points before point ``k`` whose evaluations agree (``agree``), where a
+    ``--curve-until-flat`` curve ends; None while no two do."""
+    measured = []
+    for point in points[:k]:  # never the last point, whose evaluation is the variant's eval/
+        path = out / slug / "curve" / point.label / "eval" / "results.json"
+        measured.append(json.loads(path.read_text())["metrics"] if path.exists() else None)
+    for j in range(1, k):
+        if measured[j - 1] is not None and measured[j] is not None and agree(measured[j - 1], measured[j]):
+            return points[j - 1].label, points[j].label
+    return None
+
+
+def _unless_flat(args, out: Path, slug: str, points: list[Point], k: int, work: Callable[[], object]) -> Callable[[], object]:
+    """A point's stage: ``work``, or with ``--curve-until-flat`` once two earlier points agree, nothing
+    (``SKIPPED``: asked again by the next run, which may train it without the option)."""
+    def stage():
+        flat = flat_before(out, slug, points, k) if args.curve_until_flat else None
+        if flat is None:
+            return work()
+        print(f"  {slug} agreed at {flat[0]} and {flat[1]}: no {points[k].label} (--curve-until-flat)", flush=True)
+        return SKIPPED
+
+    return stage
+
+
+def row_results(args, out: Path, slug: str) -> Path:
+    """Where a variant's table row is read: its ``eval/results.json`` (a curve's last point), or, for a
+    ``--curve-until-flat`` curve that ended before it, its last measured point's."""
+    final = out / slug / "eval" / "results.json"
+    if final.exists() or not (args.curve and args.curve_until_flat):
+        return final
+    points = points_of(args)
+    flat = flat_before(out, slug, points, len(points) - 1)
+    return out / slug / "curve" / flat[1] / "eval" / "results.json" if flat else final
+
+
 def curve_stages(args, variant, slug: str, out: Path, pre, ev_kw: dict, tabulate: Callable[[], object]) -> list[Stage]:
     """A trained variant's stages: for each point, train to it, then evaluate it (the last into the
-    variant's ``eval/``, the study table's row) and ``tabulate`` what is measured so far."""
+    variant's ``eval/``, the study table's row) and ``tabulate`` what is measured so far; with
+    ``--curve-until-flat``, no point after two successive ones that agree (``flat_before``)."""
     points = points_of(args)
     work = []
     for k, point in enumerate(points):
@@ -99,12 +145,14 @@ def curve_stages(args, variant, slug: str, out: Path, pre, ev_kw: dict, tabulate
         unit = "min" if args.curve_unit == "minutes" else "steps"
         work += [Stage(f"pretrain {slug} to {point.label}",
                        f"pretrain {variant.name} ({variant.ablation}) to {point.target:g} {unit}",
-                       lambda p=point, h=here, last=last: train_to(pre, p, args.curve_unit, h / "point.json",
-                                                                   None if last else h / "checkpoint"),
+                       _unless_flat(args, out, slug, points, k,
+                                    lambda p=point, h=here, last=last: train_to(pre, p, args.curve_unit, h / "point.json",
+                                                                                None if last else h / "checkpoint")),
                        checkpoint, (f"eval {slug} at {point.label}", *later)),
                  Stage(f"eval {slug} at {point.label}", f"evaluate {variant.name} at {point.target:g} {unit} "
                        f"({args.episodes} seeds)",
-                       lambda c=checkpoint, e=eval_dir: (evaluate_stage(c, args.task, e, ev_kw), tabulate()),
+                       _unless_flat(args, out, slug, points, k,
+                                    lambda c=checkpoint, e=eval_dir: (evaluate_stage(c, args.task, e, ev_kw), tabulate())),
                        eval_dir / "results.json")]
     return work
 
@@ -145,12 +193,13 @@ def lerobot_curve_stages(args, variant, slug: str, out: Path, data: Path, train_
         work += [Stage(f"pretrain {slug} to {point.label}",
                        f"train {variant.name} with lerobot-train to {point.target:g} {unit} "
                        f"(its schedule: {args.lerobot_steps} steps)",
-                       lambda p=point, h=here: lerobot_to(args, p, data, train_dir, h),
+                       _unless_flat(args, out, slug, points, k, lambda p=point, h=here: lerobot_to(args, p, data, train_dir, h)),
                        here / "pretrained_model", (f"eval {slug} at {point.label}", *later)),
                  Stage(f"eval {slug} at {point.label}", f"evaluate {variant.name} at {point.target:g} {unit} "
                        f"({args.episodes} seeds)",
-                       lambda h=here, e=eval_dir: (evaluate_stage(f"lerobot:{h / 'pretrained_model'}", args.task, e,
-                                                                  ev_kw), tabulate()),
+                       _unless_flat(args, out, slug, points, k,
+                                    lambda h=here, e=eval_dir: (evaluate_stage(f"lerobot:{h / 'pretrained_model'}",
+                                                                               args.task, e, ev_kw), tabulate())),
                        eval_dir / "results.json")]
     return work
 
@@ -171,8 +220,9 @@ def curve_rows(args, out: Path, variants: list[tuple[str, str, bool]]) -> list[d
             path = (out / slug / "eval" if k == len(points) - 1 else here / "eval") / "results.json"
             record = json.loads((here / "point.json").read_text()) if (here / "point.json").exists() else {}
             r = json.loads(path.read_text())["metrics"] if path.exists() else None
+            flat = flat_before(out, slug, points, k) if args.curve_until_flat and r is None else None
             found.append({"variant": name, "point": point.label, "seconds": record.get("seconds"),
-                          "steps": record.get("steps"), **_figures(r)})
+                          "steps": record.get("steps"), **_figures(r), "flat_after": list(flat) if flat else None})
     return found
 
 
@@ -197,6 +247,10 @@ def write_curve(args, out: Path, variants: list[tuple[str, str, bool]], title: s
     for r in rows:
         minutes = "-" if r["seconds"] is None else f"{r['seconds'] / 60:.1f}"
         steps = "-" if r["steps"] is None else str(r["steps"])
+        if r.get("flat_after"):
+            first, second = r["flat_after"]
+            lines.append(f"| {r['variant']} | {r['point']} | - | - | not trained: {first} and {second} agree | - |")
+            continue
         if r["success"] is None:
             lines.append(f"| {r['variant']} | {r['point'] or '-'} | {minutes} | {steps} | not evaluated yet | - |")
             continue

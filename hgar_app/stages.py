@@ -56,6 +56,9 @@ def write_text(path: Path, text: str) -> Path:
     return path
 
 
+SKIPPED = object()  # what a stage's ``do`` returns when it chose not to run: not marked done, asked again next time
+
+
 class Stage(NamedTuple):
     """One stage of a pipeline: ``do`` makes ``result`` (a path; None: nothing to check). A stage done
     before is reused while its result is still there, or while every stage in ``feeds`` (the later
@@ -87,8 +90,8 @@ def reused_stages(done: dict, work: list[Stage], always: tuple[str, ...] = ()) -
 
 def run_stages(state: RunState, work: list[Stage], always: tuple[str, ...] = ()) -> float:
     """Run each stage of ``work`` in order, skipping those done before (``reused_stages``; never those
-    in ``always``), each announced in one line; returns the minutes taken. Ctrl-C raises
-    KeyboardInterrupt naming the stage and what it kept."""
+    in ``always``), each announced in one line; returns the minutes taken. A stage whose ``do`` returns
+    ``SKIPPED`` is not marked done. Ctrl-C raises KeyboardInterrupt naming the stage and what it kept."""
     start = time.perf_counter()
     reused = reused_stages(state.done, work, always)
     for k, (name, text, do, *_) in enumerate(work, 1):
@@ -104,12 +107,15 @@ def run_stages(state: RunState, work: list[Stage], always: tuple[str, ...] = ())
             continue
         began = time.perf_counter()
         try:
-            do()
+            outcome = do()
         except KeyboardInterrupt as stop:
             kept = str(stop) or "nothing of this stage was kept"
             raise KeyboardInterrupt(f"stage {k}/{len(work)} ({name}): {kept}; run the same command again to "
                                     "resume") from None
         took = time.perf_counter() - began
+        if outcome is SKIPPED:
+            print(f"[{k}/{len(work)}] {name}: skipped", flush=True)
+            continue
         state.mark(name, took)
         print(f"[{k}/{len(work)}] {name}: done in {took / 60:.1f} min", flush=True)
     return (time.perf_counter() - start) / 60

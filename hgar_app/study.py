@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import ClassVar, Literal, NamedTuple
 
 from hgar_app.budgets import STUDY_BUDGETS
-from hgar_app.curve import curve_stages, lerobot_curve_stages, points_of, write_curve
+from hgar_app.curve import curve_stages, lerobot_curve_stages, points_of, row_results, write_curve
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 from hgar_env.errors import UserError
 from hgar_env.seeds import EVAL
@@ -130,6 +130,8 @@ class StudyArgs:
     """learning curves: evaluate each trained variant at these points of its own training (in --curve-unit), e.g. 15 30 60 120 240; needs --steps, the schedule's end"""
     curve_unit: Literal["minutes", "steps"] = "minutes"
     """what --curve counts: minutes of each variant's training on this machine, or its optimiser steps (another machine's points)"""
+    curve_until_flat: bool = False
+    """--curve: end a variant's curve once two successive points agree (each inside the other's 95 % interval); may change on resume"""
     out: str | None = None
     """run directory (default: runs/study/<name>-<task>, or <name>-<task>-<budget> for other budgets)"""
     overwrite: bool = False
@@ -141,6 +143,8 @@ class StudyArgs:
         hgar_env.env_id(self.task)  # UserError naming the valid tasks
         if self.curve is not None:
             self._check_curve()
+        elif self.curve_until_flat:
+            raise UserError("--curve-until-flat ends a learning curve early: give --curve too")
         b = STUDY_BUDGETS[self.budget]
         self.steps, self.demos = self.steps or b.steps, self.demos or b.demos
         self.episodes = self.episodes or b.episodes
@@ -284,7 +288,8 @@ def run(args: StudyArgs) -> Path:
     # the goal frame is a setting on PushT-M's low-dim observations only (elsewhere there is nothing to map)
     # the options at their defaults that a study made before them did not record, so that it still matches
     unset = tuple(k for k in ("lerobot_workers", "seed", "variants") if getattr(args, k) in (0, None))
-    skip = ("out", "overwrite", "name") + (() if args.goal_frame else ("goal_frame",)) + unset
+    # where a curve may end (--curve-until-flat) leaves every point measured as it is: a resumed study may change it
+    skip = ("out", "overwrite", "name", "curve_until_flat") + (() if args.goal_frame else ("goal_frame",)) + unset
     settings = {"study": name, "env_id": hgar_env.env_id(args.task),
                 **{k: list(v) if isinstance(v, tuple) else v for k, v in asdict(args).items() if k not in skip},
                 **({"lerobot_options": list(b.lerobot)} if args.lerobot_steps else {}),
@@ -348,7 +353,7 @@ def rows(args: StudyArgs, out: Path, table: str | None = None) -> list[dict]:
     paper = PAPER_FIGURES.get(table or args.name, {})
     results = {}
     for v in variants:
-        path = out / _slug(trained[_key(v)].name) / "eval" / "results.json"
+        path = row_results(args, out, _slug(trained[_key(v)].name))
         results[_key(v)] = json.loads(path.read_text()) if path.exists() else None
     by_seed = {k: {e["seed"]: e["score"] for e in r["episodes"]} for k, r in results.items()
                if r is not None and "score" in r["metrics"]}
@@ -402,7 +407,8 @@ def command(args: StudyArgs) -> str:
             + (f" --lerobot-workers {args.lerobot_workers}" if args.lerobot_workers else "")
             + (f" --seed {args.seed}" if args.seed else "")
             + (f" --variants {' '.join(args.variants)}" if args.variants else "")
-            + (f" --curve {' '.join(f'{c:g}' for c in args.curve)} --curve-unit {args.curve_unit}" if args.curve else ""))
+            + (f" --curve {' '.join(f'{c:g}' for c in args.curve)} --curve-unit {args.curve_unit}" if args.curve else "")
+            + (" --curve-until-flat" if args.curve_until_flat else ""))
 
 
 def write_table(args: StudyArgs, out: Path) -> Path:

@@ -104,6 +104,18 @@ class HGARPolicy(nn.Module):
         self.cfg = self.cfg.with_bank(strategy, size)
         self.reset(self.num_envs)
 
+    def keep_samples(self, samples: int) -> None:
+        """Best-of-N at inference with another N: a checkpoint with a chunk critic (``hgar finetune --algo
+        qc --samples``) picks among ``samples`` of its refiner's chunks instead of the number it was
+        fine-tuned with (1: the refiner's first sample, no pick). Forgets every env's episode (as ``reset``)."""
+        if self.critic is None:
+            raise UserError("this checkpoint has no chunk critic to pick among samples: --samples needs one fine-tuned "
+                            "by hgar finetune --algo qc --samples N (N > 1)")
+        if samples < 1:
+            raise UserError(f"--samples must be at least 1, got {samples}")
+        self.cfg = self.cfg.replace(select_samples=samples, select_spread=self.cfg.select_spread if samples > 1 else 0.0)
+        self.reset(self.num_envs)
+
     def seed(self, seeds) -> None:
         """Give each env its own random stream (sampling noise, the ``random`` bank's draws), seeded from
         ``seeds`` (one int per env; None to use torch's global RNG). An env's actions then depend only on

@@ -65,6 +65,36 @@ def test_a_curve_interrupted_between_two_points_resumes_at_the_next_one(tmp_path
     assert _measured(out / "curve.json") == _measured(tmp_path / "straight" / "curve.json")
 
 
+def test_a_curve_until_flat_ends_at_two_agreeing_points_and_a_run_without_it_trains_on(tmp_path, capsys):
+    from hgar_app.study import rows
+
+    out, three = tmp_path / "flat", dict(SMOKE, curve=(2, 3, 4))
+    run(StudyArgs("table1", out=str(out), curve_until_flat=True, **three))
+    first, second = (json.loads((out / "h-gar" / "curve" / p / "eval" / "results.json").read_text())["metrics"]
+                     for p in ("step2", "step3"))
+    assert curve.agree(first, second)  # the smoke policies, 2 seeds each: wide intervals that overlap
+    points = [(r["variant"], r["point"], r["flat_after"]) for r in json.loads((out / "curve.json").read_text())
+              if r["point"] is not None]
+    assert points == [(v, p, ["step2", "step3"] if p == "step4" else None)
+                      for v in ("H-GAR", "UVA-like (no GOS, no IAAR)") for p in ("step2", "step3", "step4")]
+    assert curve._saved_step(out / "h-gar" / "pretrain" / "checkpoint") == 3  # step 4 never trained
+    assert not (out / "h-gar" / "eval").exists()
+    md = (out / "curve.md").read_text()
+    assert "| H-GAR | step4 | - | - | not trained: step2 and step3 agree | - |" in md and "--curve-until-flat" in md
+    full = next(r for r in rows(StudyArgs("table1", out=str(out), curve_until_flat=True, **three), out)
+                if r["ablation"] == "full")
+    assert (full["episodes"], full["success"]) == (first["episodes"], second["success_rate"])  # its last point's row
+    capsys.readouterr()
+    run(StudyArgs("table1", out=str(out), **three))  # the same study without the option: the skipped points train
+    said = capsys.readouterr().out
+    assert "evaluate H-GAR at 3 steps (2 seeds): done before, reused" in said
+    assert "pretrain H-GAR (full) to 4 steps: running" in said
+    assert curve._saved_step(out / "h-gar" / "pretrain" / "checkpoint") == 4
+    assert (out / "h-gar" / "eval" / "results.json").exists()
+    with pytest.raises(UserError, match="--curve-until-flat ends a learning curve early: give --curve too"):
+        StudyArgs("table1", task="pusht", curve_until_flat=True)
+
+
 def test_a_curve_in_minutes_stops_each_variant_at_its_own_clock(tmp_path):
     out = tmp_path / "minutes"
     run(StudyArgs("table1", out=str(out), task="pusht", budget="smoke", steps=100000, curve=(0.1, 0.2)))

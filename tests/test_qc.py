@@ -336,3 +336,36 @@ def test_qc_runs_a_pixel_policy_at_its_own_image_size(tmp_path, name):
                                 frames_per_batch=4, num_envs=2, critic_warmup=0, eval_every=1, eval_episodes=1,
                                 max_episode_steps=16, progress=False, demos=str(tmp_path / "demos.zarr")))
     assert result["iterations"] == 1 and HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg.residual_scale > 0
+
+
+def test_hgar_eval_samples_sets_how_many_chunks_a_best_of_n_checkpoint_picks_among(tmp_path):
+    import json
+
+    from hgar_app.cli import main as hgar
+
+    base = tiny_policy()
+    policy = HGARPolicy(base.cfg.replace(select_samples=4, critic_members=2, critic_width=16), base.normalizer)
+    policy.load_state_dict({**base.state_dict(), **{k: v for k, v in policy.state_dict().items() if k.startswith("critic.")}})
+    policy.save_pretrained(tmp_path / "bo4")
+    base.save_pretrained(tmp_path / "base")
+    common = ["--episodes", "2", "--max-steps", "24", "--videos", "0", "--no-progress"]
+    outcome = {}
+    for name, extra in (("one", ["--policy", str(tmp_path / "bo4"), "--samples", "1"]), ("base", ["--policy", str(tmp_path / "base")]),
+                        ("eight", ["--policy", str(tmp_path / "bo4"), "--samples", "8"])):
+        assert hgar(["eval", *extra, *common, "--out", str(tmp_path / name)]) == 0
+        outcome[name] = json.loads((tmp_path / name / "results.json").read_text())
+    assert [outcome[n]["policy"]["select_samples"] for n in ("one", "base", "eight")] == [1, 1, 8]
+    # one sample, no pick: the refiner's own chunks, so the plain policy's episodes exactly
+    played = {n: [(e["ret"], e["score"]) for e in outcome[n]["episodes"]] for n in outcome}
+    assert played["one"] == played["base"] and played["eight"] != played["base"]  # the critic's picks move the agent
+    with pytest.raises(ValueError, match="no chunk critic to pick among samples"):
+        base.keep_samples(4)
+    assert hgar(["eval", "--policy", str(tmp_path / "bo4"), "--samples", "0", *common]) == 2
+
+
+def test_qc_settings_given_to_a_dppo_run_are_refused_not_ignored(tmp_path, demos):
+    tiny_policy().save_pretrained(tmp_path / "pre")
+    with pytest.raises(ValueError, match=r"--samples, --utd, --demos, --critic-members, --critic-width, --batch-size "
+                                         r"are settings of --algo qc, and this run is dppo's"):
+        train(qc_args(tmp_path, demos, algo="dppo"))
+    assert not (tmp_path / "ft").exists()
