@@ -208,6 +208,15 @@ def test_open_loop_replays_a_dataset_s_observations_through_the_policy(tmp_path)
     assert min(per_chunk) > 0 and float(largest.split()[1]) == pytest.approx(max(per_chunk), abs=1e-4)
     assert outcome.startswith("no success in 16 steps (the demonstration's ")
     assert closed == run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "16", "--closed-loop")  # seeded
+    both = run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "24", "--twin")
+    head, joints, actions = both.splitlines()[0].split("[")
+    joints, actions = json.loads("[" + joints.split("]")[0] + "]"), json.loads("[" + actions)
+    assert head == "episode 0 (seed 0), per chunk: max |joint - demonstrator's| " and len(joints) == len(actions) == 3
+    assert actions[0] == 0.0 and joints[0] > 0  # the same first observation and noise: the same first chunk
+    assert min(actions) >= 0 and both == run_example("open_loop.py", ckpt, tmp_path / "d.zarr", "--steps", "24", "--twin")
+    done = subprocess.run([sys.executable, "experiments/open_loop.py", str(ckpt), str(tmp_path / "d.zarr"), "--twin",
+                           "--closed-loop"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "two modes: give one" in done.stderr
 
 
 def test_closed_loop_drift_is_zero_for_the_demonstrator_s_own_actions(tmp_path):
