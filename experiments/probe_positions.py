@@ -137,7 +137,7 @@ def fit_mlp(x_tr, y_tr, x_te, steps: int = 3000, seed: int = 0) -> np.ndarray:
         return net(torch.as_tensor((x_te - mu) / sd, dtype=torch.float32)).numpy() * ys + ym
 
 
-def probe(checkpoint: str, data: str, every: int = 4, seed: int = 0) -> dict:
+def probe(checkpoint: str, data: str, every: int = 4, seed: int = 0, mlp_steps: int = 3000) -> dict:
     """R² per view, regressor and object coordinate on held-out episodes."""
     policy = HGARPolicy.from_pretrained(checkpoint).eval()
     if policy.cfg.obs_mode != "pixels":
@@ -156,7 +156,7 @@ def probe(checkpoint: str, data: str, every: int = 4, seed: int = 0) -> dict:
     for view, x in views.items():
         x = x.astype(np.float64)
         for name, fit in (("ridge", lambda: fit_ridge(x[~test], y[~test], x[test], inner)),
-                          ("mlp", lambda: fit_mlp(x[~test], y[~test], x[test]))):
+                          ("mlp", lambda: fit_mlp(x[~test], y[~test], x[test], mlp_steps))):
             result["r2"][f"{view}/{name}"] = dict(zip(cols, np.round(r2(fit(), y[test]), 3).tolist()))
     return result
 
@@ -172,9 +172,12 @@ def main() -> None:
     parser.add_argument("checkpoint", help="a pixel policy's checkpoint directory")
     parser.add_argument("data", help="the demonstrations it was trained on (or others of its task)")
     parser.add_argument("--every", type=int, default=4, help="probe every Nth step (default 4)")
+    parser.add_argument("--mlp-steps", type=int, default=3000, help="the MLP probe's Adam steps (default 3000)")
     parser.add_argument("--out", help="also write the figures here as JSON")
     args = parser.parse_args()
-    result = probe(args.checkpoint, args.data, args.every)
+    if args.every < 1 or args.mlp_steps < 1:
+        parser.error("--every and --mlp-steps must be at least 1")
+    result = probe(args.checkpoint, args.data, args.every, mlp_steps=args.mlp_steps)
     print(f"{result['frames']['train']} training and {result['frames']['test']} held-out frames; R² on the held-out:")
     print(table(result))
     if args.out:

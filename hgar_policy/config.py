@@ -87,11 +87,13 @@ class HGARConfig:
     # what RL fine-tuning's qc adds (hgar_policy.critic): each sampled chunk corrected by a residual of at
     # most residual_scale (0: none); best-of-N: each call samples select_samples chunks and executes the
     # one the chunk critic (critic_members MLPs of critic_width, saved with the weights) rates highest,
-    # the samples after the first moved apart by select_spread (hgar_policy.model.candidate_offsets)
+    # the samples after the first moved apart by select_spread (hgar_policy.model.candidate_offsets);
+    # select_pessimism k rates each by the ensemble's mean minus k of its members' spread (a lower bound)
     residual_scale: float = 0.0
     residual_width: int = 256
     select_samples: int = 1
     select_spread: float = 0.0
+    select_pessimism: float = 0.0
     critic_members: int = 0
     critic_width: int = 256
     # instruction
@@ -155,6 +157,8 @@ class HGARConfig:
         need(self.select_samples == 1 or self.critic_members >= 1, "select_samples > 1 needs a critic (critic_members >= 1)")
         need(0.0 <= self.select_spread <= 1.0 and (self.select_spread == 0 or self.select_samples > 1),
              "select_spread must lie in [0, 1] and needs select_samples > 1")
+        need(0.0 <= self.select_pessimism <= 10.0 and (self.select_pessimism == 0 or self.select_samples > 1),
+             "select_pessimism must lie in [0, 10] and needs select_samples > 1")
         need(len(self.cameras) >= 1 and len(set(self.cameras)) == len(self.cameras),
              f"cameras must name one or more distinct image keys, got {self.cameras!r}")
         need(self.encoder in ENCODERS, f"encoder {self.encoder!r} is not one of {ENCODERS}")

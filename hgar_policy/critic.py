@@ -5,7 +5,7 @@ small learned residual (normalised units, at most ``residual_scale`` per element
 at zero, so an untrained one changes nothing: ResFiT's residual, Ankile et al. 2025, over a whole chunk).
 One whose config has ``select_samples = N > 1`` samples N chunks from its refiner for each call (one
 backbone pass, the N chains batched), corrects each, and executes the one its critic rates highest (the
-ensemble's mean): Q-chunking's best-of-N actor (Li et al. 2025), with RLPD's critic (an ensemble with
+ensemble's mean, less ``select_pessimism`` times its members' spread): Q-chunking's best-of-N actor (Li et al. 2025), with RLPD's critic (an ensemble with
 LayerNorm; Ball et al. 2023). Both are trained off-policy by ``hgar finetune --algo qc`` (``finetune.qc``)
 and are parts of the policy like any head, so ``hgar eval``, SB3 and torchrl run them as any policy.
 
@@ -83,9 +83,16 @@ class ChunkCritic(nn.Module):
         return self.layers[-1](h, members).reshape(E, *lead)
 
     @torch.no_grad()
-    def select(self, feats: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
-        """The index (B,) of the candidate chunk (B, N, C) with the highest mean Q at ``feats`` (B, F)."""
-        return self(feats[:, None], candidates).mean(0).argmax(-1)
+    def select(self, feats: torch.Tensor, candidates: torch.Tensor, pessimism: float = 0.0) -> torch.Tensor:
+        """The index (B,) of the candidate chunk (B, N, C) rated highest at ``feats`` (B, F): the members'
+        mean Q, less ``pessimism`` times their standard deviation (a lower confidence bound: where the
+        members disagree, on chunks unlike those they were trained on, a high mean is more often an error,
+        and the more candidates, the more such errors the maximum finds)."""
+        q = self(feats[:, None], candidates)
+        score = q.mean(0)
+        if pessimism and self.members > 1:
+            score = score - pessimism * q.std(0)
+        return score.argmax(-1)
 
 
 class ChunkResidual(nn.Module):

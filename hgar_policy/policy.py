@@ -104,16 +104,22 @@ class HGARPolicy(nn.Module):
         self.cfg = self.cfg.with_bank(strategy, size)
         self.reset(self.num_envs)
 
-    def keep_samples(self, samples: int) -> None:
+    def keep_samples(self, samples: int, pessimism: float | None = None) -> None:
         """Best-of-N at inference with another N: a checkpoint with a chunk critic (``hgar finetune --algo
         qc --samples``) picks among ``samples`` of its refiner's chunks instead of the number it was
-        fine-tuned with (1: the refiner's first sample, no pick). Forgets every env's episode (as ``reset``)."""
+        fine-tuned with (1: the refiner's first sample, no pick), rating each by the critic's mean less
+        ``pessimism`` times its members' spread (None: as fine-tuned; ``ChunkCritic.select``). Forgets
+        every env's episode (as ``reset``)."""
         if self.critic is None:
             raise UserError("this checkpoint has no chunk critic to pick among samples: --samples needs one fine-tuned "
                             "by hgar finetune --algo qc --samples N (N > 1)")
         if samples < 1:
             raise UserError(f"--samples must be at least 1, got {samples}")
-        self.cfg = self.cfg.replace(select_samples=samples, select_spread=self.cfg.select_spread if samples > 1 else 0.0)
+        if pessimism is not None and not 0 <= pessimism <= 10:
+            raise UserError(f"--pessimism must lie in [0, 10], got {pessimism}")
+        pessimism = self.cfg.select_pessimism if pessimism is None else pessimism
+        self.cfg = self.cfg.replace(select_samples=samples, select_spread=self.cfg.select_spread if samples > 1 else 0.0,
+                                    select_pessimism=pessimism if samples > 1 else 0.0)
         self.reset(self.num_envs)
 
     def seed(self, seeds) -> None:
@@ -242,7 +248,7 @@ class HGARPolicy(nn.Module):
         if self.residual is not None:
             executed = self.residual(feats[:, None], executed)
         chunks = torch.cat([executed.view(B, N, -1, Da), chunks[:, :, cfg.n_action_steps :]], dim=2)
-        best = self.critic.select(feats, executed) if N > 1 else torch.zeros(B, dtype=torch.long, device=chunks.device)
+        best = self.critic.select(feats, executed, self.cfg.select_pessimism) if N > 1 else torch.zeros(B, dtype=torch.long, device=chunks.device)
         return chunks[torch.arange(B, device=chunks.device), best]
 
     def decode_frames(self, tokens: torch.Tensor) -> np.ndarray:

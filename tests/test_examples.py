@@ -289,7 +289,7 @@ def test_probe_positions_recovers_a_linear_position_and_scores_each_object_held_
                     vae_steps=2, vae_batch_size=4, patch_size=2, batch_size=4, warmup=1, val_every=2, steps=2,
                     val_episodes=0.5, progress=False, encoder=encoder, keypoints=4))
     out = run_example("probe_positions.py", tmp_path / "run" / "checkpoint", tmp_path / "d.zarr", "--every", "8",
-                      "--out", tmp_path / "probe.json")
+                      "--mlp-steps", "50", "--out", tmp_path / "probe.json")
     result = json.loads((tmp_path / "probe.json").read_text())
     # the mouse's position and its heading (modulo 180 degrees), not its quaternion
     assert result["objects"] == ["mouse_x", "mouse_y", "mouse_z", "mouse_cos2yaw", "mouse_sin2yaw"]

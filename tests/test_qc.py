@@ -124,6 +124,20 @@ def test_best_of_n_runs_the_sampled_chunk_the_critic_values_most():
     assert np.mean(picked) > np.mean(plain) + 5.0 and sum(p >= q - 1e-3 for p, q in zip(picked, plain)) >= 18
 
 
+def test_a_pessimistic_pick_prefers_the_chunk_its_critics_agree_on(monkeypatch):
+    critic = ChunkCritic(4, 6, members=2, width=8)
+    # two candidates at one state: the first valued 1.0 by both members, the second 0.0 and 3.0 (mean 1.5,
+    # standard deviation 2.12)
+    q = torch.tensor([[[1.0, 0.0]], [[1.0, 3.0]]])
+    monkeypatch.setattr(critic, "forward", lambda feats, chunk, members=None: q)
+    feats, cands = torch.zeros(1, 4), torch.zeros(1, 2, 6)
+    assert critic.select(feats, cands).tolist() == [1]  # the highest mean
+    assert critic.select(feats, cands, pessimism=0.2).tolist() == [1]  # 1.5 - 0.42 > 1.0
+    assert critic.select(feats, cands, pessimism=0.3).tolist() == [0]  # 1.5 - 0.64 < 1.0
+    with pytest.raises(ValueError, match="select_pessimism"):
+        tiny_policy().cfg.replace(select_pessimism=1.0)  # one sample: nothing to pick among
+
+
 def test_candidate_offsets_start_at_the_sample_and_ramp_to_a_direction_over_the_executed_steps():
     from hgar_policy.model import candidate_offsets
 
@@ -361,6 +375,13 @@ def test_hgar_eval_samples_sets_how_many_chunks_a_best_of_n_checkpoint_picks_amo
     with pytest.raises(ValueError, match="no chunk critic to pick among samples"):
         base.keep_samples(4)
     assert hgar(["eval", "--policy", str(tmp_path / "bo4"), "--samples", "0", *common]) == 2
+    # a lower bound instead of the mean: recorded, named in the default run name, bounded
+    lcb = tmp_path / "lcb"
+    assert hgar(["eval", "--policy", str(tmp_path / "bo4"), "--pessimism", "1", *common, "--out", str(lcb)]) == 0
+    assert json.loads((lcb / "results.json").read_text())["policy"]["select_pessimism"] == 1.0
+    assert outcome["eight"]["policy"]["select_pessimism"] == 0.0
+    assert hgar(["eval", "--policy", str(tmp_path / "bo4"), "--pessimism", "-1", *common]) == 2
+    assert hgar(["eval", "--policy", "random", "--task", "pusht", "--pessimism", "1", *common, "--out", str(tmp_path / "r")]) == 2
 
 
 def test_qc_settings_given_to_a_dppo_run_are_refused_not_ignored(tmp_path, demos):

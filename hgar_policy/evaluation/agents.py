@@ -137,7 +137,8 @@ def _describe(policy: HGARPolicy) -> dict:
     extra = policy.cfg.extra
     return {"config_sha256": hashlib.sha256(text.encode()).hexdigest()[:16], "obs_mode": policy.cfg.obs_mode,
             "preset": extra.get("preset"), "ablation": extra.get("ablation"), "demo_seeds": extra.get("demo_seeds"),
-            "bank": policy.cfg.bank, "select_samples": policy.cfg.select_samples}
+            "bank": policy.cfg.bank, "select_samples": policy.cfg.select_samples,
+            "select_pessimism": policy.cfg.select_pessimism}
 
 
 def action_space(env_id: str) -> gym.spaces.Space:

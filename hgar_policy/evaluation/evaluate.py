@@ -216,7 +216,7 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
              videos: int = 3, batched: bool = False, progress: bool = True, device: str = "cpu",
              max_episode_steps: int | None = None, fvd_i3d: str | Path | None = None, command: str | None = None,
              env_kwargs: dict | None = None, bank_strategy: str | None = None, bank_size: int | None = None,
-             samples: int | None = None) -> dict:
+             samples: int | None = None, pessimism: float | None = None) -> dict:
     """Evaluate ``policy`` on seeds ``seed_start, ..., seed_start + episodes - 1``; with ``out``, write the
     run directory (results.json, episodes.csv, summary.md, videos, the prediction picture). Returns the
     results dict. ``batched`` predicts all envs' chunks in one batch: faster, but the actions then depend
@@ -237,10 +237,10 @@ def evaluate(policy, task: str | None = None, episodes: int = EPISODES, seed_sta
         if not isinstance(policy, HGARPolicy):
             raise UserError("--bank-strategy and --bank-size change an H-GAR policy's memory bank; this policy has none")
         policy.keep_bank(bank_strategy, bank_size)
-    if samples is not None:
+    if samples is not None or pessimism is not None:
         if not isinstance(policy, HGARPolicy):
-            raise UserError("--samples sets how many chunks an H-GAR best-of-N checkpoint picks among; this policy has none")
-        policy.keep_samples(samples)
+            raise UserError("--samples and --pessimism set how an H-GAR best-of-N checkpoint picks among chunks; this policy has none")
+        policy.keep_samples(policy.cfg.select_samples if samples is None else samples, pessimism)
     env_id = hgar_env.env_id(task) if task else policy.cfg.env_id
     agent, desc = make_agent(policy, env_id, obs_type, batch_invariant=not batched, keep_frames=videos > 0)
     if path is not None:
@@ -387,6 +387,8 @@ class EvalArgs:
     """the memory bank's entries at inference (default: as trained)"""
     samples: int | None = None
     """chunks a best-of-N checkpoint (hgar finetune --algo qc --samples) samples per call for its critic to pick from (default: as fine-tuned)"""
+    pessimism: float | None = None
+    """a best-of-N checkpoint rates each chunk by its critic's mean less this many of its members' standard deviations (default: as fine-tuned)"""
     videos: int = 3
     """episodes to record as GIFs (the first seeds)"""
     batched: bool = False
@@ -405,7 +407,8 @@ class EvalArgs:
                                 ("videos", self.videos >= 0, "0 or more"),
                                 ("max_steps", self.max_steps is None or self.max_steps >= 1, "at least 1"),
                                 ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
-                                ("samples", self.samples is None or self.samples >= 1, "at least 1")):
+                                ("samples", self.samples is None or self.samples >= 1, "at least 1"),
+                                ("pessimism", self.pessimism is None or 0 <= self.pessimism <= 10, "in [0, 10]")):
             if not ok:
                 raise UserError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
         if self.out is None:
@@ -421,7 +424,7 @@ class EvalArgs:
                 name = run_name(self.policy)
             bank = (f"-bank-{self.bank_strategy or 'trained'}-{self.bank_size or 'trained'}"
                     if self.bank_strategy or self.bank_size else "")
-            samples = f"-samples{self.samples}" if self.samples else ""
+            samples = (f"-samples{self.samples}" if self.samples else "") + (f"-lcb{self.pessimism:g}" if self.pessimism else "")
             self.out = str(Path("runs/eval") / f"{name}-{self.task or 'own'}{bank}{samples}")
 
 
@@ -434,7 +437,8 @@ def cli(args: EvalArgs) -> int:
                        out=args.out, videos=args.videos, batched=args.batched, progress=args.progress, device=device,
                        max_episode_steps=args.max_steps, fvd_i3d=args.fvd_i3d, command=" ".join(["hgar", *sys.argv[1:]]),
                        env_kwargs={"randomize": True} if args.randomize else None,
-                       bank_strategy=args.bank_strategy, bank_size=args.bank_size, samples=args.samples)
+                       bank_strategy=args.bank_strategy, bank_size=args.bank_size, samples=args.samples,
+                       pessimism=args.pessimism)
     print(summary_line(results))
     print(f"wrote {args.out}: results.json, summary.md, episodes.csv"
           + (", videos/" if args.videos else ""))
