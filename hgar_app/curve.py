@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -68,12 +67,13 @@ def train_to(pre, point: Point, unit: str, record: Path, snapshot: Path | None) 
     step = _saved_step(checkpoint)
     resume = step > 0
     so_far = logged_seconds(run / "log.csv", step) if resume else 0.0
-    began = time.perf_counter()
     if unit == "minutes" and point.target * 60 > so_far and step < pre.steps:
         pretrain(replace(pre, minutes=(point.target * 60 - so_far) / 60, resume=resume, overwrite=not resume))
     elif unit == "steps" and step < point.target:
         pretrain(replace(pre, stop_at=int(point.target), resume=resume, overwrite=not resume))
-    seconds = so_far + time.perf_counter() - began
+    # the training clock at the saved step, as its log row has it (the clock --minutes budgets and a resumed
+    # run goes on from), not this call's wall time, which adds the imports of a first call
+    seconds = logged_seconds(run / "log.csv", _saved_step(checkpoint))
     if snapshot is not None:
         tmp = Path(tempfile.mkdtemp(prefix=".curve.tmp-", dir=run.parent))
         shutil.copytree(checkpoint, tmp / "checkpoint", ignore=shutil.ignore_patterns(STATE))

@@ -97,11 +97,11 @@ def test_a_curve_until_flat_ends_at_two_agreeing_points_and_a_run_without_it_tra
 
 def test_a_curve_in_minutes_stops_each_variant_at_its_own_clock(tmp_path):
     out = tmp_path / "minutes"
-    run(StudyArgs("table1", out=str(out), task="pusht", budget="smoke", steps=100000, curve=(0.1, 0.2)))
+    run(StudyArgs("table1", out=str(out), task="pusht", budget="smoke", steps=100000, curve=(0.05, 0.1)))
     rows = [r for r in json.loads((out / "curve.json").read_text()) if r["point"] is not None]
-    assert [r["point"] for r in rows] == ["0.1min", "0.2min"] * 2
+    assert [r["point"] for r in rows] == ["0.05min", "0.1min"] * 2
     for first, second in (rows[:2], rows[2:]):
-        assert 6 <= first["seconds"] < second["seconds"] and 0 < first["steps"] < second["steps"] < 100000
+        assert 3 <= first["seconds"] < second["seconds"] and 0 < first["steps"] < second["steps"] < 100000
 
 
 @pytest.mark.parametrize("kw, said", [
