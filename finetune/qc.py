@@ -230,10 +230,12 @@ class MixedReplay:
 def demo_transitions(path, policy: HGARPolicy, actor: CandidateActor, task: str | None, reward: str,
                      max_episode_steps: int | None = None, episodes: int | None = None) -> tuple[TensorDict, dict]:
     """The demonstrations of the dataset at ``path`` as replay rows: each episode replayed through the
-    chunk env from its recorded seed, its actions cut into chunks of Ta (the last padded with its final
+    chunk env from its recorded seed, the actions its env executed (a DART episode's recorded ones with
+    their noise drawn again, ``executed_actions``) cut into chunks of Ta (the last padded with its final
     action, which the episode's end leaves unexecuted); the base's candidates sampled at every state.
     Raises DatasetError for a dataset of another task or an episode that does not replay as recorded."""
     from finetune.chunk_env import ChunkEnv
+    from hgar_env.data.collect import episode_action_noise, executed_actions
 
     demos = dataset.load(path, keys=["action"])
     if "episode_seeds" not in demos.meta:
@@ -244,9 +246,11 @@ def demo_transitions(path, policy: HGARPolicy, actor: CandidateActor, task: str 
         raise dataset.DatasetError(f"{path} holds {recorded} demonstrations; this policy fine-tunes on {env.env.spec.id}")
     Ta, obs_rows, chunks, rewards, terms, truncs = policy.cfg.n_action_steps, [], [], [], [], []
     n = demos.n_episodes if episodes is None else min(episodes, demos.n_episodes)
+    noise = episode_action_noise(demos.attrs, demos.meta)
     for i in range(n):
-        actions = demos.episode(i)["action"].astype(np.float32)
-        obs, _ = env.reset(seed=int(demos.meta["episode_seeds"][i]))
+        seed = int(demos.meta["episode_seeds"][i])
+        actions = executed_actions(demos.episode(i)["action"].astype(np.float32), env.env.action_space, noise[i], seed)
+        obs, _ = env.reset(seed=seed)
         executed, pad = 0, (-len(actions)) % Ta
         padded = np.concatenate([actions, np.repeat(actions[-1:], pad, 0)])
         for k in range(0, len(padded), Ta):
@@ -262,9 +266,9 @@ def demo_transitions(path, policy: HGARPolicy, actor: CandidateActor, task: str 
             if term or trunc:
                 break
         if executed != len(actions):
-            raise dataset.DatasetError(f"{path}: episode {i} (seed {int(demos.meta['episode_seeds'][i])}) ends after "
-                                       f"{executed} of its {len(actions)} recorded actions when replayed: the dataset "
-                                       "does not replay in this env (another task, frame or version)")
+            raise dataset.DatasetError(f"{path}: episode {i} (seed {seed}{', DART noise ' + str(noise[i]) if noise[i] else ''}) "
+                                       f"ends after {executed} of its {len(actions)} recorded actions when replayed: the "
+                                       "dataset does not replay in this env (another task, frame or version)")
         obs_rows.append(after)  # the state after the episode's last chunk
     env.close()
     return _demo_rows(obs_rows, chunks, rewards, terms, truncs, policy, actor), {"episodes": n, "chunks": len(chunks)}

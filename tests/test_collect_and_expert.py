@@ -115,11 +115,11 @@ def test_dart_demonstrations_record_the_expert_s_actions_and_replay_with_the_sam
     assert len(actions) != len(clean["action"]) or not np.allclose(states, clean["state"])  # another path
     # what the env executed is the recorded (expert's) action plus the episode's noise: a replay with it
     # gives the recorded states exactly
-    noise = collect.ActionNoise(env.action_space, 0.01, 10.0, seed=0)
+    executed = collect.executed_actions(actions, env.action_space, demos.attrs["action_noise"], seed=0)
     obs, _ = env.reset(seed=0)
-    for t, action in enumerate(actions):
+    for t, action in enumerate(executed):
         np.testing.assert_allclose(obs[:5], states[t], atol=1e-9)
-        obs, *_ = env.step(noise(action))
+        obs, *_ = env.step(action)
     assert cli.main(["collect", "--task", "pusht", "--action-noise", "nan", "--out", str(tmp_path / "x.zarr")]) == 2
     assert "--action-noise must be 0 or more" in capsys.readouterr().err
 

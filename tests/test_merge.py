@@ -7,7 +7,7 @@ import pytest
 import hgar_env
 from hgar_app.cli import main
 from hgar_env.data import dataset
-from hgar_env.data.collect import collect
+from hgar_env.data.collect import collect, episode_action_noise
 from hgar_env.data.merge import merge
 from hgar_env.pusht import GOAL_POSE
 from hgar_policy.data import actions, lowdim_obs
@@ -89,5 +89,10 @@ def test_clean_and_dart_demonstrations_pool_with_each_source_s_noise_named(sourc
     pooled = dataset.load(tmp_path / "p.zarr")
     assert "action_noise" not in pooled.attrs  # the pool is neither clean nor DART
     assert [s["action_noise"] for s in pooled.attrs["sources"]] == [None, {"scale": 0.01, "steps": 10.0}]
+    # each episode's noise, for a replay that draws it again (hgar_env.data.collect.executed_actions)
+    clean = dataset.load(sources / "t.zarr").n_episodes
+    assert episode_action_noise(pooled.attrs, pooled.meta) == [None] * clean + [{"scale": 0.01, "steps": 10.0}]
+    alone = dataset.load(tmp_path / "dart.zarr")
+    assert episode_action_noise(alone.attrs, alone.meta) == [{"scale": 0.01, "steps": 10.0}]
     merge([str(tmp_path / "dart.zarr")], tmp_path / "q.zarr")
     assert dataset.load(tmp_path / "q.zarr").attrs["action_noise"] == {"scale": 0.01, "steps": 10.0}

@@ -322,6 +322,34 @@ def test_a_best_of_n_checkpoint_evaluates_at_hgar_eval_s_defaults(tmp_path):
     assert (tmp_path / "eval" / "prediction.png").exists()
 
 
+def test_dart_demonstrations_replay_into_the_replay_with_their_noise_drawn_again(tmp_path, demos):
+    import gymnasium as gym
+
+    from finetune.qc import demo_transitions
+    from hgar_env.data import dataset
+    from hgar_env.data.collect import collect, executed_actions
+    from hgar_env.data.merge import merge
+
+    # the recorded actions of a DART episode are the expert's; its env executed them plus its noise
+    collect("pusht", 1, tmp_path / "dart.zarr", seed_start=9, progress=False, action_noise=0.01)
+    merge([str(demos), str(tmp_path / "dart.zarr")], tmp_path / "pool.zarr")
+    policy = tiny_policy()
+    critic = ChunkCritic(feature_dim(policy.cfg), policy.cfg.n_action_steps * policy.cfg.action_dim, members=2, width=16)
+    rows, info = demo_transitions(tmp_path / "pool.zarr", policy, CandidateActor(policy, critic, None, samples=2),
+                                  None, "progress")
+    pooled = dataset.load(tmp_path / "pool.zarr")
+    recorded = pooled.episode(2)["action"].astype(np.float32)
+    executed = executed_actions(recorded, gym.make("HGAR-PushT-v0").action_space, {"scale": 0.01, "steps": 10.0}, 9)
+    assert 0.5 < float(np.abs(executed - recorded).mean()) < 20  # 0.01 of a 512-pixel range, time-correlated
+    Ta = policy.cfg.n_action_steps
+    chunks = -(-len(executed) // Ta)
+    assert info == {"episodes": 3, "chunks": len(rows)} and rows["terminated"][-1]  # it ends as recorded: pushed home
+    padded = np.concatenate([executed, np.repeat(executed[-1:], chunks * Ta - len(executed), 0)])
+    expected = policy.normalizer.normalize("action", torch.as_tensor(padded)).reshape(chunks, -1)
+    torch.testing.assert_close(rows["chunk"][-chunks:], expected.float())  # what was executed, not what was recorded
+    assert executed_actions(recorded, gym.make("HGAR-PushT-v0").action_space, None, 9) is recorded  # a clean one as is
+
+
 def test_qc_refuses_what_it_cannot_run(tmp_path, demos):
     tiny_policy().save_pretrained(tmp_path / "pre")
     with pytest.raises(ValueError, match="--num-collectors 1"):

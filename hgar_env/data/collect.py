@@ -53,6 +53,27 @@ class ActionNoise:
         return executed
 
 
+def episode_action_noise(attrs: dict, meta: dict) -> list[dict | None]:
+    """Each episode's DART noise as ``collect`` drew it (``{"scale", "steps"}``, None for a clean
+    episode): a collected dataset's own ``action_noise``, a pooled one's per source (``hgar merge``
+    keeps each source's in ``sources`` and each episode's source in ``meta/episode_source``)."""
+    n = len(meta["episode_seeds"])
+    if "episode_source" in meta and "sources" in attrs:
+        sources = [s.get("action_noise") for s in attrs["sources"]]
+        return [sources[int(j)] for j in meta["episode_source"]]
+    return [attrs.get("action_noise")] * n
+
+
+def executed_actions(actions: np.ndarray, space: gym.spaces.Box, noise: dict | None, seed: int) -> np.ndarray:
+    """The actions an episode's env executed when ``collect`` recorded it: its recorded ones (the
+    expert's), perturbed by its DART ``noise`` drawn again from its ``seed`` (``ActionNoise``); a clean
+    episode's as recorded."""
+    if not noise:
+        return actions
+    perturb = ActionNoise(space, float(noise["scale"]), float(noise["steps"]), seed)
+    return np.stack([perturb(a) for a in np.asarray(actions, dtype=np.float64)]).astype(actions.dtype)
+
+
 def record_episode(env: gym.Env, expert, seed: int, noise: tuple[float, float] | None = None
                    ) -> tuple[dict[str, np.ndarray], dict]:
     """Play one expert episode; return per-step arrays and a summary (success, score, goal image).
