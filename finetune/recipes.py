@@ -70,13 +70,13 @@ QC = Recipe(
     tasks=("HGAR-PushT-v0",),
 )
 
-# PushT's with the residual 4 x smaller, as DPPO's std floor is on ALOHA: joint targets tolerate far less
-# than PushT's agent target
+# best-of-4 over the refiner's own chunks, no residual: on joint targets a residual's exploration noise of
+# 0.025 x 0.3 of the range (PushT's recipe scaled as DPPO's floor is) already took the mouse to 0 %
 QC_ALOHA = Recipe(
-    name="aloha-qc-residual0.025",
-    settings={**QC.settings, "residual_scale": 0.025},
-    evidence=("the mouse, from its quickstart checkpoint: 70 % -> 0 % in 80 iterations (stopped); the exploration "
-              "noise alone took the warm-up's rollouts to 17-25 %: not a default"),
+    name="aloha-qc-bo4",
+    settings={**QC.settings, "samples": 4, "residual_scale": 0.0},
+    evidence=("the mouse: 73 % -> 87 % (79-92) in 30 min from the README's checkpoint (rebuilt), 70 % -> 81 % and 64 % "
+              "in 12-15 min from its quickstart's; with a residual of 0.025 instead, 70 % -> 0 %"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 

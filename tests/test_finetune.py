@@ -473,7 +473,7 @@ def test_each_task_gets_its_recipe_and_a_task_without_one_the_generic_recipe_whi
     assert recipe_for("HGAR-PushT-v0", "dppo") is PUSHT and recipe_for("HGAR-AlohaMouse-v0", "qc") is QC_ALOHA
     assert recipe_for("HGAR-PushT-M-v0") is PUSHT_M and PUSHT_M.settings == PUSHT.settings
     assert recipe_for("HGAR-PushT-M-v0", "qc") is GENERIC_QC and "not measured" in GENERIC_QC.name
-    assert QC_ALOHA.settings == {**QC.settings, "residual_scale": 0.025}
+    assert QC_ALOHA.settings == {**QC.settings, "samples": 4, "residual_scale": 0.0}  # best-of-4, no residual
     assert all(recipe_for(hgar_env.env_id(task)) is not GENERIC for task in hgar_env.TASKS)  # every task measured
     assert (ALOHA.settings["min_std"], ALOHA.settings["actor_lr"]) == (0.005, 2.5e-6)
     assert {k: v for k, v in ALOHA.settings.items() if k not in ("min_std", "actor_lr")} == \

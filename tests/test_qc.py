@@ -377,7 +377,10 @@ def test_qc_runs_a_pixel_policy_at_its_own_image_size(tmp_path, name):
     result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), algo="qc", iterations=1,
                                 frames_per_batch=4, num_envs=2, critic_warmup=0, eval_every=1, eval_episodes=1,
                                 max_episode_steps=16, progress=False, demos=str(tmp_path / "demos.zarr")))
-    assert result["iterations"] == 1 and HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg.residual_scale > 0
+    cfg = HGARPolicy.from_pretrained(tmp_path / "ft" / "checkpoint").cfg
+    assert result["iterations"] == 1
+    # each task's qc recipe: PushT's a residual over one sample, ALOHA's best-of-4 with none
+    assert (cfg.residual_scale, cfg.select_samples) == ((0.0, 4) if task.startswith("aloha") else (0.1, 1))
 
 
 def test_hgar_eval_samples_sets_how_many_chunks_a_best_of_n_checkpoint_picks_among(tmp_path):
