@@ -117,6 +117,8 @@ class HGARPolicy(nn.Module):
             raise UserError(f"--samples must be at least 1, got {samples}")
         if pessimism is not None and not 0 <= pessimism <= 10:
             raise UserError(f"--pessimism must lie in [0, 10], got {pessimism}")
+        if pessimism and samples < 2:
+            raise UserError("--pessimism rates best-of-N's candidates and this policy picks among 1: give --samples 2 or more")
         pessimism = self.cfg.select_pessimism if pessimism is None else pessimism
         self.cfg = self.cfg.replace(select_samples=samples, select_spread=self.cfg.select_spread if samples > 1 else 0.0,
                                     select_pessimism=pessimism if samples > 1 else 0.0)

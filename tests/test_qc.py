@@ -412,6 +412,7 @@ def test_hgar_eval_samples_sets_how_many_chunks_a_best_of_n_checkpoint_picks_amo
     assert json.loads((lcb / "results.json").read_text())["policy"]["select_pessimism"] == 1.0
     assert outcome["eight"]["policy"]["select_pessimism"] == 0.0
     assert hgar(["eval", "--policy", str(tmp_path / "bo4"), "--pessimism", "-1", *common]) == 2
+    assert hgar(["eval", "--policy", str(tmp_path / "bo4"), "--samples", "1", "--pessimism", "1", *common]) == 2  # not ignored
     assert hgar(["eval", "--policy", "random", "--task", "pusht", "--pessimism", "1", *common, "--out", str(tmp_path / "r")]) == 2
 
 
