@@ -75,8 +75,10 @@ QC = Recipe(
 QC_ALOHA = Recipe(
     name="aloha-qc-bo4",
     settings={**QC.settings, "samples": 4, "residual_scale": 0.0},
-    evidence=("the mouse: 73 % -> 87 % (79-92) in 30 min from the README's checkpoint (rebuilt), 70 % -> 81 % and 64 % "
-              "in 12-15 min from its quickstart's; with a residual of 0.025 instead, 70 % -> 0 %"),
+    evidence=("the mouse: 73 % -> 87 % (79-92) in 30 min from the README's checkpoint (rebuilt; DPPO from it: 74 %), "
+              "70 % -> 81 % and 64 % "
+              "in 12-15 min from its quickstart's; with a residual of 0.025 instead, 70 % -> 0 %. The drawer's DART "
+              "checkpoint with a FIFO bank of 8: closed 79 % -> 99 % (95-100) in 30 min (DPPO: 74-86 % in six 60-min runs)"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 
@@ -86,9 +88,11 @@ RECIPES = {(recipe.settings["algo"], task): recipe for recipe in (PUSHT, PUSHT_M
 GENERIC_QC = Recipe(name="generic qc (PushT's, not measured on this task)", settings=dict(QC.settings),
                     evidence="none on this task: PushT's qc recipe, " + QC.evidence)
 GENERIC_OF = {"dppo": GENERIC, "qc": GENERIC_QC}
-# each task's method when --algo is not given: the one measured to gain most there (docs/finetuning.md);
-# PushT-M and ALOHA keep DPPO until qc is measured there
-WINNER = {**{task: "dppo" for (_, task) in RECIPES}, "HGAR-PushT-v0": "qc"}
+# each task's method when --algo is not given: the one measured to gain most there from the same checkpoint
+# (docs/finetuning.md): qc on PushT, the drawer and the mouse; DPPO on PushT-M, placement and the towel,
+# where qc is not measured
+WINNER = {**{task: "dppo" for (_, task) in RECIPES},
+          **{task: "qc" for task in ("HGAR-PushT-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0")}}
 ALGOS = tuple(GENERIC_OF)
 
 

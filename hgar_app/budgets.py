@@ -24,16 +24,22 @@ class QuickstartBudget(NamedTuple):
 
 SMOKE = QuickstartBudget(3, 4, 1, 8, 2, 2, 24)  # a check that every stage runs, in under a minute; its figures mean nothing
 # family ("pusht": PushT and PushT-M; "aloha": the four ALOHA tasks) -> budget name -> budget, for the tasks
-# that fine-tune with DPPO. ALOHA's default is the low-dim mouse row of the README (200 demonstrations,
-# 6,000 steps), with fewer fine-tuning iterations: its episodes are longer and its recipe's std floor smaller.
+# that fine-tune with DPPO. ALOHA's default (placement, the towel) is the low-dim mouse row of the README (200
+# demonstrations, 6,000 steps), with fewer fine-tuning iterations: its episodes are longer and its recipe's std
+# floor smaller.
 QUICKSTART_BUDGETS = {
     "pusht": {"default": QuickstartBudget(200, 3000, 20, 256, 4, 50, None), "smoke": SMOKE},
     "aloha": {"default": QuickstartBudget(200, 6000, 10, 256, 4, 50, None), "smoke": SMOKE},
 }
 # a task whose winning method is not DPPO has its own fine-tuning budget: PushT's qc takes 180 iterations
 # of 256 chunks from 16 envs, what fits the quickstart's 30 minutes beside its other stages (120 gave
-# 26 % -> 46 % on 50 seeds, the intervals overlapping; the weak start's in-run evaluations rise past 120)
-TASK_BUDGETS = {"HGAR-PushT-v0": {"default": QuickstartBudget(200, 3000, 180, 256, 16, 50, None), "smoke": SMOKE}}
+# 26 % -> 46 % on 50 seeds, the intervals overlapping; the weak start's in-run evaluations rise past 120).
+# The mouse's qc takes 120 iterations, what its 12-minute runs from the quickstart's own checkpoint made
+# (70 % -> 81 % and 64 % on 100 seeds; DPPO's 10: 70 % -> 72 %); the drawer's the 90 its measured 30-minute
+# run made (from the README's checkpoint; its quickstart's own fine-tuning is not measured)
+TASK_BUDGETS = {"HGAR-PushT-v0": {"default": QuickstartBudget(200, 3000, 180, 256, 16, 50, None), "smoke": SMOKE},
+                "HGAR-AlohaMouse-v0": {"default": QuickstartBudget(200, 6000, 120, 256, 16, 50, None), "smoke": SMOKE},
+                "HGAR-AlohaDrawer-v0": {"default": QuickstartBudget(200, 6000, 90, 256, 16, 50, None), "smoke": SMOKE}}
 
 
 class Rates(NamedTuple):
@@ -51,9 +57,13 @@ class Rates(NamedTuple):
 # iterations of 256 chunks in 346 s; with qc (24.6 min in all, 726a812), its 120 iterations of 256 chunks
 # from 16 envs in 7.2 min, the stage's set-up and the demonstrations' replay included. ALOHA: the mouse's default quickstart
 # (35.2 min in all, docs/results.md): 200 demonstrations in 4.05 min, 6,000 steps in 27.8, 50 evaluation
-# episodes in 1.1 min, the fine-tuning stage (10 iterations of 256 chunks) in 1.1.
+# episodes in 1.1 min, the fine-tuning stage (10 iterations of 256 chunks) in 1.1; qc on the drawer (alone,
+# 16 envs, best-of-4): 90 iterations of 256 chunks collected in 8.4 min and learned from in 2.7.
 RATES = {"pusht": Rates(0.27, 0.29, 90 / 50, 20, {"dppo": 16 / 256, "qc": (7.2 * 60 - 20) / (120 * 256)}),
-         "aloha": Rates(1.2, 0.278, 1.32, 20, {"dppo": 0.018})}
+         "aloha": Rates(1.2, 0.278, 1.32, 20, {"dppo": 0.018, "qc": (8.38 + 2.68) * 60 / (90 * 256)})}
+# qc's replay of the demonstrations into its buffer, seconds per demonstration, where its task's is not in
+# its per-chunk rate (PushT's is): 400 replayed in 744 s (drawer) and 288 s (mouse), alone
+REPLAY_SECONDS = {"HGAR-AlohaDrawer-v0": 744 / 400, "HGAR-AlohaMouse-v0": 288 / 400}
 # seconds per expert demonstration, where a task's differs from its family's: 200 collected in 14 min
 # (placement), 18 min (drawer), 10.4 min (towel)
 DEMO_SECONDS = {"HGAR-AlohaPlacement-v0": 4.2, "HGAR-AlohaDrawer-v0": 5.4, "HGAR-AlohaTowel-v0": 3.1}

@@ -5,8 +5,9 @@
     hgar quickstart --task aloha-mouse   # any registered task; ALOHA's budget is its own (``hgar_app.budgets``)
 
 Stages: collect expert demonstrations -> pretrain H-GAR (tiny preset, low-dim) -> evaluate closed loop ->
-fine-tune with RL (the task's winning method: qc on PushT, DPPO on ALOHA) -> evaluate again -> write ``report.md`` (metrics table, learning
-curves, a video, the goal/intermediate prediction picture).
+fine-tune with RL (the task's winning method: qc on PushT, the mouse and the drawer, DPPO elsewhere) ->
+evaluate again -> write ``report.md`` (metrics table, learning curves, a video, the goal/intermediate
+prediction picture).
 
 The run directory's ``quickstart.json`` holds the run's settings (task, budget, every stage's
 arguments) and the stages done. A stage is reused only when it is marked done under the same settings;
@@ -23,7 +24,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
-from hgar_app.budgets import DEMO_SECONDS, RATES, budget_of, family
+from hgar_app.budgets import DEMO_SECONDS, RATES, REPLAY_SECONDS, budget_of, family
 from hgar_app.stages import RunState, Stage, collect_stage, evaluate_stage, run_stages, train_stage, write_text
 
 STATE_FILE = "quickstart.json"
@@ -66,7 +67,8 @@ def expected_minutes(task: str, budget: str) -> float:
     length = (limit if b.eval_max_steps is None else min(limit, b.eval_max_steps)) / 300
     demo = DEMO_SECONDS.get(hgar_env.env_id(task), r.demo)
     seconds = (b.demos * demo + b.pretrain_steps * r.step + 2 * b.eval_episodes * r.eval_episode * length
-               + r.finetune_setup + b.ft_iterations * b.ft_chunks * r.ft_chunk[algo])
+               + r.finetune_setup + b.ft_iterations * b.ft_chunks * r.ft_chunk[algo]
+               + (b.demos * REPLAY_SECONDS.get(hgar_env.env_id(task), 0.0) if algo == "qc" else 0.0))
     return seconds / 60
 
 
@@ -81,9 +83,9 @@ def stage_args(task: str, budget: str, out: Path):
     # float32 (amp off): the README's quickstart figures were measured so, and a step budget reproduces them
     pre = TrainArgs(task=task, data=str(out / "demos.zarr"), out=str(out / "pretrain"), obs_mode="lowdim",
                     steps=b.pretrain_steps, val_every=max(1, b.pretrain_steps // 4), amp=False)
-    # the task's winning recipe (finetune.recipes: qc on PushT, DPPO elsewhere), sized to the budget: its
-    # iterations, chunks and envs, and no more critic-only iterations than a quarter of them; qc learns
-    # from the quickstart's own demonstrations
+    # the task's winning recipe (finetune.recipes.WINNER: qc on PushT, the drawer and the mouse, DPPO
+    # elsewhere), sized to the budget: its iterations, chunks and envs, and no more critic-only iterations
+    # than a quarter of them; qc learns from the quickstart's own demonstrations
     recipe = recipe_for(hgar_env.env_id(task)).settings
     sized = dict(minibatch=min(b.ft_chunks, recipe["minibatch"])) if recipe["algo"] == "dppo" else \
         dict(demos=str(out / "demos.zarr"))

@@ -129,7 +129,7 @@ def test_an_aloha_policy_fine_tunes_with_the_stages_as_its_progress(lowdim, tmp_
     env = ChunkEnv(lowdim, max_episode_steps=16)
     assert env.privileged and env.observation_space["critic_state"].shape == (7 + 7 + 1 + 1,)  # joints, mouse, stages, time
     lowdim.save_pretrained(tmp_path / "pre")
-    result = train(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1,
+    result = train(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=1,
                                 frames_per_batch=8, num_envs=2, minibatch=4, epochs=1, critic_warmup=0, eval_every=1,
                                 eval_episodes=1, max_episode_steps=16, progress=False))
     assert result["stopped"] == "done" and result["env_steps"] > 0
@@ -169,7 +169,7 @@ def test_fine_tuning_logs_each_stage_of_the_training_rollouts_and_the_evaluation
     from finetune.train import train as finetune
 
     lowdim.save_pretrained(tmp_path / "pre")
-    finetune(FinetuneArgs(checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
+    finetune(FinetuneArgs(algo="dppo", checkpoint=str(tmp_path / "pre"), out=str(tmp_path / "ft"), iterations=2, frames_per_batch=8,
                           num_envs=2, epochs=1, minibatch=4, critic_warmup=1, eval_every=2, eval_episodes=2,
                           max_episode_steps=16, progress=False))
     with open(tmp_path / "ft" / "log.csv", newline="") as f:

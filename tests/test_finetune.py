@@ -468,9 +468,10 @@ def test_each_task_gets_its_recipe_and_a_task_without_one_the_generic_recipe_whi
     import hgar_env
     from finetune.recipes import ALOHA, GENERIC, GENERIC_QC, PUSHT, PUSHT_M, QC, QC_ALOHA, recipe_for
 
-    # without --algo each task runs its winning method: qc on PushT, DPPO elsewhere
-    assert recipe_for("HGAR-PushT-v0") is QC and recipe_for("HGAR-AlohaMouse-v0") is ALOHA
-    assert recipe_for("HGAR-PushT-v0", "dppo") is PUSHT and recipe_for("HGAR-AlohaMouse-v0", "qc") is QC_ALOHA
+    # without --algo each task runs its winning method: qc on PushT, the drawer and the mouse, DPPO elsewhere
+    assert recipe_for("HGAR-PushT-v0") is QC and recipe_for("HGAR-AlohaMouse-v0") is QC_ALOHA
+    assert recipe_for("HGAR-AlohaDrawer-v0") is QC_ALOHA and recipe_for("HGAR-AlohaTowel-v0") is ALOHA
+    assert recipe_for("HGAR-PushT-v0", "dppo") is PUSHT and recipe_for("HGAR-AlohaMouse-v0", "dppo") is ALOHA
     assert recipe_for("HGAR-PushT-M-v0") is PUSHT_M and PUSHT_M.settings == PUSHT.settings
     assert recipe_for("HGAR-PushT-M-v0", "qc") is GENERIC_QC and "not measured" in GENERIC_QC.name
     assert QC_ALOHA.settings == {**QC.settings, "samples": 4, "residual_scale": 0.0}  # best-of-4, no residual

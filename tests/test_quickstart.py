@@ -84,8 +84,18 @@ def test_expected_minutes_are_stated(task, budget):
     assert (expected_minutes(task, budget) > 15) == (budget == "default")
 
 
+def test_a_qc_quickstart_on_aloha_counts_the_replay_of_its_demonstrations(monkeypatch):
+    from hgar_app import quickstart
+    from hgar_app.budgets import REPLAY_SECONDS
+
+    with_replay = quickstart.expected_minutes("aloha-drawer", "default")
+    monkeypatch.setitem(REPLAY_SECONDS, "HGAR-AlohaDrawer-v0", 0.0)
+    assert with_replay - quickstart.expected_minutes("aloha-drawer", "default") == pytest.approx(200 * 744 / 400 / 60)
+
+
 @pytest.mark.parametrize("task, algo, iterations, envs", [("pusht", "qc", 180, 16), ("pusht-m", "dppo", 20, 4),
-                                                         ("aloha-mouse", "dppo", 10, 4)])
+                                                         ("aloha-towel", "dppo", 10, 4), ("aloha-mouse", "qc", 120, 16),
+                                                         ("aloha-drawer", "qc", 90, 16)])
 def test_the_quickstart_fine_tunes_with_its_tasks_winning_method_at_its_budget(tmp_path, task, algo, iterations, envs):
     from hgar_app.quickstart import stage_args
 
@@ -102,7 +112,7 @@ def test_an_aloha_quickstart_runs_every_stage_and_reports_its_stages(tmp_path, c
     report = (out / "report.md").read_text()
     assert "# hgar quickstart: HGAR-AlohaMouse-v0, budget `smoke`" in report
     assert "| policy | success rate (95% CI) | score | mean length | mouse_on_pad |" in report  # the stage table
-    assert "| fine-tuned (dppo) |" in report  # ALOHA's method
+    assert "| fine-tuned (qc) |" in report  # the mouse's method
     assert "(eval_pretrained/videos/seed_100000.gif)" in report
     assert not (out / "eval_pretrained" / "prediction.png").exists()  # a state policy: no picture, and says so
     assert "No prediction picture" in (out / "eval_pretrained" / "summary.md").read_text()
