@@ -76,9 +76,9 @@ QC_ALOHA = Recipe(
     name="aloha-qc-bo4",
     settings={**QC.settings, "samples": 4, "residual_scale": 0.0},
     evidence=("the mouse: 73 % -> 87 % (79-92) in 30 min from the README's checkpoint (rebuilt; DPPO from it: 74 %), "
-              "70 % -> 81 % and 64 % "
-              "in 12-15 min from its quickstart's; with a residual of 0.025 instead, 70 % -> 0 %. The drawer's DART "
-              "checkpoint with a FIFO bank of 8: closed 79 % -> 99 % (95-100) in 30 min (DPPO: 74-86 % in six 60-min runs)"),
+              "70 % -> 81 % and 64 % in 12-15 min from its quickstart's; with a residual of 0.025 instead, 70 % -> 0 %. "
+              "The drawer's DART checkpoint with a FIFO bank of 8: closed 79 % -> 99 % (95-100) in 30 min (DPPO: 74-86 % "
+              "in six 60-min runs)"),
     tasks=("HGAR-AlohaPlacement-v0", "HGAR-AlohaDrawer-v0", "HGAR-AlohaMouse-v0", "HGAR-AlohaTowel-v0"),
 )
 
