@@ -84,6 +84,8 @@ class TrainArgs:
     """the memory bank's entries, over the ablation's (default: the ablation's; full: 32)"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
+    cameras: tuple[str, ...] = ()
+    """pixels on ALOHA: the cameras the policy reads, of top and left_wrist; none named: every camera the dataset holds"""
     goal_image: bool = False
     """pixels on PushT-M: also read the goal image (the env's goal_pixels) as a second camera"""
     goal_frame: bool | None = None
@@ -100,6 +102,8 @@ class TrainArgs:
     """pixels: share of training windows whose agent_pos (joint history) tokens are hidden, so the policy must read the image"""
     aux_state: float = 0.0
     """pixels: weight of an auxiliary loss reading the objects' state (from the dataset) back from the action latent"""
+    mask_ratio_min: float | None = None
+    """share of the future frames' tokens hidden in a training window, drawn in [this, 1] (default: the config's 0.7, MAR's); 1 hides them all, as inference does"""
     text_encoder: str = "learned"
     """instruction encoder: learned, minilm, minilm:<dir> or clip:<dir> (local directories only)"""
     init: str | None = None
@@ -173,6 +177,7 @@ class TrainArgs:
             ("aux_state", self.aux_state >= 0, "0 or more"),
             ("crop", self.crop >= 0 and self.crop % 4 == 0, "0 or a positive multiple of 4"),
             ("bank_size", self.bank_size is None or self.bank_size >= 2, "at least 2"),
+            ("mask_ratio_min", self.mask_ratio_min is None or 0 < self.mask_ratio_min <= 1, "in (0, 1]"),
         ):
             if not ok:
                 raise UserError(f"--{name.replace('_', '-')} must be {valid}, got {getattr(self, name)}")
@@ -187,9 +192,11 @@ class TrainArgs:
                             "observations and actions; images stay in the table frame)")
         if self.goal_frame is None:
             self.goal_frame = goal_frame_applies(self.task, self.obs_mode)
-        if self.obs_mode != "pixels" and (self.encoder != "vae" or self.proprio_dropout or self.aux_state):
-            raise UserError("--encoder, --proprio-dropout and --aux-state are for --obs-mode pixels (a low-dim policy reads "
-                            "its state vector)")
+        if self.obs_mode != "pixels" and (self.encoder != "vae" or self.proprio_dropout or self.aux_state or self.cameras):
+            raise UserError("--encoder, --proprio-dropout, --aux-state and --cameras are for --obs-mode pixels (a low-dim "
+                            "policy reads its state vector)")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise UserError(f"--cameras names a camera twice: {' '.join(self.cameras)}")
         if self.vae != "own" and not self.vae.startswith("diffusers:"):
             raise UserError(f"--vae must be 'own' or 'diffusers:<dir>', got {self.vae!r}")
         kind, _, directory = self.text_encoder.partition(":")
@@ -424,11 +431,27 @@ def _env_kwargs(args: TrainArgs, env_id: str, data: dict) -> dict:
     """What the env must be made with for the trained policy (``HGARConfig.env_kwargs``): PushT-M's goal
     frame, and a pixel policy's image size where it is not the envs' default 96."""
     kwargs = {"frame": "goal"} if args.goal_frame else {}
+    if args.cameras:  # the env renders only the cameras the policy reads
+        kwargs["cameras"] = list(args.cameras)
     size = data["img"].shape[1] if args.obs_mode == "pixels" else 96
     if size != 96:
         kwargs.update({"image_size": size} if env_id in hgar_env.ALOHA_IDS else
                       {"observation_width": size, "observation_height": size})
     return kwargs
+
+
+def _chosen_cameras(spec: dict, chosen: tuple[str, ...]) -> dict:
+    """``observation_spec``'s fields with its cameras cut to ``--cameras`` (ALOHA's names: top, left_wrist),
+    kept in the dataset's order; a camera the dataset lacks is refused with the ones it holds."""
+    if not chosen:
+        return spec
+    held = [c.removeprefix("pixels_") for c in spec["cameras"]]
+    if held == ["pixels"]:
+        raise UserError("--cameras chooses among ALOHA's cameras; a PushT dataset has one camera")
+    unknown = [c for c in chosen if c not in held]
+    if unknown:
+        raise UserError(f"--cameras: {', '.join(unknown)} not among the dataset's cameras ({', '.join(held)})")
+    return {**spec, "cameras": tuple(c for c in spec["cameras"] if c.removeprefix("pixels_") in chosen)}
 
 
 def _encoder_fields(args: TrainArgs, demos) -> dict:
@@ -504,11 +527,12 @@ def _setup(args: TrainArgs, device: str) -> _Trainer:
     val_eps, train_eps = np.sort(split[:n_val]), np.sort(split[n_val:])
     seeds = demos.meta["episode_seeds"]
     cfg = preset(args.preset, args.ablation, obs_mode=args.obs_mode, env_id=env_id,
-                 **observation_spec(demos.data, args.obs_mode, args.goal_image),
+                 **_chosen_cameras(observation_spec(demos.data, args.obs_mode, args.goal_image), args.cameras),
                  instructions=(hgar_env.task_instruction(env_id),), vae=args.vae, text_encoder=args.text_encoder,
                  env_kwargs=_env_kwargs(args, env_id, demos.data), bank_dropout=args.bank_dropout,
                  **{k: v for k, v in (("bank_strategy", args.bank_strategy), ("bank_size", args.bank_size)) if v},
                  **({"patch_size": args.patch_size} if args.patch_size else {}),
+                 **({"mask_ratio_min": args.mask_ratio_min} if args.mask_ratio_min is not None else {}),
                  **_encoder_fields(args, demos),
                  extra={"preset": args.preset, "ablation": args.ablation, "demo_seeds": [int(seeds.min()), int(seeds.max())],
                         **({"init": str(args.init)} if args.init else {})})

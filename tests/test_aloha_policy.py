@@ -69,6 +69,32 @@ def test_pixel_policy_reads_both_cameras_and_the_joints(mouse, tmp_path):
         policy.select_action({**obs, "pixels_top": np.zeros((96, 96, 3), np.uint8)})
 
 
+def test_a_pixel_policy_reads_only_the_cameras_it_is_given_and_its_env_renders_only_those(mouse, tmp_path):
+    from hgar_policy.evaluation.evaluate import evaluate
+
+    run = tmp_path / "top"
+    train(TrainArgs(data=str(mouse), task="aloha-mouse", obs_mode="pixels", encoder="keypoints", keypoints=4, cameras=("top",),
+                    out=str(run), vae_steps=2, vae_batch_size=4, patch_size=2, **SMALL))
+    policy = HGARPolicy.from_pretrained(run / "checkpoint", env_id="HGAR-AlohaMouse-v0")
+    assert policy.cfg.cameras == ("pixels_top",) and policy.cfg.past_tokens_per_frame == 4
+    assert policy.cfg.env_kwargs == {"cameras": ["top"], "image_size": 32}
+    env = gym.make("HGAR-AlohaMouse-v0", **policy.cfg.env_kwargs)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"pixels_top", "agent_pos"}
+    assert policy.select_action(obs, episode_start=True).shape == (7,)
+    # an env that renders both cameras serves it too: the policy reads its own
+    both, _ = gym.make("HGAR-AlohaMouse-v0", image_size=32).reset(seed=0)
+    assert policy.select_action(both, episode_start=True).shape == (7,)
+    res = evaluate(policy, episodes=1, seed_start=100_000, videos=0, progress=False, max_episode_steps=8)
+    assert len(res["episodes"]) == 1
+    for bad, message in (({"cameras": ("front",)}, "front not among the dataset's cameras \\(top, left_wrist\\)"),
+                         ({"cameras": ("top", "top")}, "names a camera twice"),
+                         ({"cameras": ("top",), "obs_mode": "lowdim", "encoder": "vae"}, "are for --obs-mode pixels")):
+        kwargs = {"obs_mode": "pixels", "encoder": "keypoints", "vae_steps": 2, "vae_batch_size": 4, "patch_size": 2, **bad}
+        with pytest.raises(ValueError, match=message):
+            train(TrainArgs(data=str(mouse), task="aloha-mouse", out=str(tmp_path / "bad"), **kwargs, **SMALL))
+
+
 def test_a_pushT_dataset_is_refused_for_an_aloha_task(mouse, tmp_path):
     with pytest.raises(ValueError, match="holds HGAR-AlohaMouse-v0 demonstrations, not HGAR-AlohaDrawer-v0"):
         train(TrainArgs(data=str(mouse), task="aloha-drawer", obs_mode="lowdim", out=str(tmp_path / "x"), **SMALL))

@@ -65,6 +65,29 @@ def test_pixels_run_trains_its_vae_first(demo_path, tmp_path, capsys):
         policy.select_action(np.zeros(20))
 
 
+def test_mask_ratio_min_sets_how_many_future_tokens_training_hides(demo_path, tmp_path, monkeypatch):
+    from hgar_policy.model import HGARModel
+
+    real, hidden = HGARModel.encode, []
+
+    def spy(self, obs_tokens, text, agent_pos=None, future_tokens=None, future_mask=None, hide_agent=None):
+        if future_mask is not None:
+            hidden.append(future_mask.float().mean().item())
+        return real(self, obs_tokens, text, agent_pos, future_tokens, future_mask, hide_agent)
+
+    monkeypatch.setattr(HGARModel, "encode", spy)
+    common = dict(data=str(demo_path), obs_mode="pixels", steps=3, vae_steps=2, vae_batch_size=4, patch_size=2, **SMALL)
+    train(TrainArgs(out=str(tmp_path / "all"), mask_ratio_min=1.0, **common))
+    assert HGARPolicy.from_pretrained(tmp_path / "all" / "checkpoint").cfg.mask_ratio_min == 1.0
+    assert hidden == [1.0] * 3  # every future token of every window hidden, as at inference
+    hidden.clear()
+    train(TrainArgs(out=str(tmp_path / "mar"), **common))  # the default: a share in [0.7, 1] per window
+    assert HGARPolicy.from_pretrained(tmp_path / "mar" / "checkpoint").cfg.mask_ratio_min == 0.7
+    assert len(hidden) == 3 and all(0.5 < h < 1.0 for h in hidden)
+    with pytest.raises(ValueError, match=r"--mask-ratio-min must be in \(0, 1\], got 0"):
+        TrainArgs(out=str(tmp_path / "bad"), mask_ratio_min=0.0, **common)
+
+
 def test_ctrl_c_saves_a_resumable_state_and_resume_equals_an_uninterrupted_run(demo_path, tmp_path, monkeypatch):
     import signal
 
