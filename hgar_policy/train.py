@@ -429,7 +429,8 @@ class _Trainer:
 
 def _env_kwargs(args: TrainArgs, env_id: str, data: dict) -> dict:
     """What the env must be made with for the trained policy (``HGARConfig.env_kwargs``): PushT-M's goal
-    frame, and a pixel policy's image size where it is not the envs' default 96."""
+    frame, the cameras a pixel policy reads where it reads fewer than the dataset holds, and a pixel
+    policy's image size where it is not the envs' default 96."""
     kwargs = {"frame": "goal"} if args.goal_frame else {}
     if args.cameras:  # the env renders only the cameras the policy reads
         kwargs["cameras"] = list(args.cameras)
@@ -445,9 +446,9 @@ def _chosen_cameras(spec: dict, chosen: tuple[str, ...]) -> dict:
     kept in the dataset's order; a camera the dataset lacks is refused with the ones it holds."""
     if not chosen:
         return spec
+    if not all(c.startswith("pixels_") for c in spec["cameras"]):
+        raise UserError("--cameras chooses among ALOHA's cameras; a PushT or PushT-M dataset has one")
     held = [c.removeprefix("pixels_") for c in spec["cameras"]]
-    if held == ["pixels"]:
-        raise UserError("--cameras chooses among ALOHA's cameras; a PushT dataset has one camera")
     unknown = [c for c in chosen if c not in held]
     if unknown:
         raise UserError(f"--cameras: {', '.join(unknown)} not among the dataset's cameras ({', '.join(held)})")

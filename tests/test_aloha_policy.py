@@ -11,7 +11,7 @@ from hgar_env.data import dataset
 from hgar_env.data.collect import collect
 from hgar_policy.data import lowdim_obs
 from hgar_policy.policy import HGARPolicy
-from hgar_policy.train import TrainArgs, train
+from hgar_policy.train import TrainArgs, _chosen_cameras, train
 
 SMALL = dict(batch_size=4, warmup=1, val_every=2, steps=2, val_episodes=0.5, progress=False)
 
@@ -93,6 +93,9 @@ def test_a_pixel_policy_reads_only_the_cameras_it_is_given_and_its_env_renders_o
         kwargs = {"obs_mode": "pixels", "encoder": "keypoints", "vae_steps": 2, "vae_batch_size": 4, "patch_size": 2, **bad}
         with pytest.raises(ValueError, match=message):
             train(TrainArgs(data=str(mouse), task="aloha-mouse", out=str(tmp_path / "bad"), **kwargs, **SMALL))
+    for one_camera in (("pixels",), ("pixels", "goal_pixels")):  # PushT's, PushT-M's with its goal image
+        with pytest.raises(ValueError, match="chooses among ALOHA's cameras"):
+            _chosen_cameras({"cameras": one_camera}, ("pixels",))
 
 
 def test_a_pushT_dataset_is_refused_for_an_aloha_task(mouse, tmp_path):
