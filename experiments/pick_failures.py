@@ -8,6 +8,11 @@ Each episode runs to the env's limit with the policy's deterministic chain; the 
 the task's pick (drawer: the toy into the drawer; placement: the cube into the plate and the toy into the
 bowl; mouse: the mouse onto its pad). "Reached" means the grip site came within ``--reach`` of the
 object's centre, "lifted" that the object rose ``--lift`` above where it lay at the start.
+
+Where the arm aims: per object, the grip's lowest point before the object was lifted (where it went down
+to grasp) against where the object lay, over the episodes, fitted per axis as ``aim = a + b * object``.
+A policy that goes where the object is has b and R² near 1; one that reaches for the same place whatever
+the frame shows, b near 0. With the median horizontal miss of that point from the object.
 ``--seed-start 0`` plays the demonstrations' own seeds: a failure there is one of fitting, not of
 generalisation.
 
@@ -61,7 +66,9 @@ def play(actor, env: gym.Env, seed: int, reach: float, lift: float) -> dict:
     obs, info = env.reset(seed=seed)
     actor.start(seed)
     sim = env.unwrapped
-    rest = {obj: sim.data.body(obj).xpos[2].copy() for obj, _ in picks}
+    start_pos = {obj: sim.data.body(obj).xpos.copy() for obj, _ in picks}
+    rest = {obj: p[2] for obj, p in start_pos.items()}
+    lowest = {obj: None for obj, _ in picks}  # the grip's lowest point while the object lay unlifted
     reached, lifted, stage_steps = {}, set(), {}
     step, start, done = 0, True, False
     while not done:
@@ -74,6 +81,8 @@ def play(actor, env: gym.Env, seed: int, reach: float, lift: float) -> dict:
                 reached[obj] = step
             if p[2] > rest[obj] + lift:
                 lifted.add(obj)
+            if obj not in lifted and (lowest[obj] is None or grip[2] < lowest[obj][2]):
+                lowest[obj] = grip.copy()
         for name, ok in info["stages"].items():
             if ok and name not in stage_steps:
                 stage_steps[name] = step
@@ -88,7 +97,22 @@ def play(actor, env: gym.Env, seed: int, reach: float, lift: float) -> dict:
         else:
             outcome = OUTCOMES[0]
         result[stage] = (outcome, reached.get(obj))
-    return {"picks": result, "stage_steps": stage_steps, "length": step}
+    aim = {obj: (start_pos[obj][:2], lowest[obj][:2]) for obj, _ in picks if lowest[obj] is not None}
+    return {"picks": result, "stage_steps": stage_steps, "length": step, "aim": aim}
+
+
+def aim_fit(pairs: list[tuple[np.ndarray, np.ndarray]]) -> str:
+    """Objects' (x, y) and the grip's aim points over episodes -> per axis slope and R² of aim on object,
+    and the median horizontal miss, as one line."""
+    obj, aim = (np.array(v) for v in zip(*pairs))
+    parts = []
+    for axis, name in enumerate("xy"):
+        x, y = obj[:, axis], aim[:, axis]
+        b = np.cov(x, y)[0, 1] / np.var(x, ddof=1) if np.var(x) > 0 else float("nan")
+        r2 = np.corrcoef(x, y)[0, 1] ** 2 if np.var(x) > 0 and np.var(y) > 0 else float("nan")
+        parts.append(f"{name}: slope {b:.2f}, R² {r2:.2f}")
+    miss = np.median(np.linalg.norm(aim - obj, axis=1)) * 100
+    return f"{'; '.join(parts)}; median miss {miss:.1f} cm"
 
 
 def main():
@@ -117,6 +141,7 @@ def main():
         parser.error("--episodes must be at least 1")
     env = gym.make(env_id, **kwargs)
     counts = {stage: Counter() for _, stage in PICKS[env_id]}
+    aims = {obj: [] for obj, _ in PICKS[env_id]}
     try:
         for seed in range(args.seed_start, args.seed_start + args.episodes):
             ep = play(actor, env, seed, args.reach, args.lift)
@@ -126,11 +151,16 @@ def main():
             print(f"seed {seed}: {line}; stages first done at: {steps}; {ep['length']} steps", flush=True)
             for stage, (outcome, _) in ep["picks"].items():
                 counts[stage][outcome] += 1
+            for obj, pair in ep["aim"].items():
+                aims[obj].append(pair)
     finally:
         env.close()
     seeds = f"seeds {args.seed_start}-{args.seed_start + args.episodes - 1}"
     for stage, c in counts.items():
         print(f"{stage} ({seeds}): " + ", ".join(f"{o} {c[o]}" for o in OUTCOMES))
+    for obj, pairs in aims.items():
+        if len(pairs) >= 3:
+            print(f"where the grip went down for the {obj}, against where it lay: {aim_fit(pairs)}")
 
 
 if __name__ == "__main__":

@@ -5,10 +5,12 @@ package would hide it); so does every diagnostic of ``experiments/``, as ``pytho
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).parents[1]
@@ -142,8 +144,22 @@ def test_pick_failures_finds_every_pick_of_the_expert_placed():
     assert out.splitlines()[0].startswith("seed 100000: cube_in_plate: placed (reached at step ")
     assert "cube_in_plate (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
     assert "toy_in_bowl (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
-    out = run_example("pick_failures.py", "expert", "--task", "aloha-mouse", "--episodes", "1")
-    assert "mouse_on_pad (seeds 100000-100000): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 1" in out
+    out = run_example("pick_failures.py", "expert", "--task", "aloha-mouse", "--episodes", "3")
+    assert "mouse_on_pad (seeds 100000-100002): never reached 0, reached, not lifted 0, lifted, not placed 0, placed 3" in out
+    # the expert goes down where the mouse lies: slopes near 1, a miss under a centimetre
+    aim = re.search(r"for the mouse, against where it lay: x: slope ([\d.-]+), R² ([\d.]+); y: slope ([\d.-]+), "
+                    r"R² ([\d.]+); median miss ([\d.]+) cm", out)
+    assert aim, out
+    slope_x, r2_x, slope_y, r2_y, miss = map(float, aim.groups())
+    assert 0.8 < slope_x < 1.2 and 0.8 < slope_y < 1.2 and min(r2_x, r2_y) > 0.9 and miss < 1.0
+    spec = importlib.util.spec_from_file_location("pick_failures", ROOT / "experiments" / "pick_failures.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    objects = [np.array([0.1 * i, -0.05 * i]) for i in range(5)]
+    follows = module.aim_fit([(o, o + 0.01) for o in objects])  # 1 cm off in x and y, wherever the object is
+    assert follows == "x: slope 1.00, R² 1.00; y: slope 1.00, R² 1.00; median miss 1.4 cm"
+    ignores = module.aim_fit([(o, np.array([0.2, 0.1]) + 0.001 * (i % 2)) for i, o in enumerate(objects)])
+    assert abs(float(ignores.split()[2].rstrip(","))) < 0.05  # the same place whatever the object's x
 
 
 def tiny_aloha_checkpoint(path, env_id="HGAR-AlohaPlacement-v0", lowdim_dim=21):
