@@ -21,6 +21,13 @@ with a ridge regression (its penalty chosen on a fifth of the training episodes)
 hidden layers of 256), fitted on 80 % of the episodes and scored on the other 20 %. The printed table is
 R² per object coordinate on those held-out frames (1: the position is all there; 0: no better than the
 mean). A diagnostic of past runs, not a use of the library.
+
+Once the arm moves, it moves toward the object, so the arm's own place in a frame tells where the object
+lies: a view may hold the object's position through the arm alone. ``--before K`` probes only each
+episode's first K steps (``--before 1 --every 1``: the first frames, where the arm stands at its home
+pose in every episode and the object is the only thing that differs).
+
+    python experiments/probe_positions.py CHECKPOINT DATA --every 1 --before 1
 """
 
 import argparse
@@ -137,8 +144,10 @@ def fit_mlp(x_tr, y_tr, x_te, steps: int = 3000, seed: int = 0) -> np.ndarray:
         return net(torch.as_tensor((x_te - mu) / sd, dtype=torch.float32)).numpy() * ys + ym
 
 
-def probe(checkpoint: str, data: str, every: int = 4, seed: int = 0, mlp_steps: int = 3000) -> dict:
-    """R² per view, regressor and object coordinate on held-out episodes."""
+def probe(checkpoint: str, data: str, every: int = 4, seed: int = 0, mlp_steps: int = 3000,
+          before: int | None = None) -> dict:
+    """R² per view, regressor and object coordinate on held-out episodes; ``before``: only each episode's
+    steps before that one."""
     policy = HGARPolicy.from_pretrained(checkpoint).eval()
     if policy.cfg.obs_mode != "pixels":
         raise SystemExit(f"{checkpoint} is a {policy.cfg.obs_mode} policy: the probe reads a pixel policy's frames")
@@ -147,11 +156,16 @@ def probe(checkpoint: str, data: str, every: int = 4, seed: int = 0, mlp_steps: 
     held = rng.permutation(demos.n_episodes)[: max(1, demos.n_episodes // 5)]
     steps = np.arange(0, demos.n_steps, every)
     episode = np.searchsorted(demos.episode_ends, steps, side="right")
+    if before is not None:  # each episode's first steps only
+        first = np.concatenate([[0], demos.episode_ends[:-1]])
+        keep = steps - first[episode] < before
+        steps, episode = steps[keep], episode[keep]
     test = np.isin(episode, held)
     inner = np.isin(episode[~test], rng.permutation(np.setdiff1d(np.arange(demos.n_episodes), held))[: max(1, demos.n_episodes // 5)])
     cols, y = target_values(demos, steps)
     views = features(policy, demos, steps)
-    result = {"checkpoint": checkpoint, "data": data, "frames": {"train": int((~test).sum()), "test": int(test.sum())},
+    result = {"checkpoint": checkpoint, "data": data, "before": before,
+              "frames": {"train": int((~test).sum()), "test": int(test.sum())},
               "objects": list(cols), "r2": {}}
     for view, x in views.items():
         x = x.astype(np.float64)
@@ -173,11 +187,12 @@ def main() -> None:
     parser.add_argument("data", help="the demonstrations it was trained on (or others of its task)")
     parser.add_argument("--every", type=int, default=4, help="probe every Nth step (default 4)")
     parser.add_argument("--mlp-steps", type=int, default=3000, help="the MLP probe's Adam steps (default 3000)")
+    parser.add_argument("--before", type=int, help="probe only each episode's first K steps (1: its first frame)")
     parser.add_argument("--out", help="also write the figures here as JSON")
     args = parser.parse_args()
-    if args.every < 1 or args.mlp_steps < 1:
-        parser.error("--every and --mlp-steps must be at least 1")
-    result = probe(args.checkpoint, args.data, args.every, mlp_steps=args.mlp_steps)
+    if args.every < 1 or args.mlp_steps < 1 or (args.before is not None and args.before < 1):
+        parser.error("--every, --mlp-steps and --before must be at least 1")
+    result = probe(args.checkpoint, args.data, args.every, mlp_steps=args.mlp_steps, before=args.before)
     print(f"{result['frames']['train']} training and {result['frames']['test']} held-out frames; R² on the held-out:")
     print(table(result))
     if args.out:
