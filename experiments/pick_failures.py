@@ -14,7 +14,8 @@ to grasp) against where the object lay, over the episodes, fitted per axis as ``
 A policy that goes where the object is has b and R² near 1; one that reaches for the same place whatever
 the frame shows, b near 0. With the median horizontal miss of that point from the object.
 ``--seed-start 0`` plays the demonstrations' own seeds: a failure there is one of fitting, not of
-generalisation.
+generalisation. ``--freeze-frames`` shows a pixel policy each episode's first frames throughout, beside
+its true joints: what it does when the frames no longer show its own arm moving.
 
 A diagnostic of past runs, not a use of the library; it made docs/results.md, "ALOHA policies" (where the
 pixel mouse and placement fail).
@@ -38,14 +39,21 @@ OUTCOMES = ("never reached", "reached, not lifted", "lifted, not placed", "place
 
 
 class PolicyActor:
-    def __init__(self, policy: HGARPolicy):
-        self.policy = policy
+    """The policy; with ``freeze_frames`` a pixel policy sees each episode's first camera frames throughout
+    (the arm at home, the objects where they lay) beside its true joints."""
+
+    def __init__(self, policy: HGARPolicy, freeze_frames: bool = False):
+        self.policy, self.freeze_frames, self.first = policy, freeze_frames, None
 
     def start(self, seed: int) -> None:
         self.policy.reset(1)
         self.policy.seed_env(0, seed)
 
     def __call__(self, obs, info, first: bool) -> np.ndarray:
+        if self.freeze_frames:
+            if first:
+                self.first = {k: v.copy() for k, v in obs.items() if k != "agent_pos"}
+            obs = {**obs, **self.first}
         return self.policy.select_action(obs, episode_start=first)
 
 
@@ -123,6 +131,8 @@ def main():
     parser.add_argument("--seed-start", type=int, default=100000)
     parser.add_argument("--reach", type=float, default=0.02, help="grip site to object centre, m")
     parser.add_argument("--lift", type=float, default=0.02, help="height above the object's start, m")
+    parser.add_argument("--freeze-frames", action="store_true",
+                        help="a pixel policy sees each episode's first frames throughout, beside its true joints")
     args = parser.parse_args()
     try:
         if args.checkpoint == "expert":
@@ -131,7 +141,9 @@ def main():
             env_id, actor, kwargs = hgar_env.env_id(args.task), ExpertActor(args.task), {"obs_type": "state"}
         else:
             policy = HGARPolicy.from_pretrained(args.checkpoint)
-            env_id, actor = policy.cfg.env_id, PolicyActor(policy)
+            if args.freeze_frames and policy.cfg.obs_mode != "pixels":
+                parser.error("--freeze-frames is for a pixel policy; this one reads its state vector")
+            env_id, actor = policy.cfg.env_id, PolicyActor(policy, args.freeze_frames)
             kwargs = {"obs_type": policy.obs_type, **dict(policy.cfg.env_kwargs)}
     except (FileNotFoundError, ValueError) as err:  # a bad checkpoint path or task name
         parser.error(str(err))

@@ -66,10 +66,9 @@ def start_run(out: Path, args: dict, state_file: str, resume: bool, overwrite: b
 
 
 def _same_setting(saved, value) -> bool:
-    """Whether a saved setting and this run's are the same: equal (a tuple as ``run.json`` keeps it, a
-    list), or two spellings of one existing path (a run started with ``--data runs/x.zarr`` resumes with
-    ``--data /abs/runs/x.zarr``)."""
-    if saved == value or (isinstance(value, tuple) and saved == list(value)):
+    """Whether a saved setting and this run's are the same: equal, or two spellings of one existing path
+    (a run started with ``--data runs/x.zarr`` resumes with ``--data /abs/runs/x.zarr``)."""
+    if saved == value:
         return True
     return (isinstance(saved, str) and isinstance(value, str) and os.path.exists(saved) and os.path.exists(value)
             and os.path.samefile(saved, value))

@@ -17,7 +17,7 @@ import shutil
 import sys
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import ClassVar, Literal
 
@@ -84,7 +84,7 @@ class TrainArgs:
     """the memory bank's entries, over the ablation's (default: the ablation's; full: 32)"""
     obs_mode: Literal["lowdim", "pixels"] = "lowdim"
     """lowdim: the env's keypoint/state vector; pixels: VAE latents of the camera images plus agent_pos"""
-    cameras: tuple[str, ...] = ()
+    cameras: list[str] = field(default_factory=list)
     """pixels on ALOHA: the cameras the policy reads, of top and left_wrist; none named: every camera the dataset holds"""
     goal_image: bool = False
     """pixels on PushT-M: also read the goal image (the env's goal_pixels) as a second camera"""
@@ -195,6 +195,7 @@ class TrainArgs:
         if self.obs_mode != "pixels" and (self.encoder != "vae" or self.proprio_dropout or self.aux_state or self.cameras):
             raise UserError("--encoder, --proprio-dropout, --aux-state and --cameras are for --obs-mode pixels (a low-dim "
                             "policy reads its state vector)")
+        self.cameras = list(self.cameras)  # as run.json keeps it, so that a resumed run compares equal
         if len(set(self.cameras)) != len(self.cameras):
             raise UserError(f"--cameras names a camera twice: {' '.join(self.cameras)}")
         if self.vae != "own" and not self.vae.startswith("diffusers:"):

@@ -89,8 +89,8 @@ def test_a_pixel_policy_reads_only_the_cameras_it_is_given_and_its_env_renders_o
     assert len(res["episodes"]) == 1
     same = dict(data=str(mouse), task="aloha-mouse", obs_mode="pixels", encoder="keypoints", keypoints=4, out=str(run),
                 vae_steps=2, vae_batch_size=4, patch_size=2, resume=True, **{**SMALL, "steps": 3})
-    assert train(TrainArgs(cameras=("top",), **same))["steps"] == 3  # run.json's list is the same cameras
-    with pytest.raises(ValueError, match=r"other settings \(cameras \['top'\] -> \('left_wrist',\)\)"):
+    assert train(TrainArgs(cameras=("top",), **same))["steps"] == 3
+    with pytest.raises(ValueError, match=r"other settings \(cameras \['top'\] -> \['left_wrist'\]\)"):
         train(TrainArgs(cameras=("left_wrist",), **same))
     for bad, message in (({"cameras": ("front",)}, "front not among the dataset's cameras \\(top, left_wrist\\)"),
                          ({"cameras": ("top", "top")}, "names a camera twice"),

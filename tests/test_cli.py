@@ -32,7 +32,7 @@ def test_every_option_of_every_subcommand_has_a_help_text_with_its_default_and_c
             continue
         flag = "--" + f.name.replace("_", "-")
         assert flag in text
-        required = f.default is dataclasses.MISSING
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         after = text[text.index(doc) + len(doc):][:80]
         says_default = f.default is None and "default" in doc  # e.g. "(default: runs/pretrain/<task>-<obs-mode>)"
         assert after.startswith(" (required)" if required else " (default") or says_default, f"{flag}: {after!r}"

@@ -158,6 +158,18 @@ def test_pick_failures_finds_every_pick_of_the_expert_placed():
     objects = [np.array([0.1 * i, -0.05 * i]) for i in range(5)]
     follows = module.aim_fit([(o, o + 0.01) for o in objects])  # 1 cm off in x and y, wherever the object is
     assert follows == "x: slope 1.00, R² 1.00; y: slope 1.00, R² 1.00; median miss 1.4 cm"
+    class Recorder:  # stands for a pixel policy: what --freeze-frames hands it
+        seen = []
+
+        def select_action(self, obs, episode_start):
+            self.seen.append(obs)
+            return np.zeros(7)
+
+    actor = module.PolicyActor(Recorder(), freeze_frames=True)
+    first = {"pixels_top": np.zeros((4, 4, 3), np.uint8), "agent_pos": np.zeros(7)}
+    later = {"pixels_top": np.ones((4, 4, 3), np.uint8), "agent_pos": np.ones(7)}
+    actor(first, {}, True), actor(later, {}, False)
+    assert (Recorder.seen[1]["pixels_top"] == 0).all() and (Recorder.seen[1]["agent_pos"] == 1).all()
     ignores = module.aim_fit([(o, np.array([0.2, 0.1]) + 0.001 * (i % 2)) for i, o in enumerate(objects)])
     assert abs(float(ignores.split()[2].rstrip(","))) < 0.05  # the same place whatever the object's x
 

@@ -157,7 +157,7 @@ def test_the_auxiliary_state_loss_teaches_the_action_latent_where_the_block_is(m
     assert policy.net.aux_head is not None and policy.cfg.aux_state_dim == 4
     obs = {"pixels": np.zeros((32, 32, 3), np.uint8), "agent_pos": np.array([100.0, 100.0])}
     assert policy.select_action(obs, episode_start=True).shape == (2,)  # it acts without any state
-    with pytest.raises(ValueError, match="--aux-state are for --obs-mode pixels"):
+    with pytest.raises(ValueError, match="--aux-state and --cameras are for --obs-mode pixels"):
         TrainArgs(data=str(moving_block_demos), aux_state=1.0)
     with pytest.raises(ValueError, match="--aux-state must be 0 or more"):
         TrainArgs(data=str(moving_block_demos), obs_mode="pixels", aux_state=-1.0)
@@ -195,7 +195,7 @@ def test_hidden_joints_leave_the_policy_blind_to_them():
 
 
 def test_the_encoder_options_refuse_what_they_cannot_do(pixel_demos, tmp_path):
-    with pytest.raises(ValueError, match="--encoder, --proprio-dropout and --aux-state are for --obs-mode pixels"):
+    with pytest.raises(ValueError, match="--encoder, --proprio-dropout, --aux-state and --cameras are for --obs-mode pixels"):
         TrainArgs(data=str(pixel_demos), encoder="keypoints")
     with pytest.raises(ValueError, match="--crop must be 0 or a positive multiple of 4"):
         TrainArgs(data=str(pixel_demos), obs_mode="pixels", encoder="keypoints", crop=30)
